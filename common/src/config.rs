@@ -1,0 +1,381 @@
+//! Run configuration, read from TOML (see `configs/paper.toml`, which documents every field).
+//!
+//! Unknown keys are refused; every value is checked, and an error names the file, the field and
+//! the rule it breaks.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::ik::{max_manipulability_3r, Elbow};
+use crate::model::{Link, RobotModel, TorqueLimit};
+use crate::trajectory::Trajectory;
+
+/// A configuration that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// TOML syntax, unknown key, missing key or wrong type.
+    #[error("config {path}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The TOML parser's message (names line, column and key).
+        message: String,
+    },
+    /// A value breaks a rule.
+    #[error("config {path}: {field}: {rule}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// Dotted field name, e.g. `sim.dt`.
+        field: String,
+        /// What is wrong.
+        rule: String,
+    },
+}
+
+/// The whole run: robot, simulation timing, task, controller gains, initial state, transport.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// The manipulator.
+    pub robot: RobotConfig,
+    /// Control period and duration.
+    pub sim: SimConfig,
+    /// Desired task trajectory.
+    pub task: Trajectory,
+    /// Gains of the control laws.
+    pub controller: GainsConfig,
+    /// Initial state.
+    #[serde(default)]
+    pub initial: InitialConfig,
+    /// Lockstep timeouts.
+    #[serde(default)]
+    pub transport: TransportConfig,
+    /// Where the configuration was read from (not part of the file).
+    #[serde(skip)]
+    pub source: PathBuf,
+}
+
+/// `[robot]`: a planar serial chain.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Free-text name.
+    #[serde(default = "default_name")]
+    pub name: String,
+    /// Gravity in the plane, m/s² (default 0: horizontal arm).
+    #[serde(default)]
+    pub gravity: [f64; 2],
+    /// Links from the base outwards (`[[robot.link]]`).
+    pub link: Vec<LinkConfig>,
+}
+
+fn default_name() -> String {
+    "robot".into()
+}
+
+/// `[[robot.link]]`: one link and the actuator of its joint.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkConfig {
+    /// Joint-to-joint length, m.
+    pub length: f64,
+    /// Joint-to-centre-of-mass distance along the link, m.
+    pub com: f64,
+    /// Mass, kg.
+    pub mass: f64,
+    /// Inertia about the centre of mass, kg·m².
+    pub inertia: f64,
+    /// Feasible torque `[lower, upper]`, N·m; absent: unlimited.
+    #[serde(default)]
+    pub torque_limit: Option<[f64; 2]>,
+}
+
+/// `[sim]`: timing of the lockstep.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimConfig {
+    /// Control period, s; the plant holds each command for this long.
+    pub dt: f64,
+    /// Length of the run, s (a whole number of periods).
+    pub duration: f64,
+    /// RK4 substeps per control period (default 1).
+    #[serde(default = "one")]
+    pub substeps: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// `[controller]`: gains of eqs. 22–24.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GainsConfig {
+    /// K_p, diagonal, one per task axis, 1/s².
+    pub kp: Vec<f64>,
+    /// K_v, diagonal, one per task axis, 1/s.
+    pub kv: Vec<f64>,
+    /// K_null, diagonal, one per null coordinate (r = n − m entries), 1/s.
+    pub knull: Vec<f64>,
+    /// κ of eq. 24, gain of the manipulability gradient.
+    pub kappa: f64,
+    /// Joint damping of the null motion used by the `resolved-acceleration` controller, 1/s.
+    #[serde(default = "default_null_damping")]
+    pub null_damping: f64,
+}
+
+fn default_null_damping() -> f64 {
+    10.0
+}
+
+/// `[initial]`: state at t = 0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialConfig {
+    /// `"max-manipulability"` (elbow-down maximum of m(q) on the self-motion manifold of
+    /// p_d(0); 3-joint arms) or explicit joint angles, rad.
+    #[serde(default = "default_q")]
+    pub q: InitialQ,
+    /// Joint velocities, rad/s (default zero).
+    #[serde(default)]
+    pub qd: Option<Vec<f64>>,
+}
+
+impl Default for InitialConfig {
+    fn default() -> Self {
+        Self {
+            q: default_q(),
+            qd: None,
+        }
+    }
+}
+
+fn default_q() -> InitialQ {
+    InitialQ::Rule("max-manipulability".into())
+}
+
+/// Initial joint angles: a named rule or explicit values.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum InitialQ {
+    /// Explicit joint angles, rad.
+    Explicit(Vec<f64>),
+    /// A rule; only `"max-manipulability"` exists.
+    Rule(String),
+}
+
+/// `[transport]`: how long a side waits for the other.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransportConfig {
+    /// Longest wait for the peer's answer during the run, s (default 10).
+    #[serde(default = "default_step_timeout")]
+    pub step_timeout: f64,
+    /// Longest wait for the peer to appear at start-up, s (default 30).
+    #[serde(default = "default_connect_timeout")]
+    pub connect_timeout: f64,
+}
+
+fn default_step_timeout() -> f64 {
+    10.0
+}
+fn default_connect_timeout() -> f64 {
+    30.0
+}
+
+impl Default for TransportConfig {
+    fn default() -> Self {
+        Self {
+            step_timeout: default_step_timeout(),
+            connect_timeout: default_connect_timeout(),
+        }
+    }
+}
+
+/// Tolerance on the initial tip position against p_d(0), m.
+pub const START_TOLERANCE: f64 = 1e-6;
+
+impl RunConfig {
+    /// Reads and validates a configuration file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Parses and validates TOML text; `path` is used in messages only.
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let mut cfg: RunConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        cfg.source = path.to_owned();
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn invalid(&self, field: impl Into<String>, rule: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid {
+            path: self.source.clone(),
+            field: field.into(),
+            rule: rule.into(),
+        }
+    }
+
+    /// Checks every rule that parsing alone does not.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let model = self.model()?;
+        let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
+        let s = &self.sim;
+        if !(s.dt.is_finite() && s.dt > 0.0) {
+            return Err(self.invalid("sim.dt", format!("{} must be finite and > 0", s.dt)));
+        }
+        let dt_ns = (s.dt * 1e9).round();
+        if dt_ns < 1.0 || ((dt_ns * 1e-9 - s.dt) / s.dt).abs() > 1e-9 {
+            return Err(self.invalid("sim.dt", format!("{} s is not a whole number of nanoseconds", s.dt)));
+        }
+        if !(s.duration.is_finite() && s.duration > 0.0) {
+            return Err(self.invalid("sim.duration", format!("{} must be finite and > 0", s.duration)));
+        }
+        let steps = (s.duration / s.dt).round();
+        if steps < 1.0 || (steps * s.dt - s.duration).abs() > 1e-9 * s.duration.max(1.0) {
+            return Err(self.invalid(
+                "sim.duration",
+                format!("{} s is not a whole number of periods dt = {} s", s.duration, s.dt),
+            ));
+        }
+        if steps > 1e10 {
+            return Err(self.invalid("sim.duration", "more than 1e10 steps"));
+        }
+        if s.substeps == 0 || s.substeps > 1000 {
+            return Err(self.invalid("sim.substeps", format!("{} must be in 1..=1000", s.substeps)));
+        }
+        self.task.validate().map_err(|e| self.invalid("task", e))?;
+        let c = &self.controller;
+        let gains = |name: &str, v: &[f64], len: usize| -> Result<(), ConfigError> {
+            if v.len() != len {
+                return Err(self.invalid(
+                    format!("controller.{name}"),
+                    format!("needs {len} entries (one per {}), got {}", if name == "knull" { "null coordinate, r = n − m" } else { "task axis" }, v.len()),
+                ));
+            }
+            if let Some(x) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
+                return Err(self.invalid(format!("controller.{name}"), format!("{x} must be finite and ≥ 0")));
+            }
+            Ok(())
+        };
+        gains("kp", &c.kp, m)?;
+        gains("kv", &c.kv, m)?;
+        gains("knull", &c.knull, r)?;
+        if !c.kappa.is_finite() {
+            return Err(self.invalid("controller.kappa", "must be finite"));
+        }
+        if !(c.null_damping.is_finite() && c.null_damping >= 0.0) {
+            return Err(self.invalid("controller.null_damping", "must be finite and ≥ 0"));
+        }
+        let t = &self.transport;
+        for (name, v) in [("transport.step_timeout", t.step_timeout), ("transport.connect_timeout", t.connect_timeout)] {
+            if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
+                return Err(self.invalid(name, format!("{v} s must be in (0, 86400]")));
+            }
+        }
+        if let Some(qd) = &self.initial.qd {
+            if qd.len() != n || qd.iter().any(|x| !x.is_finite()) {
+                return Err(self.invalid("initial.qd", format!("needs {n} finite entries")));
+            }
+        }
+        let q0 = self.initial_q(&model)?;
+        // The start must sit on the path: the controller's first error would otherwise be a jump.
+        let mut data = crate::dynamics::RobotData::new(&model);
+        let p = crate::dynamics::forward_kinematics(&model, &mut data, &q0);
+        let pd = self.task.sample(0.0).p;
+        let err = ((p.x - pd[0]).powi(2) + (p.y - pd[1]).powi(2)).sqrt();
+        if err > START_TOLERANCE {
+            return Err(self.invalid(
+                "initial.q",
+                format!("puts the tip at ({:.6}, {:.6}), {err:.3e} m from the path start ({}, {}) (tolerance {START_TOLERANCE} m)", p.x, p.y, pd[0], pd[1]),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The robot model with its actuator limits.
+    pub fn model(&self) -> Result<RobotModel, ConfigError> {
+        let links = self
+            .robot
+            .link
+            .iter()
+            .map(|l| Link {
+                length: l.length,
+                com: l.com,
+                mass: l.mass,
+                inertia: l.inertia,
+            })
+            .collect();
+        let limits = self
+            .robot
+            .link
+            .iter()
+            .map(|l| l.torque_limit.map(|[lower, upper]| TorqueLimit { lower, upper }))
+            .collect();
+        RobotModel::new(self.robot.name.clone(), links, self.robot.gravity, limits)
+            .map_err(|e| self.invalid("robot", e.to_string()))
+    }
+
+    /// Control period in integer nanoseconds.
+    pub fn dt_ns(&self) -> u64 {
+        (self.sim.dt * 1e9).round() as u64
+    }
+
+    /// Number of control steps.
+    pub fn steps(&self) -> u64 {
+        (self.sim.duration / self.sim.dt).round() as u64
+    }
+
+    /// The initial joint angles (computing the maximum-manipulability start if asked).
+    pub fn initial_q(&self, model: &RobotModel) -> Result<nalgebra::DVector<f64>, ConfigError> {
+        match &self.initial.q {
+            InitialQ::Explicit(q) => {
+                if q.len() != model.dof() || q.iter().any(|x| !x.is_finite()) {
+                    return Err(self.invalid("initial.q", format!("needs {} finite entries", model.dof())));
+                }
+                Ok(nalgebra::DVector::from_column_slice(q))
+            }
+            InitialQ::Rule(rule) if rule == "max-manipulability" => {
+                max_manipulability_3r(model, self.task.sample(0.0).p, Elbow::Down)
+                    .map_err(|e| self.invalid("initial.q", e.to_string()))
+            }
+            InitialQ::Rule(other) => Err(self.invalid(
+                "initial.q",
+                format!("unknown rule {other:?}: use \"max-manipulability\" or a list of angles"),
+            )),
+        }
+    }
+
+    /// The initial joint velocities (zero unless given).
+    pub fn initial_qd(&self, model: &RobotModel) -> nalgebra::DVector<f64> {
+        match &self.initial.qd {
+            Some(v) => nalgebra::DVector::from_column_slice(v),
+            None => nalgebra::DVector::zeros(model.dof()),
+        }
+    }
+
+    /// Removes every actuator limit (the paper's Fig. 1 setting).
+    pub fn remove_torque_limits(&mut self) {
+        for l in &mut self.robot.link {
+            l.torque_limit = None;
+        }
+    }
+}

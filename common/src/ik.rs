@@ -1,0 +1,107 @@
+//! Inverse kinematics used to choose initial configurations.
+
+use nalgebra::DVector;
+
+use crate::dynamics::{manipulability, task_kinematics, RobotData};
+use crate::model::RobotModel;
+
+/// Why no configuration was found.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IkError {
+    /// The rule is implemented for 3-joint planar arms only.
+    #[error("the maximum-manipulability start is available for 3-joint arms only (this one has {0}); give initial.q explicitly")]
+    Unsupported(usize),
+    /// No configuration of the chosen branch reaches the point.
+    #[error("point ({0}, {1}) is out of reach of the arm")]
+    Unreachable(f64, f64),
+}
+
+/// Elbow branch of the first two links of a 3R arm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Elbow {
+    /// q2 ≥ 0 ("elbow down" for the paper's start point: the elbow lies below the base–wrist line).
+    Down,
+    /// q2 ≤ 0.
+    Up,
+}
+
+/// The configuration of a planar 3R arm that puts the tip at `p` and maximises the
+/// manipulability m(q) = sqrt(det(J Jᵀ)) over the one-dimensional self-motion manifold, on the
+/// chosen elbow branch.
+///
+/// The manifold is parametrised by the absolute angle φ of the last link: the wrist is at
+/// p − l₃(cos φ, sin φ) and the first two joints follow from the two-link closed form. m is
+/// sampled on 3600 values of φ and the best sample refined by golden-section search to 1e-14
+/// rad, so Nᵀ∇m = 0 at the result up to that precision.
+pub fn max_manipulability_3r(model: &RobotModel, p: [f64; 2], elbow: Elbow) -> Result<DVector<f64>, IkError> {
+    if model.dof() != 3 {
+        return Err(IkError::Unsupported(model.dof()));
+    }
+    let l = model.links();
+    let (l1, l2, l3) = (l[0].length, l[1].length, l[2].length);
+    let mut data = RobotData::new(model);
+    let zero = DVector::zeros(3);
+    let config = |phi: f64| -> Option<DVector<f64>> {
+        let (wx, wy) = (p[0] - l3 * phi.cos(), p[1] - l3 * phi.sin());
+        let c2 = (wx * wx + wy * wy - l1 * l1 - l2 * l2) / (2.0 * l1 * l2);
+        if !(-1.0..=1.0).contains(&c2) {
+            return None;
+        }
+        let q2 = match elbow {
+            Elbow::Down => c2.acos(),
+            Elbow::Up => -c2.acos(),
+        };
+        let q1 = wy.atan2(wx) - (l2 * q2.sin()).atan2(l1 + l2 * q2.cos());
+        let q3 = phi - q1 - q2;
+        Some(DVector::from_vec(vec![q1, q2, q3]))
+    };
+    let mut score = |phi: f64| -> f64 {
+        match config(phi) {
+            Some(q) => {
+                task_kinematics(model, &mut data, &q, &zero);
+                manipulability(model, &mut data, &zero).unwrap_or(0.0)
+            }
+            None => -1.0,
+        }
+    };
+    let samples = 3600;
+    let step = std::f64::consts::TAU / samples as f64;
+    let (mut best, mut best_val) = (0.0, -1.0);
+    for k in 0..samples {
+        let phi = -std::f64::consts::PI + k as f64 * step;
+        let v = score(phi);
+        if v > best_val {
+            best_val = v;
+            best = phi;
+        }
+    }
+    if best_val <= 0.0 {
+        return Err(IkError::Unreachable(p[0], p[1]));
+    }
+    // Golden-section refinement on [best − step, best + step].
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    let (mut a, mut b) = (best - step, best + step);
+    let (mut c, mut d) = (b - g * (b - a), a + g * (b - a));
+    let (mut fc, mut fd) = (score(c), score(d));
+    while b - a > 1e-14 {
+        if fc > fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - g * (b - a);
+            fc = score(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + g * (b - a);
+            fd = score(d);
+        }
+    }
+    let mut q = config(0.5 * (a + b)).ok_or(IkError::Unreachable(p[0], p[1]))?;
+    // Wrap every joint into (−π, π].
+    for x in q.iter_mut() {
+        *x = (*x + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    }
+    Ok(q)
+}

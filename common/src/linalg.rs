@@ -1,0 +1,364 @@
+//! Small dense linear algebra on preallocated buffers: Cholesky, a rank-revealing SVD with an
+//! absolute rank tolerance, pseudo-inverses and the equality-constrained least-squares solver of
+//! the paper's appendix (eqs. 27–28).
+//!
+//! nalgebra's decompositions allocate for dynamic sizes; these routines work in place on
+//! matrices of at most [`crate::msg::MAX_DOF`] rows/columns, allocating nothing after their
+//! workspace is built, so that controller steps stay allocation-free.
+
+use nalgebra::{DMatrix, DVector};
+
+/// In-place Cholesky factorisation A = L Lᵀ of a symmetric positive definite matrix: on
+/// success the lower triangle holds L and the strict upper triangle is zeroed. Returns `false`
+/// (leaving garbage) when A is not positive definite or not finite. Allocates nothing.
+pub fn cholesky_mut(a: &mut DMatrix<f64>) -> bool {
+    let n = a.nrows();
+    debug_assert_eq!(n, a.ncols());
+    for j in 0..n {
+        let mut d = a[(j, j)];
+        for k in 0..j {
+            d -= a[(j, k)] * a[(j, k)];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[(j, j)] = d;
+        for i in (j + 1)..n {
+            let mut s = a[(i, j)];
+            for k in 0..j {
+                s -= a[(i, k)] * a[(j, k)];
+            }
+            a[(i, j)] = s / d;
+        }
+        for i in 0..j {
+            a[(i, j)] = 0.0;
+        }
+    }
+    true
+}
+
+/// Solves L Lᵀ x = b in place (`b` becomes x) with L from [`cholesky_mut`]. Allocates nothing.
+pub fn cholesky_solve_mut(l: &DMatrix<f64>, b: &mut DVector<f64>) {
+    let n = l.nrows();
+    for i in 0..n {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= l[(i, k)] * b[k];
+        }
+        b[i] = s / l[(i, i)];
+    }
+    for i in (0..n).rev() {
+        let mut s = b[i];
+        for k in (i + 1)..n {
+            s -= l[(k, i)] * b[k];
+        }
+        b[i] = s / l[(i, i)];
+    }
+}
+
+/// A dense row-major matrix with fixed capacity and variable logical shape, so that problems
+/// whose size changes from step to step (the number of saturated joints) reuse one buffer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mat {
+    data: Vec<f64>,
+    cap_rows: usize,
+    cap_cols: usize,
+    rows: usize,
+    cols: usize,
+}
+
+impl Mat {
+    /// A zero matrix with room for `cap_rows × cap_cols` entries and that logical shape.
+    pub fn with_capacity(cap_rows: usize, cap_cols: usize) -> Self {
+        Self {
+            data: vec![0.0; cap_rows * cap_cols],
+            cap_rows,
+            cap_cols,
+            rows: cap_rows,
+            cols: cap_cols,
+        }
+    }
+
+    /// Sets the logical shape and zeroes the entries. Panics when it exceeds the capacity
+    /// (a programming error: capacities are fixed at construction from the model).
+    pub fn reshape_zeroed(&mut self, rows: usize, cols: usize) {
+        assert!(
+            rows <= self.cap_rows && cols <= self.cap_cols,
+            "Mat capacity {}x{} exceeded by {rows}x{cols}",
+            self.cap_rows,
+            self.cap_cols
+        );
+        self.rows = rows;
+        self.cols = cols;
+        self.data[..rows * self.cap_cols].fill(0.0);
+    }
+
+    /// Number of rows.
+    #[inline]
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Number of columns.
+    #[inline]
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Copies a nalgebra matrix in (capacity permitting).
+    pub fn copy_from_dmatrix(&mut self, m: &DMatrix<f64>) {
+        self.reshape_zeroed(m.nrows(), m.ncols());
+        for i in 0..m.nrows() {
+            for j in 0..m.ncols() {
+                self[(i, j)] = m[(i, j)];
+            }
+        }
+    }
+
+    /// A nalgebra copy (allocates; for tests and diagnostics).
+    pub fn to_dmatrix(&self) -> DMatrix<f64> {
+        DMatrix::from_fn(self.rows, self.cols, |i, j| self[(i, j)])
+    }
+
+    /// self ← a · b (shapes must agree; `self` is reshaped).
+    pub fn set_product(&mut self, a: &Mat, b: &Mat) {
+        debug_assert_eq!(a.cols, b.rows);
+        self.reshape_zeroed(a.rows, b.cols);
+        for i in 0..a.rows {
+            for k in 0..a.cols {
+                let aik = a[(i, k)];
+                if aik != 0.0 {
+                    for j in 0..b.cols {
+                        self[(i, j)] += aik * b[(k, j)];
+                    }
+                }
+            }
+        }
+    }
+
+    /// y ← self · x for the first `cols` entries of `x` (y gets `rows` entries).
+    pub fn mul_vec(&self, x: &[f64], y: &mut [f64]) {
+        for i in 0..self.rows {
+            let mut s = 0.0;
+            for j in 0..self.cols {
+                s += self[(i, j)] * x[j];
+            }
+            y[i] = s;
+        }
+    }
+}
+
+impl std::ops::Index<(usize, usize)> for Mat {
+    type Output = f64;
+    #[inline]
+    fn index(&self, (i, j): (usize, usize)) -> &f64 {
+        debug_assert!(i < self.rows && j < self.cols);
+        &self.data[i * self.cap_cols + j]
+    }
+}
+
+impl std::ops::IndexMut<(usize, usize)> for Mat {
+    #[inline]
+    fn index_mut(&mut self, (i, j): (usize, usize)) -> &mut f64 {
+        debug_assert!(i < self.rows && j < self.cols);
+        &mut self.data[i * self.cap_cols + j]
+    }
+}
+
+/// Absolute singular-value threshold below which a direction counts as rank-deficient.
+///
+/// The quantities passed through pseudo-inverses here (J M̂⁻¹ and Nᵀ M̂⁻¹ Z) have entries of order
+/// 1e-3…1e2 in SI units for arms of laboratory size, and exact rank deficiencies show up as
+/// rounding noise of order 1e-16 times those. A *relative* cutoff would keep such noise when
+/// every true singular value is zero (Z = I − C⁺C vanishes in theory when C has full column rank)
+/// and turn it into torques of 1e14 N·m; an absolute cutoff of 1e-9 removes it.
+pub const RANK_TOL: f64 = 1e-9;
+
+/// Workspace of [`pinv_mut`]: one-sided Jacobi SVD buffers for matrices up to `cap × cap`.
+#[derive(Debug, Clone)]
+pub struct SvdWorkspace {
+    work: Mat,
+    v: Mat,
+}
+
+impl SvdWorkspace {
+    /// Buffers for matrices with at most `cap` rows and `cap` columns.
+    pub fn new(cap: usize) -> Self {
+        Self {
+            work: Mat::with_capacity(cap, cap),
+            v: Mat::with_capacity(cap, cap),
+        }
+    }
+}
+
+/// Moore–Penrose pseudo-inverse `out ← a⁺` by a one-sided (Hestenes) Jacobi SVD, keeping the
+/// singular values above `tol` (absolute, see [`RANK_TOL`]). Returns the numerical rank.
+/// Allocates nothing.
+pub fn pinv_mut(a: &Mat, tol: f64, ws: &mut SvdWorkspace, out: &mut Mat) -> usize {
+    let (m, n) = (a.rows(), a.cols());
+    // Columns of `w` are orthogonalised by plane rotations accumulated in `v`: A V = W, with
+    // W's columns mutually orthogonal, so A = Σ_j w_j v_jᵀ and A⁺ = Σ_j v_j w_jᵀ / |w_j|².
+    let w = &mut ws.work;
+    let v = &mut ws.v;
+    w.reshape_zeroed(m, n);
+    for i in 0..m {
+        for j in 0..n {
+            w[(i, j)] = a[(i, j)];
+        }
+    }
+    v.reshape_zeroed(n, n);
+    for j in 0..n {
+        v[(j, j)] = 1.0;
+    }
+    for _sweep in 0..60 {
+        let mut rotated = false;
+        for p in 0..n {
+            for q in (p + 1)..n {
+                let (mut alpha, mut beta, mut gamma) = (0.0, 0.0, 0.0);
+                for i in 0..m {
+                    let (x, y) = (w[(i, p)], w[(i, q)]);
+                    alpha += x * x;
+                    beta += y * y;
+                    gamma += x * y;
+                }
+                if gamma == 0.0 || gamma.abs() <= 1e-15 * (alpha * beta).sqrt() {
+                    continue;
+                }
+                rotated = true;
+                let zeta = (beta - alpha) / (2.0 * gamma);
+                let t = zeta.signum() / (zeta.abs() + (1.0 + zeta * zeta).sqrt());
+                let c = 1.0 / (1.0 + t * t).sqrt();
+                let s = c * t;
+                for i in 0..m {
+                    let (x, y) = (w[(i, p)], w[(i, q)]);
+                    w[(i, p)] = c * x - s * y;
+                    w[(i, q)] = s * x + c * y;
+                }
+                for i in 0..n {
+                    let (x, y) = (v[(i, p)], v[(i, q)]);
+                    v[(i, p)] = c * x - s * y;
+                    v[(i, q)] = s * x + c * y;
+                }
+            }
+        }
+        if !rotated {
+            break;
+        }
+    }
+    out.reshape_zeroed(n, m);
+    let mut rank = 0;
+    for j in 0..n {
+        let mut s2 = 0.0;
+        for i in 0..m {
+            s2 += w[(i, j)] * w[(i, j)];
+        }
+        if s2.sqrt() <= tol {
+            continue;
+        }
+        rank += 1;
+        for r in 0..n {
+            let vr = v[(r, j)] / s2;
+            if vr != 0.0 {
+                for c in 0..m {
+                    out[(r, c)] += vr * w[(c, j)];
+                }
+            }
+        }
+    }
+    rank
+}
+
+/// What [`solve_lse`] found out about its problem.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LseReport {
+    /// Numerical rank of C.
+    pub rank_c: usize,
+    /// Numerical rank of E Z.
+    pub rank_ez: usize,
+    /// |C x − d|: zero (to rounding) when the constraint is consistent.
+    pub constraint_residual: f64,
+    /// True when rank [C; E] = number of unknowns, i.e. x is the unique LSE solution
+    /// (Theorem A.1); otherwise it is the minimal-length one.
+    pub unique: bool,
+}
+
+/// Workspace of [`solve_lse`] for problems with at most `cap` rows in C and E and `cap` unknowns.
+#[derive(Debug, Clone)]
+pub struct LseWorkspace {
+    svd: SvdWorkspace,
+    c_pinv: Mat,
+    z: Mat,
+    ez: Mat,
+    ez_pinv: Mat,
+    x0: Vec<f64>,
+    rhs: Vec<f64>,
+    tmp: Vec<f64>,
+}
+
+impl LseWorkspace {
+    /// Buffers for problems up to `cap` rows/unknowns.
+    pub fn new(cap: usize) -> Self {
+        Self {
+            svd: SvdWorkspace::new(cap),
+            c_pinv: Mat::with_capacity(cap, cap),
+            z: Mat::with_capacity(cap, cap),
+            ez: Mat::with_capacity(cap, cap),
+            ez_pinv: Mat::with_capacity(cap, cap),
+            x0: vec![0.0; cap],
+            rhs: vec![0.0; cap],
+            tmp: vec![0.0; cap],
+        }
+    }
+}
+
+/// Linear equality-constrained least squares (appendix, Theorem A.1): among the x with C x = d,
+/// the one minimising |E x − f|, as x* = C⁺d + (EZ)⁺(f − E C⁺d), Z = I − C⁺C (eqs. 27–28).
+///
+/// Ranks are decided with the absolute tolerance `tol` ([`RANK_TOL`]); when C has full column
+/// rank Z is set to exactly zero. If the constraint is inconsistent x minimises |C x − d| first
+/// (the report's residual says by how much it misses). Writes `x[..C.cols()]`; allocates nothing.
+pub fn solve_lse(
+    c: &Mat,
+    d: &[f64],
+    e: &Mat,
+    f: &[f64],
+    tol: f64,
+    ws: &mut LseWorkspace,
+    x: &mut [f64],
+) -> LseReport {
+    let nx = c.cols();
+    debug_assert_eq!(e.cols(), nx);
+    let rank_c = pinv_mut(c, tol, &mut ws.svd, &mut ws.c_pinv);
+    ws.c_pinv.mul_vec(d, &mut ws.x0);
+    // Z = I − C⁺C
+    ws.z.set_product(&ws.c_pinv, c);
+    for i in 0..nx {
+        for j in 0..nx {
+            let id = if i == j { 1.0 } else { 0.0 };
+            ws.z[(i, j)] = if rank_c == nx { 0.0 } else { id - ws.z[(i, j)] };
+        }
+    }
+    ws.ez.set_product(e, &ws.z);
+    let rank_ez = pinv_mut(&ws.ez, tol, &mut ws.svd, &mut ws.ez_pinv);
+    e.mul_vec(&ws.x0, &mut ws.tmp);
+    for i in 0..e.rows() {
+        ws.rhs[i] = f[i] - ws.tmp[i];
+    }
+    ws.ez_pinv.mul_vec(&ws.rhs, &mut ws.tmp);
+    for i in 0..nx {
+        x[i] = ws.x0[i] + ws.tmp[i];
+    }
+    c.mul_vec(x, &mut ws.tmp);
+    let mut res2 = 0.0;
+    for i in 0..c.rows() {
+        res2 += (ws.tmp[i] - d[i]).powi(2);
+    }
+    LseReport {
+        rank_c,
+        rank_ez,
+        constraint_residual: res2.sqrt(),
+        // rank [C; E] = rank C + rank(E Z).
+        unique: rank_c + rank_ez == nx,
+    }
+}

@@ -1,0 +1,732 @@
+//! [`PlantLink`] and [`ControllerLink`] over iceoryx2 publish/subscribe + event services.
+//!
+//! One run uses four services, all named after the run id (see [`Iox2Names`] and
+//! `docs/protocol.md`):
+//!
+//! | service                     | pattern           | payload          | writer     |
+//! |-----------------------------|-------------------|------------------|------------|
+//! | `cosim/<run>/state`         | publish-subscribe | [`PlantState`]   | plant      |
+//! | `cosim/<run>/command`       | publish-subscribe | [`JointCommand`] | controller |
+//! | `cosim/<run>/state/event`   | event             | –                | plant      |
+//! | `cosim/<run>/command/event` | event             | –                | controller |
+//!
+//! Every publish is followed by a notification on the matching event service, so a receiver
+//! that found nothing while spinning can block on its [`Listener`] instead of sleep-polling. A
+//! blocked receiver wakes up at least every [`MAX_WAIT_SLICE`] to check, via the iceoryx2 node
+//! list, that the peer's node (`cosim/<run>/plant` or `cosim/<run>/controller`) is still alive.
+//!
+//! The links are generic over the iceoryx2 service flavour: `ipc::Service` between processes,
+//! `local::Service` between threads of one process (`ipc_threadsafe` / `local_threadsafe` work
+//! as well when a link has to move between threads).
+//!
+//! iceoryx2 is configured programmatically ([`iox2_config`]): no config file is looked up, and
+//! its log level is `Error` unless the environment variable `COSIM_IOX2_LOG` names another one.
+
+use std::fmt::Debug;
+use std::sync::{Once, OnceLock};
+use std::time::{Duration, Instant};
+
+use iceoryx2::identifiers::UniqueNodeId;
+use iceoryx2::node::{DeadNodeView, NodeView};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::{
+    CallbackProgression, Config, IceoryxSend, LogLevel, Node, NodeBuilder, NodeName, NodeState,
+    ServiceName, SignalHandlingMode, ZeroCopySend,
+};
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::service::Service;
+
+type PubSubFactory<S, T> = publish_subscribe::PortFactory<S, T, ()>;
+type EventFactory<S> = event::PortFactory<S>;
+
+use super::{ControllerLink, PlantLink, Role, TransportError};
+use crate::msg::{Header, JointCommand, MsgKind, PlantState};
+
+/// Longest accepted run id, in bytes.
+pub const MAX_RUN_ID_LEN: usize = 64;
+
+/// Upper bound of one blocking wait; the peer's liveness is checked whenever one expires idle.
+pub const MAX_WAIT_SLICE: Duration = Duration::from_millis(50);
+
+/// History kept for late subscribers: none (the handshake retries instead).
+pub const HISTORY_SIZE: usize = 0;
+/// Samples a subscriber can queue; the oldest is overwritten when full (safe overflow).
+pub const SUBSCRIBER_BUFFER_SIZE: usize = 8;
+/// Publishers a pub/sub service admits (one per side, plus one for a restarted process).
+pub const MAX_PUBLISHERS: usize = 2;
+/// Subscribers a pub/sub service admits (the peer, a restarted peer, and two observers).
+pub const MAX_SUBSCRIBERS: usize = 4;
+/// Notifiers and listeners an event service admits.
+pub const MAX_EVENT_PORTS: usize = 4;
+/// Nodes that may have a service of the run open at the same time.
+pub const MAX_NODES: usize = 8;
+
+/// Environment variable selecting iceoryx2's log level (`trace`, `debug`, `info`, `warn`,
+/// `error` or `fatal`, case-insensitive). Unset or unknown: `error`.
+pub const LOG_ENV_VAR: &str = "COSIM_IOX2_LOG";
+
+/// Tuning of a link's waiting behaviour.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Iox2Options {
+    /// Non-blocking receive attempts (with `spin_loop`, and `yield_now` every 32 attempts)
+    /// before the receiver blocks on its listener. 0 blocks at once.
+    pub spin_tries: u32,
+    /// Longest single blocking wait; clamped to `1 ms ..= MAX_WAIT_SLICE`. When a wait of this
+    /// length passes without a message, the peer's node is looked up in the node list.
+    pub wait_slice: Duration,
+    /// Period with which the plant re-publishes its `Hello` during `connect`.
+    pub hello_period: Duration,
+}
+
+impl Default for Iox2Options {
+    fn default() -> Self {
+        Self {
+            spin_tries: 2000,
+            wait_slice: MAX_WAIT_SLICE,
+            hello_period: Duration::from_millis(10),
+        }
+    }
+}
+
+/// The iceoryx2 service and node names of one run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Iox2Names {
+    /// The validated run id.
+    pub run: String,
+    /// `cosim/<run>/state`: publish-subscribe service of [`PlantState`].
+    pub state: String,
+    /// `cosim/<run>/command`: publish-subscribe service of [`JointCommand`].
+    pub command: String,
+    /// `cosim/<run>/state/event`: event service notified after each state publish.
+    pub state_event: String,
+    /// `cosim/<run>/command/event`: event service notified after each command publish.
+    pub command_event: String,
+    /// `cosim/<run>/plant`: node name of the plant.
+    pub plant_node: String,
+    /// `cosim/<run>/controller`: node name of the controller.
+    pub controller_node: String,
+}
+
+impl Iox2Names {
+    /// Validates `run` (see [`validate_run_id`]) and derives all names from it.
+    pub fn new(run: &str) -> Result<Self, TransportError> {
+        validate_run_id(run)?;
+        Ok(Self {
+            run: run.to_owned(),
+            state: format!("cosim/{run}/state"),
+            command: format!("cosim/{run}/command"),
+            state_event: format!("cosim/{run}/state/event"),
+            command_event: format!("cosim/{run}/command/event"),
+            plant_node: format!("cosim/{run}/plant"),
+            controller_node: format!("cosim/{run}/controller"),
+        })
+    }
+
+    /// Node name of the given side.
+    pub fn node(&self, role: Role) -> &str {
+        match role {
+            Role::Plant => &self.plant_node,
+            Role::Controller => &self.controller_node,
+        }
+    }
+}
+
+/// Checks that `run` is usable in service names: 1 to [`MAX_RUN_ID_LEN`] characters out of
+/// `A-Z a-z 0-9 _ -`.
+pub fn validate_run_id(run: &str) -> Result<(), TransportError> {
+    let fail = |reason: String| {
+        Err(TransportError::InvalidRunId {
+            run: run.to_owned(),
+            reason,
+        })
+    };
+    if run.is_empty() {
+        return fail("it is empty".into());
+    }
+    if run.len() > MAX_RUN_ID_LEN {
+        return fail(format!(
+            "it has {} bytes, at most {MAX_RUN_ID_LEN} are allowed",
+            run.len()
+        ));
+    }
+    if let Some(c) = run
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || *c == '_' || *c == '-'))
+    {
+        return fail(format!(
+            "character {c:?} is not allowed (only A-Z, a-z, 0-9, '_' and '-')"
+        ));
+    }
+    Ok(())
+}
+
+/// The iceoryx2 configuration every link uses: the built-in defaults (`Config::default()`), so
+/// no config file is searched for. The first call also sets iceoryx2's log level (see
+/// [`LOG_ENV_VAR`]); later calls return the same configuration.
+pub fn iox2_config() -> &'static Config {
+    static LOG_LEVEL: Once = Once::new();
+    static CONFIG: OnceLock<Config> = OnceLock::new();
+    LOG_LEVEL.call_once(|| {
+        let level = std::env::var(LOG_ENV_VAR)
+            .ok()
+            .and_then(|v| parse_log_level(&v))
+            .unwrap_or(LogLevel::Error);
+        iceoryx2::prelude::set_log_level(level);
+    });
+    CONFIG.get_or_init(Config::default)
+}
+
+fn parse_log_level(v: &str) -> Option<LogLevel> {
+    match v.trim().to_ascii_lowercase().as_str() {
+        "trace" => Some(LogLevel::Trace),
+        "debug" => Some(LogLevel::Debug),
+        "info" => Some(LogLevel::Info),
+        "warn" | "warning" => Some(LogLevel::Warn),
+        "error" => Some(LogLevel::Error),
+        "fatal" => Some(LogLevel::Fatal),
+        _ => None,
+    }
+}
+
+/// Removes the stale resources of every dead iceoryx2 node of flavour `S` (a process that was
+/// killed before it could clean up). Best effort: nodes that cannot be cleaned (permissions,
+/// cleaned concurrently by another process) are skipped. Returns how many were cleaned.
+pub fn cleanup_dead_nodes<S: Service>() -> usize {
+    let mut dead: Vec<DeadNodeView<S>> = Vec::new();
+    let listed = Node::<S>::list(iox2_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    });
+    if listed.is_err() {
+        return 0;
+    }
+    dead.into_iter()
+        .filter(|view| view.clone().try_remove_stale_resources().is_ok())
+        .count()
+}
+
+fn node_is_named<V: NodeView>(view: &V, name: &str) -> bool {
+    view.details()
+        .as_ref()
+        .is_some_and(|d| d.name().as_str() == name)
+}
+
+/// Payloads this module moves: plain `#[repr(C)]` copies.
+trait Wire: Debug + IceoryxSend + ZeroCopySend + Copy + 'static {}
+impl<T: Debug + IceoryxSend + ZeroCopySend + Copy + 'static> Wire for T {}
+
+fn setup_err(run: &str, what: String, reason: String) -> TransportError {
+    TransportError::Setup {
+        run: run.to_owned(),
+        what,
+        reason,
+    }
+}
+
+fn service_name(run: &str, name: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(name).map_err(|e| setup_err(run, format!("service {name}"), format!("{e:?}")))
+}
+
+/// Opens or creates a publish-subscribe service of the run with the protocol's QoS.
+fn open_pubsub<S: Service, T: Wire>(
+    node: &Node<S>,
+    run: &str,
+    name: &str,
+) -> Result<PubSubFactory<S, T>, TransportError> {
+    node.service_builder(&service_name(run, name)?)
+        .publish_subscribe::<T>()
+        .history_size(HISTORY_SIZE)
+        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER_SIZE)
+        .enable_safe_overflow(true)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+        .open_or_create()
+        .map_err(|e| setup_err(run, format!("service {name}"), e.to_string()))
+}
+
+/// Opens or creates an event service of the run with the protocol's limits.
+fn open_event<S: Service>(
+    node: &Node<S>,
+    run: &str,
+    name: &str,
+) -> Result<EventFactory<S>, TransportError> {
+    node.service_builder(&service_name(run, name)?)
+        .event()
+        .max_notifiers(MAX_EVENT_PORTS)
+        .max_listeners(MAX_EVENT_PORTS)
+        .max_nodes(MAX_NODES)
+        .open_or_create()
+        .map_err(|e| setup_err(run, format!("service {name}"), e.to_string()))
+}
+
+/// One side of a run: a node, the publisher + notifier it writes with and the subscriber +
+/// listener it reads with. Tx/Rx are the payload types sent and received.
+struct Endpoint<S: Service, Tx: Wire, Rx: Wire> {
+    // Ports first so that they are released before the node (fields drop in order).
+    publisher: Publisher<S, Tx, ()>,
+    notifier: Notifier<S>,
+    subscriber: Subscriber<S, Rx, ()>,
+    listener: Listener<S>,
+    node: Node<S>,
+    names: Iox2Names,
+    role: Role,
+    tx_service: String,
+    rx_service: String,
+    tx_event: String,
+    rx_event: String,
+    opts: Iox2Options,
+    /// Unique id of the peer's node once it has been seen alive.
+    peer_id: Option<UniqueNodeId>,
+    /// Set when the peer was found dead or gone; reported once no message is left.
+    peer_gone: Option<String>,
+    /// When the peer's liveness was last looked up.
+    last_liveness_check: Instant,
+}
+
+impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
+    fn open(run: &str, role: Role, opts: &Iox2Options) -> Result<Self, TransportError> {
+        let names = Iox2Names::new(run)?;
+        let config = iox2_config();
+        let mut opts = opts.clone();
+        opts.wait_slice = opts
+            .wait_slice
+            .clamp(Duration::from_millis(1), MAX_WAIT_SLICE);
+
+        // A run id reused after a crash: remove what killed processes left behind before
+        // opening the services (they may still count as participants otherwise).
+        cleanup_dead_nodes::<S>();
+
+        let setup = |what: String, reason: String| setup_err(run, what, reason);
+        let node_name_str = names.node(role);
+        let node_name = NodeName::new(node_name_str)
+            .map_err(|e| setup(format!("node {node_name_str}"), format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<S>()
+            .map_err(|e| setup(format!("node {node_name_str}"), e.to_string()))?;
+
+        let (tx_service, rx_service, tx_event, rx_event) = match role {
+            Role::Plant => (
+                &names.state,
+                &names.command,
+                &names.state_event,
+                &names.command_event,
+            ),
+            Role::Controller => (
+                &names.command,
+                &names.state,
+                &names.command_event,
+                &names.state_event,
+            ),
+        };
+
+        let tx_pubsub = open_pubsub::<S, Tx>(&node, run, tx_service)?;
+        let rx_pubsub = open_pubsub::<S, Rx>(&node, run, rx_service)?;
+        let tx_ev = open_event(&node, run, tx_event)?;
+        let rx_ev = open_event(&node, run, rx_event)?;
+
+        let publisher = tx_pubsub
+            .publisher_builder()
+            .create()
+            .map_err(|e| setup(format!("publisher on {tx_service}"), e.to_string()))?;
+        let subscriber = rx_pubsub
+            .subscriber_builder()
+            .create()
+            .map_err(|e| setup(format!("subscriber on {rx_service}"), e.to_string()))?;
+        let notifier = tx_ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| setup(format!("notifier on {tx_event}"), e.to_string()))?;
+        let listener = rx_ev
+            .listener_builder()
+            .create()
+            .map_err(|e| setup(format!("listener on {rx_event}"), e.to_string()))?;
+
+        Ok(Self {
+            publisher,
+            notifier,
+            subscriber,
+            listener,
+            node,
+            tx_service: tx_service.clone(),
+            rx_service: rx_service.clone(),
+            tx_event: tx_event.clone(),
+            rx_event: rx_event.clone(),
+            names,
+            role,
+            opts,
+            peer_id: None,
+            peer_gone: None,
+            last_liveness_check: Instant::now(),
+        })
+    }
+
+    fn run(&self) -> String {
+        self.names.run.clone()
+    }
+
+    fn io_err(&self, op: &'static str, service: &str, reason: String) -> TransportError {
+        TransportError::Io {
+            run: self.run(),
+            op,
+            service: service.to_owned(),
+            reason,
+        }
+    }
+
+    /// Publishes `msg`, then wakes the peer's listener.
+    fn send(&self, msg: &Tx) -> Result<(), TransportError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| self.io_err("send", &self.tx_service, format!("loan: {e}")))?;
+        sample
+            .write_payload(*msg)
+            .send()
+            .map_err(|e| self.io_err("send", &self.tx_service, e.to_string()))?;
+        self.notifier.notify().map_err(|e| {
+            self.io_err(
+                "send",
+                &self.tx_service,
+                format!("notify on {}: {e}", self.tx_event),
+            )
+        })?;
+        Ok(())
+    }
+
+    fn try_recv(&self) -> Result<Option<Rx>, TransportError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => Ok(Some(*sample)),
+            Ok(None) => Ok(None),
+            Err(e) => Err(self.io_err("receive", &self.rx_service, e.to_string())),
+        }
+    }
+
+    fn listener_err(&self, what: &str, e: impl std::fmt::Display) -> TransportError {
+        self.io_err(
+            "receive",
+            &self.rx_service,
+            format!("{what} on {}: {e}", self.rx_event),
+        )
+    }
+
+    /// Returns the next message, or `None` once `until` has passed. Spins first, then blocks
+    /// on the listener in slices; a slice that ends without a message may trigger a liveness
+    /// check of the peer.
+    fn wait_for(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        for i in 0..self.opts.spin_tries {
+            if let Some(m) = self.try_recv()? {
+                return Ok(Some(m));
+            }
+            if i % 32 == 31 {
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        loop {
+            // Forget wake-ups of messages already taken while spinning, then look once more:
+            // anything published after this look notifies the wait below.
+            self.listener
+                .try_wait(|_| {})
+                .map_err(|e| self.listener_err("try_wait", e))?;
+            if let Some(m) = self.try_recv()? {
+                return Ok(Some(m));
+            }
+            if let Some(detail) = &self.peer_gone {
+                return Err(TransportError::PeerGone {
+                    run: self.run(),
+                    peer: self.role.peer(),
+                    detail: detail.clone(),
+                });
+            }
+            let now = Instant::now();
+            if now >= until {
+                return Ok(None);
+            }
+            let slice = (until - now).min(self.opts.wait_slice);
+            match self.listener.timed_wait(|_| {}, slice) {
+                Ok(_) => {}
+                // A signal (e.g. SIGCHLD) cut the wait short; just go round again.
+                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(self.listener_err("timed_wait", e)),
+            }
+            if let Some(m) = self.try_recv()? {
+                return Ok(Some(m));
+            }
+            if self.last_liveness_check.elapsed() >= self.opts.wait_slice {
+                self.check_peer();
+            }
+        }
+    }
+
+    /// Looks the peer's node up in the node list. Records its id the first time it is seen
+    /// alive; marks the peer gone if that node is dead or no longer listed, or if a node with
+    /// the peer's name is dead and no live one exists. Dead peer nodes get their stale
+    /// resources removed. A failing node list is inconclusive and changes nothing.
+    fn check_peer(&mut self) {
+        self.last_liveness_check = Instant::now();
+        let peer_name = self.names.node(self.role.peer()).to_owned();
+        let known = self.peer_id;
+        let mut alive: Option<UniqueNodeId> = None;
+        let mut dead: Vec<DeadNodeView<S>> = Vec::new();
+        let listed = Node::<S>::list(self.node.config(), |state| {
+            match state {
+                NodeState::Alive(view) if node_is_named(&view, &peer_name) => {
+                    if alive.is_none() && known.is_none_or(|id| id == *view.id()) {
+                        alive = Some(*view.id());
+                    }
+                }
+                NodeState::Dead(view) if node_is_named(&view, &peer_name) => dead.push(view),
+                _ => {}
+            }
+            CallbackProgression::Continue
+        });
+        if listed.is_err() {
+            return;
+        }
+        let known_dead = known.is_some_and(|id| dead.iter().any(|v| *v.id() == id));
+        let any_dead = !dead.is_empty();
+        for view in dead {
+            // Another process may be cleaning it up concurrently; either way it is gone.
+            let _ = view.try_remove_stale_resources();
+        }
+        match (known, alive) {
+            (Some(_), _) if known_dead => {
+                self.peer_gone = Some(format!(
+                    "node {peer_name} is dead (its process ended without cleaning up); \
+                     its stale resources were removed"
+                ));
+            }
+            (Some(_), None) => {
+                self.peer_gone = Some(format!("node {peer_name} left the node list"));
+            }
+            (None, Some(id)) => self.peer_id = Some(id),
+            (None, None) if any_dead => {
+                self.peer_gone = Some(format!(
+                    "node {peer_name} is dead (its process ended without cleaning up); \
+                     its stale resources were removed"
+                ));
+            }
+            _ => {}
+        }
+    }
+
+    /// Waits for a message until `deadline`; `Timeout` names the peer and the time waited
+    /// since `start`.
+    fn recv(&mut self, deadline: Instant, start: Instant) -> Result<Rx, TransportError> {
+        match self.wait_for(deadline)? {
+            Some(m) => Ok(m),
+            None => Err(self.timeout(start)),
+        }
+    }
+
+    fn timeout(&self, start: Instant) -> TransportError {
+        TransportError::Timeout {
+            run: self.run(),
+            peer: self.role.peer(),
+            waited_ms: u64::try_from(start.elapsed().as_millis()).unwrap_or(u64::MAX),
+        }
+    }
+}
+
+fn hello_header(hello: &Header) -> Header {
+    Header {
+        kind: MsgKind::Hello as u32,
+        ..*hello
+    }
+}
+
+fn is_kind(header: &Header, kind: MsgKind) -> bool {
+    header.kind == kind as u32
+}
+
+/// The plant's end of an iceoryx2 link: publishes [`PlantState`], receives [`JointCommand`].
+pub struct Iox2PlantLink<S: Service> {
+    ep: Endpoint<S, PlantState, JointCommand>,
+}
+
+impl<S: Service> Iox2PlantLink<S> {
+    /// Opens the plant side of run `run_id` with default [`Iox2Options`]: validates the id,
+    /// removes stale resources of dead nodes, creates node `cosim/<run>/plant` and opens or
+    /// creates the run's services. The controller may start before or after.
+    pub fn open(run_id: &str) -> Result<Self, TransportError> {
+        Self::open_with(run_id, &Iox2Options::default())
+    }
+
+    /// Like [`Iox2PlantLink::open`] with explicit options.
+    pub fn open_with(run_id: &str, opts: &Iox2Options) -> Result<Self, TransportError> {
+        Ok(Self {
+            ep: Endpoint::open(run_id, Role::Plant, opts)?,
+        })
+    }
+
+    /// The names this link uses.
+    pub fn names(&self) -> &Iox2Names {
+        &self.ep.names
+    }
+}
+
+impl<S: Service> std::fmt::Debug for Iox2PlantLink<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Iox2PlantLink")
+            .field("run", &self.ep.names.run)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<S: Service> PlantLink for Iox2PlantLink<S> {
+    /// Publishes `hello` (kind forced to `Hello`) every `hello_period` until a command of kind
+    /// `Hello` (or `Abort`) arrives, and returns its header; other commands are skipped.
+    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+        let start = Instant::now();
+        let announce = PlantState::zeroed(hello_header(hello));
+        loop {
+            self.ep.send(&announce)?;
+            let next = (Instant::now() + self.ep.opts.hello_period).min(deadline);
+            match self.ep.wait_for(next)? {
+                Some(cmd)
+                    if is_kind(&cmd.header, MsgKind::Hello)
+                        || is_kind(&cmd.header, MsgKind::Abort) =>
+                {
+                    self.ep.check_peer();
+                    return Ok(cmd.header);
+                }
+                Some(_) => {}
+                None if Instant::now() >= deadline => return Err(self.ep.timeout(start)),
+                None => {}
+            }
+        }
+    }
+
+    fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {
+        self.ep.send(state)
+    }
+
+    fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError> {
+        self.ep.recv(deadline, Instant::now())
+    }
+}
+
+/// The controller's end of an iceoryx2 link: receives [`PlantState`], publishes
+/// [`JointCommand`].
+pub struct Iox2ControllerLink<S: Service> {
+    ep: Endpoint<S, JointCommand, PlantState>,
+    /// The reply to the plant's `Hello`, kept to answer repeated `Hello`s.
+    hello_reply: Option<JointCommand>,
+}
+
+impl<S: Service> Iox2ControllerLink<S> {
+    /// Opens the controller side of run `run_id` with default [`Iox2Options`]: validates the
+    /// id, removes stale resources of dead nodes, creates node `cosim/<run>/controller` and
+    /// opens or creates the run's services. The plant may start before or after.
+    pub fn open(run_id: &str) -> Result<Self, TransportError> {
+        Self::open_with(run_id, &Iox2Options::default())
+    }
+
+    /// Like [`Iox2ControllerLink::open`] with explicit options.
+    pub fn open_with(run_id: &str, opts: &Iox2Options) -> Result<Self, TransportError> {
+        Ok(Self {
+            ep: Endpoint::open(run_id, Role::Controller, opts)?,
+            hello_reply: None,
+        })
+    }
+
+    /// The names this link uses.
+    pub fn names(&self) -> &Iox2Names {
+        &self.ep.names
+    }
+}
+
+impl<S: Service> std::fmt::Debug for Iox2ControllerLink<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Iox2ControllerLink")
+            .field("run", &self.ep.names.run)
+            .field("connected", &self.hello_reply.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
+impl<S: Service> ControllerLink for Iox2ControllerLink<S> {
+    /// Waits for a state of kind `Hello`, answers it with a command whose header is `hello`
+    /// (kind forced to `Hello`) and returns the plant's header. A state of kind `Abort` is
+    /// returned as is (not answered); other states are skipped.
+    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+        let start = Instant::now();
+        let reply = JointCommand::zeroed(hello_header(hello));
+        loop {
+            let state = self.ep.recv(deadline, start)?;
+            if is_kind(&state.header, MsgKind::Hello) {
+                // Look the plant's node up before replying: until it has the reply, the plant
+                // is still in its `connect`, so it is certainly listed now. (After the reply it
+                // might already be gone, and a node never seen cannot be missed.)
+                self.ep.check_peer();
+                self.ep.send(&reply)?;
+                self.hello_reply = Some(reply);
+                return Ok(state.header);
+            }
+            if is_kind(&state.header, MsgKind::Abort) {
+                return Ok(state.header);
+            }
+        }
+    }
+
+    fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError> {
+        let start = Instant::now();
+        loop {
+            let state = self.ep.recv(deadline, start)?;
+            match &self.hello_reply {
+                Some(reply) if is_kind(&state.header, MsgKind::Hello) => self.ep.send(reply)?,
+                _ => return Ok(state),
+            }
+        }
+    }
+
+    fn send_command(&mut self, cmd: &JointCommand) -> Result<(), TransportError> {
+        self.ep.send(cmd)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_id_rules() {
+        assert!(validate_run_id("run_1-A").is_ok());
+        assert!(validate_run_id(&"x".repeat(MAX_RUN_ID_LEN)).is_ok());
+        for bad in ["", "a/b", "a b", "é", "a.b"] {
+            assert!(matches!(
+                validate_run_id(bad),
+                Err(TransportError::InvalidRunId { .. })
+            ));
+        }
+        assert!(validate_run_id(&"x".repeat(MAX_RUN_ID_LEN + 1)).is_err());
+    }
+
+    #[test]
+    fn names_follow_the_protocol() {
+        let n = Iox2Names::new("r1").unwrap();
+        assert_eq!(n.state, "cosim/r1/state");
+        assert_eq!(n.command, "cosim/r1/command");
+        assert_eq!(n.state_event, "cosim/r1/state/event");
+        assert_eq!(n.command_event, "cosim/r1/command/event");
+        assert_eq!(n.node(Role::Plant), "cosim/r1/plant");
+        assert_eq!(n.node(Role::Controller), "cosim/r1/controller");
+    }
+
+    #[test]
+    fn log_levels_parse() {
+        assert_eq!(parse_log_level("WARN"), Some(LogLevel::Warn));
+        assert_eq!(parse_log_level(" trace "), Some(LogLevel::Trace));
+        assert_eq!(parse_log_level("loud"), None);
+    }
+}

@@ -1,0 +1,129 @@
+//! How the plant and the controller exchange messages.
+//!
+//! The plant and controller loops are written against the two small traits [`PlantLink`] and
+//! [`ControllerLink`]. [`iox2`] implements them over iceoryx2 publish/subscribe services (between
+//! processes with `ipc::Service`, between threads with `local::Service`); the in-process lockstep
+//! used by determinism tests implements [`PlantLink`] by calling the controller directly.
+//!
+//! Links move messages and detect dead peers; they do not judge content. The handshake check
+//! (protocol, dof, dt, model hash) and the step bookkeeping live in the plant and controller
+//! loops, so every link behaves the same.
+
+pub mod iox2;
+
+use std::time::Instant;
+
+use crate::msg::{Header, JointCommand, PlantState};
+
+/// Which side of a run a process plays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The process integrating the dynamics.
+    Plant,
+    /// The process computing torques.
+    Controller,
+}
+
+impl Role {
+    /// Lower-case name used in service and node names and in messages.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Plant => "plant",
+            Role::Controller => "controller",
+        }
+    }
+
+    /// The other side.
+    pub fn peer(self) -> Role {
+        match self {
+            Role::Plant => Role::Controller,
+            Role::Controller => Role::Plant,
+        }
+    }
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Failure of a link.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// A run id that cannot be used in a service name.
+    #[error("invalid run id {run:?}: {reason}")]
+    InvalidRunId {
+        /// The offending run id.
+        run: String,
+        /// Which rule it breaks.
+        reason: String,
+    },
+    /// Creating a node, service, port or waitset failed.
+    #[error("run {run}: cannot set up {what}: {reason}")]
+    Setup {
+        /// Run id.
+        run: String,
+        /// The iceoryx2 object (e.g. the service name).
+        what: String,
+        /// The underlying error, rendered.
+        reason: String,
+    },
+    /// Nothing arrived from the peer before the deadline.
+    #[error("run {run}: no message from the {peer} within {waited_ms} ms")]
+    Timeout {
+        /// Run id.
+        run: String,
+        /// The side that stayed silent.
+        peer: Role,
+        /// How long was waited, ms.
+        waited_ms: u64,
+    },
+    /// The peer process died or left the run.
+    #[error("run {run}: the {peer} process is gone ({detail})")]
+    PeerGone {
+        /// Run id.
+        run: String,
+        /// The side that vanished.
+        peer: Role,
+        /// How it was detected.
+        detail: String,
+    },
+    /// Sending or receiving a sample failed.
+    #[error("run {run}: {op} on {service} failed: {reason}")]
+    Io {
+        /// Run id.
+        run: String,
+        /// `send` or `receive`.
+        op: &'static str,
+        /// Service name.
+        service: String,
+        /// The underlying error, rendered.
+        reason: String,
+    },
+}
+
+/// The plant's end of a link.
+pub trait PlantLink {
+    /// Announces `hello` (kind `Hello`) until the controller answers with its own `Hello`, or
+    /// until `deadline`; returns the controller's header. Retries cover a controller that starts
+    /// later than the plant.
+    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError>;
+    /// Publishes a state (kind `Step`, `End` or `Abort`).
+    fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError>;
+    /// Returns the next command that arrives, waiting until `deadline`. Does not filter by
+    /// kind or step: the caller validates.
+    fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError>;
+}
+
+/// The controller's end of a link.
+pub trait ControllerLink {
+    /// Waits for the plant's `Hello` until `deadline`, answers it with `hello`, and returns the
+    /// plant's header.
+    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError>;
+    /// Returns the next state that arrives, waiting until `deadline`. Repeated plant `Hello`s
+    /// that arrive after `connect` are answered again and skipped.
+    fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError>;
+    /// Publishes a command (kind `Step` or `Abort`).
+    fn send_command(&mut self, cmd: &JointCommand) -> Result<(), TransportError>;
+}
