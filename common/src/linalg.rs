@@ -346,8 +346,11 @@ pub fn solve_lse(
         ws.rhs[i] = f[i] - ws.tmp[i];
     }
     ws.ez_pinv.mul_vec(&ws.rhs, &mut ws.tmp);
+    // (EZ)⁺ = Z (EZ)⁺ in exact arithmetic; applying Z again keeps the correction inside null(C)
+    // to rounding even when E Z is ill-conditioned, so C x = d holds to machine precision.
+    ws.z.mul_vec(&ws.tmp, x);
     for i in 0..nx {
-        x[i] = ws.x0[i] + ws.tmp[i];
+        x[i] += ws.x0[i];
     }
     c.mul_vec(x, &mut ws.tmp);
     let mut res2 = 0.0;

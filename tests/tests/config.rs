@@ -1,0 +1,100 @@
+//! The shipped configuration and the configuration rules.
+
+use std::path::Path;
+
+use cosim_common::config::RunConfig;
+use cosim_common::dynamics::{manipulability, null_basis, task_kinematics, RobotData};
+use cosim_common::model::RobotModel;
+use cosim_tests::workspace_file;
+use nalgebra::DVector;
+
+fn paper() -> RunConfig {
+    RunConfig::from_file(&workspace_file("configs/paper.toml")).unwrap()
+}
+
+#[test]
+fn paper_config_is_table_1_with_the_paper_setup() {
+    let cfg = paper();
+    let model = cfg.model().unwrap();
+    let preset = RobotModel::paper_3r();
+    assert_eq!(model.hash(), preset.hash());
+    assert_eq!(cfg.dt_ns(), 1_000_000);
+    assert_eq!(cfg.steps(), 2000);
+    assert_eq!(cfg.controller.kp, vec![1000.0, 1000.0]);
+    assert_eq!(cfg.controller.knull, vec![100.0]);
+}
+
+/// The start is the elbow-down maximum of m(q) on the self-motion manifold of p_d(0): the tip is
+/// on the path start, the gradient of m has no null-space component, m is a local maximum along
+/// the manifold, and the values agree with the ones quoted for the paper's setup.
+#[test]
+fn initial_configuration_maximises_manipulability_on_the_self_motion_manifold() {
+    let cfg = paper();
+    let model = cfg.model().unwrap();
+    let q0 = cfg.initial_q(&model).unwrap();
+    let expect = [-0.949687, 1.200819, 0.890288];
+    for i in 0..3 {
+        assert!((q0[i] - expect[i]).abs() < 5e-6, "q0 = {q0}");
+    }
+    let mut d = RobotData::new(&model);
+    let zero = DVector::zeros(3);
+    task_kinematics(&model, &mut d, &q0, &zero);
+    assert!((d.p.x - 0.5).abs() < 1e-12 && d.p.y.abs() < 1e-12);
+    let m0 = manipulability(&model, &mut d, &zero).unwrap();
+    null_basis(&model, &mut d).unwrap();
+    let n = d.null.column(0).into_owned();
+    assert!(n.dot(&d.manip_grad).abs() < 1e-9, "Nᵀ∇m = {}", n.dot(&d.manip_grad));
+    // Walk along the manifold both ways (step along N, then pull the tip back with J⁺).
+    for sign in [-1.0, 1.0] {
+        let mut q = q0.clone() + &n * (sign * 1e-3);
+        for _ in 0..20 {
+            task_kinematics(&model, &mut d, &q, &zero);
+            let err = nalgebra::Vector2::new(0.5 - d.p.x, -d.p.y);
+            let jp = d.jac.clone().pseudo_inverse(1e-12).unwrap();
+            q += jp * DVector::from_column_slice(err.as_slice());
+        }
+        task_kinematics(&model, &mut d, &q, &zero);
+        assert!(manipulability(&model, &mut d, &zero).unwrap() < m0);
+    }
+}
+
+fn with(edit: &str, replace: &str) -> Result<RunConfig, String> {
+    let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
+    assert!(text.contains(edit), "fixture text {edit:?} not in paper.toml");
+    RunConfig::from_toml_str(&text.replacen(edit, replace, 1), Path::new("test.toml")).map_err(|e| e.to_string())
+}
+
+#[test]
+fn bad_values_are_refused_naming_file_field_and_rule() {
+    let cases = [
+        ("dt = 0.001", "dt = -0.001", "sim.dt"),
+        ("dt = 0.001", "dt = 0.0", "sim.dt"),
+        ("duration = 2.0      # s, a", "duration = 2.0005      # s, a", "sim.duration"),
+        ("mass = 20.0", "mass = -20.0", "mass = -20"),
+        ("inertia = 0.15", "inertia = 0.0", "inertia"),
+        ("torque_limit = [-200.0, 200.0]", "torque_limit = [200.0, -200.0]", "joint 1"),
+        ("kp = [1000.0, 1000.0]", "kp = [1000.0]", "controller.kp"),
+        ("knull = [100.0]", "knull = [100.0, 1.0]", "controller.knull"),
+        ("radius = 0.15", "radius = -0.15", "task.radius"),
+        ("q = \"max-manipulability\"", "q = [0.0, 0.0, 0.0]", "initial.q"),
+        ("q = \"max-manipulability\"", "q = \"best\"", "unknown rule"),
+        ("q = \"max-manipulability\"", "q = [0.1, 0.2]", "initial.q"),
+        ("qd = [0.0, 0.0, 0.0]", "qd = [0.0]", "initial.qd"),
+        ("substeps = 1", "substeps = 0", "sim.substeps"),
+        ("step_timeout = 10.0", "step_timeout = 0.0", "transport.step_timeout"),
+        ("gravity = [0.0, 0.0]", "gravity = [0.0, 0.0]\ncolour = \"red\"", "unknown field"),
+        ("type = \"circle\"", "type = \"spiral\"", "spiral"),
+        ("center = [0.35, 0.0]", "center = [3.35, 0.0]", "initial.q"),
+    ];
+    for (from, to, expect) in cases {
+        let err = with(from, to).expect_err(to);
+        assert!(err.contains("test.toml"), "{err}");
+        assert!(err.contains(expect), "{to}: {err} does not mention {expect}");
+    }
+}
+
+#[test]
+fn missing_file_is_a_clear_error() {
+    let err = RunConfig::from_file(Path::new("/nonexistent/cosim.toml")).unwrap_err().to_string();
+    assert!(err.contains("/nonexistent/cosim.toml"), "{err}");
+}
