@@ -266,6 +266,33 @@ impl RobotModel {
         mask
     }
 
+    /// Bit mask of the joints whose torque in `tau` lies outside their interval. Allocates
+    /// nothing.
+    pub fn limit_violations(&self, tau: &[f64]) -> u32 {
+        let mut mask = 0;
+        for (i, (t, lim)) in tau.iter().zip(&self.torque_limits).enumerate() {
+            if let Some(lim) = lim {
+                if lim.clamp(*t).1 {
+                    mask |= 1 << i;
+                }
+            }
+        }
+        mask
+    }
+
+    /// Bit mask of the joints whose torque in `tau` sits at or beyond a bound of their interval.
+    pub fn at_limit(&self, tau: &[f64]) -> u32 {
+        let mut mask = 0;
+        for (i, (t, lim)) in tau.iter().zip(&self.torque_limits).enumerate() {
+            if let Some(lim) = lim {
+                if *t >= lim.upper || *t <= lim.lower {
+                    mask |= 1 << i;
+                }
+            }
+        }
+        mask
+    }
+
     /// A 64-bit FNV-1a hash of the model (links, gravity, limits; not the name), computed over
     /// its canonical bincode encoding. Both sides of a run compare it at the handshake.
     pub fn hash(&self) -> u64 {

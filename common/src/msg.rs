@@ -63,6 +63,19 @@ pub struct Header {
 }
 
 impl Header {
+    /// The `Hello` header of a run of `model` with control period `dt_ns`.
+    pub fn for_run(model: &crate::model::RobotModel, dt_ns: u64) -> Header {
+        Header {
+            protocol: PROTOCOL_VERSION,
+            kind: MsgKind::Hello as u32,
+            step: 0,
+            dof: model.dof() as u32,
+            task_dim: model.task_dim() as u32,
+            dt_ns,
+            model_hash: model.hash(),
+        }
+    }
+
     /// A header of the given kind for `step`, copying the run constants from `base`.
     pub fn with(base: &Header, kind: MsgKind, step: u64) -> Header {
         Header {
@@ -75,6 +88,49 @@ impl Header {
     /// The decoded kind, or `None` for an unknown value.
     pub fn msg_kind(&self) -> Option<MsgKind> {
         MsgKind::from_u32(self.kind)
+    }
+}
+
+/// A handshake field on which the two sides of a run disagree.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("handshake mismatch on {field}: this {own_role} has {own}, the {peer_role} has {peer}")]
+pub struct HandshakeMismatch {
+    /// Which field differs.
+    pub field: &'static str,
+    /// Role of the checking side.
+    pub own_role: &'static str,
+    /// Its value.
+    pub own: String,
+    /// Role of the peer.
+    pub peer_role: &'static str,
+    /// The peer's value.
+    pub peer: String,
+}
+
+impl Header {
+    /// Checks the run constants of a peer's `Hello` against ours: protocol version, dof, task
+    /// dimension, control period and model hash must all be equal.
+    pub fn check_peer(&self, peer: &Header, own_role: &'static str, peer_role: &'static str) -> Result<(), HandshakeMismatch> {
+        let fields: [(&'static str, u64, u64, bool); 5] = [
+            ("protocol version", self.protocol.into(), peer.protocol.into(), false),
+            ("dof", self.dof.into(), peer.dof.into(), false),
+            ("task dimension", self.task_dim.into(), peer.task_dim.into(), false),
+            ("dt_ns", self.dt_ns, peer.dt_ns, false),
+            ("model hash", self.model_hash, peer.model_hash, true),
+        ];
+        for (field, own, theirs, hex) in fields {
+            if own != theirs {
+                let show = |v: u64| if hex { format!("{v:#018x}") } else { v.to_string() };
+                return Err(HandshakeMismatch {
+                    field,
+                    own_role,
+                    own: show(own),
+                    peer_role,
+                    peer: show(theirs),
+                });
+            }
+        }
+        Ok(())
     }
 }
 
@@ -173,6 +229,19 @@ mod tests {
             48 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
         );
         assert_eq!(align_of::<JointCommand>(), 8);
+    }
+
+    #[test]
+    fn handshake_names_both_values() {
+        let a = Header { protocol: PROTOCOL_VERSION, dof: 3, task_dim: 2, dt_ns: 1_000_000, model_hash: 7, ..Header::default() };
+        assert!(a.check_peer(&a, "plant", "controller").is_ok());
+        let b = Header { dof: 4, ..a };
+        let e = a.check_peer(&b, "plant", "controller").unwrap_err().to_string();
+        assert_eq!(e, "handshake mismatch on dof: this plant has 3, the controller has 4");
+        let c = Header { model_hash: 8, ..a };
+        assert!(a.check_peer(&c, "controller", "plant").unwrap_err().to_string().contains("0x0000000000000008"));
+        let d = Header { dt_ns: 2, ..a };
+        assert!(a.check_peer(&d, "p", "c").unwrap_err().field == "dt_ns");
     }
 
     #[test]

@@ -1,1 +1,167 @@
-//! placeholder
+//! cosim controllers: pure control laws behind one [`Controller`] trait, and the runtime that
+//! connects a controller to a plant through a [`cosim_common::transport::ControllerLink`].
+//!
+//! Built-in controllers ([`ControllerKind`]):
+//! - `nolimit`: the kinematically decomposed dynamic controller (eq. 5 with eqs. 22–24), sent as is;
+//! - `clip`: the same torque, flagged where it exceeds a limit; the plant's actuators clip it
+//!   (the paper's Fig. 2);
+//! - `reconstruct`: eq. 5 followed by the torque reconstruction of eqs. 14–21 (Fig. 3);
+//! - `resolved-acceleration`: a conventional resolved-acceleration controller with joint damping
+//!   of the null motion, to compare against.
+//!
+//! Controllers are deterministic functions of their state and input: no clocks, no I/O.
+#![warn(missing_docs)]
+
+pub mod cli;
+pub mod inprocess;
+pub mod kdc;
+pub mod rac;
+pub mod reconstruct;
+pub mod runtime;
+
+use cosim_common::config::RunConfig;
+use cosim_common::dynamics::DynamicsError;
+use cosim_common::model::RobotModel;
+use nalgebra::DVector;
+
+pub use kdc::Kdc;
+pub use rac::ResolvedAcceleration;
+pub use reconstruct::{Reconstruction, SaturationReport};
+
+/// What a controller sees at control step k.
+#[derive(Debug, Clone, Copy)]
+pub struct ControlInput<'a> {
+    /// Step k.
+    pub step: u64,
+    /// t_k = k · dt, s.
+    pub t: f64,
+    /// Measured joint positions q(t_k), rad.
+    pub q: &'a DVector<f64>,
+    /// Measured joint velocities q̇(t_k), rad/s.
+    pub qd: &'a DVector<f64>,
+}
+
+/// What a controller produces at one step: the command and its diagnostics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlOutput {
+    /// Torque to command, N·m, (n).
+    pub tau: DVector<f64>,
+    /// Torque of the nominal law before any limit handling, N·m, (n).
+    pub tau_raw: DVector<f64>,
+    /// Desired task position, m.
+    pub p_d: [f64; 2],
+    /// Desired task velocity, m/s.
+    pub v_d: [f64; 2],
+    /// Desired null velocity, rad/s, (r).
+    pub vnull_d: DVector<f64>,
+    /// Joints the controller found (or left) at their torque limit, bit i = joint i+1.
+    pub saturated: u32,
+    /// The task could not be held exactly by the reconstruction.
+    pub task_not_held: bool,
+}
+
+impl ControlOutput {
+    /// Zeroed buffers for `model`.
+    pub fn new(model: &RobotModel) -> Self {
+        Self {
+            tau: DVector::zeros(model.dof()),
+            tau_raw: DVector::zeros(model.dof()),
+            p_d: [0.0; 2],
+            v_d: [0.0; 2],
+            vnull_d: DVector::zeros(model.redundancy()),
+            saturated: 0,
+            task_not_held: false,
+        }
+    }
+}
+
+/// A controller that cannot produce a torque.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControlError {
+    /// The state is singular or otherwise outside what the law handles.
+    #[error("step {step}: {source}")]
+    Dynamics {
+        /// Step at which it happened.
+        step: u64,
+        /// What failed.
+        source: DynamicsError,
+    },
+    /// The law produced a non-finite torque.
+    #[error("step {step}: the control law produced a non-finite torque {tau:?}")]
+    NonFinite {
+        /// Step.
+        step: u64,
+        /// The torque.
+        tau: Vec<f64>,
+    },
+    /// The configuration does not suit this controller.
+    #[error("{0}")]
+    Config(String),
+}
+
+/// A control law: state in, torque out.
+///
+/// Implementations own their model and per-step buffers and allocate nothing in
+/// [`Controller::compute`]. They must be deterministic: the same sequence of inputs after
+/// [`Controller::reset`] gives bit-identical outputs.
+pub trait Controller: Send {
+    /// Name as used on the command line.
+    fn name(&self) -> &'static str;
+    /// Clears all internal state; called before step 0.
+    fn reset(&mut self);
+    /// Computes the command for one step into `out`.
+    fn compute(&mut self, input: &ControlInput<'_>, out: &mut ControlOutput) -> Result<(), ControlError>;
+}
+
+/// The built-in controllers, selectable by name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ControllerKind {
+    /// Kinematically decomposed dynamic controller (eq. 5), torque sent as computed.
+    Nolimit,
+    /// Eq. 5 sent as computed; the plant's actuator limits clip it (saturation flagged).
+    Clip,
+    /// Eq. 5, then the saturated torque is reconstructed with the redundancy (eqs. 14–21).
+    Reconstruct,
+    /// Resolved-acceleration control with joint damping of the null motion (baseline).
+    ResolvedAcceleration,
+}
+
+impl ControllerKind {
+    /// All built-in controllers.
+    pub const ALL: [ControllerKind; 4] = [Self::Nolimit, Self::Clip, Self::Reconstruct, Self::ResolvedAcceleration];
+
+    /// Command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Nolimit => "nolimit",
+            Self::Clip => "clip",
+            Self::Reconstruct => "reconstruct",
+            Self::ResolvedAcceleration => "resolved-acceleration",
+        }
+    }
+
+    /// One-line description for `--list`.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::Nolimit => "kinematically decomposed dynamic controller (eq. 5, eqs. 22-24), torque sent as computed",
+            Self::Clip => "eq. 5 sent as computed; the plant's actuator limits clip it (paper Fig. 2)",
+            Self::Reconstruct => "eq. 5 with the saturated torque reconstructed through the redundancy (eqs. 14-21, paper Fig. 3)",
+            Self::ResolvedAcceleration => "resolved-acceleration control, null motion only damped (baseline)",
+        }
+    }
+
+    /// Parses a command-line name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    /// Builds the controller for a configuration.
+    pub fn build(self, cfg: &RunConfig, model: &RobotModel) -> Result<Box<dyn Controller>, ControlError> {
+        Ok(match self {
+            Self::Nolimit => Box::new(kdc::KdcController::new(cfg, model, kdc::TorqueHandling::AsComputed)?),
+            Self::Clip => Box::new(kdc::KdcController::new(cfg, model, kdc::TorqueHandling::Clip)?),
+            Self::Reconstruct => Box::new(kdc::KdcController::new(cfg, model, kdc::TorqueHandling::Reconstruct)?),
+            Self::ResolvedAcceleration => Box::new(ResolvedAcceleration::new(cfg, model)?),
+        })
+    }
+}

@@ -1,0 +1,73 @@
+//! Command line of the controller process (`cosim-controller`, also `cosim controller`).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use cosim_common::config::RunConfig;
+use cosim_common::transport::iox2::Iox2ControllerLink;
+
+use crate::runtime::{run, ControllerRuntime, Timeouts};
+use crate::ControllerKind;
+
+/// Arguments of the controller process.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ControllerArgs {
+    /// Run id shared with the plant (letters, digits, '-' and '_'; at most 64).
+    #[arg(long = "run", value_name = "ID", required_unless_present = "list")]
+    pub run: Option<String>,
+    /// Run configuration (TOML), the same file the plant uses.
+    #[arg(long, value_name = "FILE", required_unless_present = "list")]
+    pub config: Option<PathBuf>,
+    /// Controller to run (see --list).
+    #[arg(long, value_name = "NAME", default_value = "reconstruct")]
+    pub controller: String,
+    /// Remove every actuator torque limit from the configuration (must match the plant).
+    #[arg(long)]
+    pub no_torque_limits: bool,
+    /// List the built-in controllers and exit.
+    #[arg(long)]
+    pub list: bool,
+}
+
+/// The built-in controllers, one per line: name and description.
+pub fn list_text() -> String {
+    ControllerKind::ALL
+        .iter()
+        .map(|k| format!("{:<22} {}\n", k.name(), k.describe()))
+        .collect()
+}
+
+/// Parses a controller name, with the list of valid names in the error.
+pub fn parse_kind(name: &str) -> anyhow::Result<ControllerKind> {
+    match ControllerKind::from_name(name) {
+        Some(k) => Ok(k),
+        None => bail!(
+            "unknown controller {name:?}; available: {}",
+            ControllerKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ")
+        ),
+    }
+}
+
+/// Runs the controller process: connects to the plant of run `--run` over iceoryx2 and answers
+/// its states until the plant ends the run.
+pub fn main_with(args: &ControllerArgs) -> anyhow::Result<()> {
+    if args.list {
+        print!("{}", list_text());
+        return Ok(());
+    }
+    let (Some(run_id), Some(config)) = (&args.run, &args.config) else {
+        bail!("--run and --config are required");
+    };
+    let kind = parse_kind(&args.controller)?;
+    let mut cfg = RunConfig::from_file(config)?;
+    if args.no_torque_limits {
+        cfg.remove_torque_limits();
+    }
+    let model = cfg.model()?;
+    let mut runtime = ControllerRuntime::new(&cfg, &model, kind)?;
+    let mut link = Iox2ControllerLink::<iceoryx2::prelude::ipc::Service>::open(run_id)
+        .with_context(|| format!("controller of run {run_id}"))?;
+    let steps = run(&mut runtime, &mut link, Timeouts::from_config(&cfg)).with_context(|| format!("controller of run {run_id}"))?;
+    eprintln!("cosim-controller: run {run_id}: {} answered {steps} steps", kind.name());
+    Ok(())
+}

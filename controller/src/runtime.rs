@@ -1,0 +1,195 @@
+//! The controller side of a run: decoding states, calling the [`Controller`], encoding commands,
+//! and the lockstep loop over a [`ControllerLink`].
+
+use std::time::{Duration, Instant};
+
+use cosim_common::config::RunConfig;
+use cosim_common::model::RobotModel;
+use cosim_common::msg::{Header, HandshakeMismatch, JointCommand, MsgKind, PlantState, FLAG_TASK_NOT_HELD, MAX_DOF};
+use cosim_common::transport::{ControllerLink, TransportError};
+use nalgebra::DVector;
+
+use crate::{ControlError, ControlInput, ControlOutput, Controller, ControllerKind};
+
+/// Why the controller side stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ControllerError {
+    /// The link failed (timeout, dead plant, iceoryx2 error).
+    #[error("controller at step {step}: {source}")]
+    Transport {
+        /// Last step answered + 1 (the one being waited for).
+        step: u64,
+        /// What failed.
+        source: TransportError,
+    },
+    /// The plant runs another robot, period or protocol.
+    #[error("{0}")]
+    Handshake(#[from] HandshakeMismatch),
+    /// The plant gave up.
+    #[error("the plant aborted the run at step {step}")]
+    PlantAborted {
+        /// Its step.
+        step: u64,
+    },
+    /// A state that cannot be acted on.
+    #[error("step {step}: bad state from the plant: {reason}")]
+    BadState {
+        /// Its step.
+        step: u64,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The control law failed.
+    #[error(transparent)]
+    Control(#[from] ControlError),
+}
+
+/// A controller wrapped for the wire: turns [`PlantState`]s into [`JointCommand`]s.
+pub struct ControllerRuntime {
+    controller: Box<dyn Controller>,
+    hello: Header,
+    dt: f64,
+    q: DVector<f64>,
+    qd: DVector<f64>,
+    out: ControlOutput,
+    answered: u64,
+}
+
+impl std::fmt::Debug for ControllerRuntime {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ControllerRuntime")
+            .field("controller", &self.controller.name())
+            .field("hello", &self.hello)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ControllerRuntime {
+    /// Builds the runtime for a built-in controller.
+    pub fn new(cfg: &RunConfig, model: &RobotModel, kind: ControllerKind) -> Result<Self, ControlError> {
+        Ok(Self::with_controller(cfg, model, kind.build(cfg, model)?))
+    }
+
+    /// Builds the runtime around any controller (e.g. a user's own).
+    pub fn with_controller(cfg: &RunConfig, model: &RobotModel, mut controller: Box<dyn Controller>) -> Self {
+        controller.reset();
+        Self {
+            controller,
+            hello: Header::for_run(model, cfg.dt_ns()),
+            dt: cfg.dt_ns() as f64 * 1e-9,
+            q: DVector::zeros(model.dof()),
+            qd: DVector::zeros(model.dof()),
+            out: ControlOutput::new(model),
+            answered: 0,
+        }
+    }
+
+    /// The handshake header of this side.
+    pub fn hello(&self) -> Header {
+        self.hello
+    }
+
+    /// Name of the wrapped controller.
+    pub fn controller_name(&self) -> &'static str {
+        self.controller.name()
+    }
+
+    /// Number of states answered so far.
+    pub fn answered(&self) -> u64 {
+        self.answered
+    }
+
+    /// Computes the command answering a `Step` state. Allocates nothing.
+    pub fn respond(&mut self, state: &PlantState) -> Result<JointCommand, ControllerError> {
+        let step = state.header.step;
+        let n = self.q.len();
+        let bad = |reason: String| ControllerError::BadState { step, reason };
+        if state.header.dof as usize != n {
+            return Err(bad(format!("dof {} but the model has {n}", state.header.dof)));
+        }
+        for i in 0..n {
+            if !(state.q[i].is_finite() && state.qd[i].is_finite()) {
+                return Err(bad(format!("non-finite joint {} state q = {}, qd = {}", i + 1, state.q[i], state.qd[i])));
+            }
+            self.q[i] = state.q[i];
+            self.qd[i] = state.qd[i];
+        }
+        let input = ControlInput {
+            step,
+            t: step as f64 * self.dt,
+            q: &self.q,
+            qd: &self.qd,
+        };
+        self.controller.compute(&input, &mut self.out)?;
+        let mut cmd = JointCommand::zeroed(Header::with(&self.hello, MsgKind::Step, step));
+        let o = &self.out;
+        cmd.tau[..n].copy_from_slice(o.tau.as_slice());
+        cmd.tau_raw[..n].copy_from_slice(o.tau_raw.as_slice());
+        cmd.p_d[..2].copy_from_slice(&o.p_d);
+        cmd.v_d[..2].copy_from_slice(&o.v_d);
+        let r = o.vnull_d.len().min(MAX_DOF);
+        cmd.vnull_d[..r].copy_from_slice(&o.vnull_d.as_slice()[..r]);
+        cmd.saturated = o.saturated;
+        cmd.flags = if o.task_not_held { FLAG_TASK_NOT_HELD } else { 0 };
+        self.answered += 1;
+        Ok(cmd)
+    }
+}
+
+/// How long the controller waits for the plant.
+#[derive(Debug, Clone, Copy)]
+pub struct Timeouts {
+    /// For the plant's `Hello`.
+    pub connect: Duration,
+    /// For each following state.
+    pub step: Duration,
+}
+
+impl Timeouts {
+    /// The timeouts of a configuration.
+    pub fn from_config(cfg: &RunConfig) -> Self {
+        Self {
+            connect: Duration::from_secs_f64(cfg.transport.connect_timeout),
+            step: Duration::from_secs_f64(cfg.transport.step_timeout),
+        }
+    }
+}
+
+/// Runs the controller side of a lockstep run until the plant sends `End`; returns the number
+/// of steps answered. On a handshake mismatch or a failing control law it sends `Abort` to the
+/// plant before returning the error.
+pub fn run(runtime: &mut ControllerRuntime, link: &mut dyn ControllerLink, timeouts: Timeouts) -> Result<u64, ControllerError> {
+    let hello = runtime.hello();
+    let transport = |step| move |source| ControllerError::Transport { step, source };
+    let peer = link.connect(&hello, Instant::now() + timeouts.connect).map_err(transport(0))?;
+    let abort = |link: &mut dyn ControllerLink, step| {
+        // Best effort: the plant may already be gone.
+        let _ = link.send_command(&JointCommand::zeroed(Header::with(&hello, MsgKind::Abort, step)));
+    };
+    if let Err(e) = hello.check_peer(&peer, "controller", "plant") {
+        abort(link, 0);
+        return Err(e.into());
+    }
+    loop {
+        let next = runtime.answered();
+        let state = link.recv_state(Instant::now() + timeouts.step).map_err(transport(next))?;
+        match state.header.msg_kind() {
+            Some(MsgKind::Step) => match runtime.respond(&state) {
+                Ok(cmd) => link.send_command(&cmd).map_err(transport(state.header.step))?,
+                Err(e) => {
+                    abort(link, state.header.step);
+                    return Err(e);
+                }
+            },
+            Some(MsgKind::End) => return Ok(runtime.answered()),
+            Some(MsgKind::Abort) => return Err(ControllerError::PlantAborted { step: state.header.step }),
+            Some(MsgKind::Hello) => continue,
+            None => {
+                return Err(ControllerError::BadState {
+                    step: state.header.step,
+                    reason: format!("unknown message kind {}", state.header.kind),
+                })
+            }
+        }
+    }
+}
