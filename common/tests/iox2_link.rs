@@ -493,6 +493,23 @@ fn sigkill_child_plant() {
     thread::sleep(Duration::from_secs(20));
 }
 
+/// Manual cross-language check: a Rust plant (ipc) doing 1000 lockstep steps with whatever
+/// controller serves run `$COSIM_IOX2_TEST_CHILD_RUN` (e.g. one written from
+/// `docs/protocol.md` with the Python bindings). The controller must send the header of
+/// `controller_hello()` in its Hello and answer Step k with tau[0] = 2·q[0].
+/// Run: `COSIM_IOX2_TEST_CHILD_RUN=<run> cargo test -p cosim-common --test iox2_link --
+/// --ignored --exact external_controller_plant --nocapture`. Does nothing without the variable.
+#[test]
+#[ignore = "needs an external controller process"]
+fn external_controller_plant() {
+    let Ok(run) = std::env::var(CHILD_RUN_ENV) else {
+        return;
+    };
+    let took = plant_session::<ipc::Service>(&run, 1000, 0.0)
+        .unwrap_or_else(|e| panic!("plant failed: {e}"));
+    eprintln!("{run}: 1000 steps with the external controller in {took:?}");
+}
+
 fn spawn_child_plant(run: &str) -> std::process::Child {
     std::process::Command::new(std::env::current_exe().expect("test binary path"))
         .args(["--exact", "sigkill_child_plant", "--ignored", "--quiet"])
@@ -578,4 +595,58 @@ fn ipc_run_id_reusable_after_unnoticed_sigkill() {
     assert_eq!(dead_nodes_named(&names.plant_node), 0);
     drop(_plant);
     lockstep::<ipc::Service>(&run, 100, 0.0, false);
+}
+
+/// The byte layout tables of docs/protocol.md, field by field.
+#[test]
+fn wire_layout_matches_protocol_doc() {
+    use core::mem::{align_of, offset_of, size_of};
+    assert_eq!((size_of::<Header>(), align_of::<Header>()), (40, 8));
+    let header = [
+        offset_of!(Header, protocol),
+        offset_of!(Header, kind),
+        offset_of!(Header, step),
+        offset_of!(Header, dof),
+        offset_of!(Header, task_dim),
+        offset_of!(Header, dt_ns),
+        offset_of!(Header, model_hash),
+    ];
+    assert_eq!(header, [0, 4, 8, 16, 20, 24, 32]);
+
+    assert_eq!(
+        (size_of::<PlantState>(), align_of::<PlantState>()),
+        (424, 8)
+    );
+    let state = [
+        offset_of!(PlantState, header),
+        offset_of!(PlantState, q),
+        offset_of!(PlantState, qd),
+        offset_of!(PlantState, tau_applied),
+    ];
+    assert_eq!(state, [0, 40, 168, 296]);
+
+    assert_eq!(
+        (size_of::<JointCommand>(), align_of::<JointCommand>()),
+        (528, 8)
+    );
+    let command = [
+        offset_of!(JointCommand, header),
+        offset_of!(JointCommand, saturated),
+        offset_of!(JointCommand, flags),
+        offset_of!(JointCommand, tau),
+        offset_of!(JointCommand, tau_raw),
+        offset_of!(JointCommand, p_d),
+        offset_of!(JointCommand, v_d),
+        offset_of!(JointCommand, vnull_d),
+    ];
+    assert_eq!(command, [0, 40, 44, 48, 176, 304, 352, 400]);
+    assert_eq!(
+        [
+            MsgKind::Hello as u32,
+            MsgKind::Step as u32,
+            MsgKind::End as u32,
+            MsgKind::Abort as u32
+        ],
+        [1, 2, 3, 4]
+    );
 }

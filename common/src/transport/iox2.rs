@@ -39,11 +39,11 @@ use iceoryx2::prelude::{
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::service::Service;
 
-type PubSubFactory<S, T> = publish_subscribe::PortFactory<S, T, ()>;
-type EventFactory<S> = event::PortFactory<S>;
-
 use super::{ControllerLink, PlantLink, Role, TransportError};
 use crate::msg::{Header, JointCommand, MsgKind, PlantState};
+
+type PubSubFactory<S, T> = publish_subscribe::PortFactory<S, T, ()>;
+type EventFactory<S> = event::PortFactory<S>;
 
 /// Longest accepted run id, in bytes.
 pub const MAX_RUN_ID_LEN: usize = 64;
@@ -206,7 +206,8 @@ pub fn cleanup_dead_nodes<S: Service>() -> usize {
         return 0;
     }
     dead.into_iter()
-        .filter(|view| view.clone().try_remove_stale_resources().is_ok())
+        .map(DeadNodeView::try_remove_stale_resources)
+        .filter(Result::is_ok)
         .count()
 }
 
@@ -480,10 +481,12 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         let mut dead: Vec<DeadNodeView<S>> = Vec::new();
         let listed = Node::<S>::list(self.node.config(), |state| {
             match state {
-                NodeState::Alive(view) if node_is_named(&view, &peer_name) => {
-                    if alive.is_none() && known.is_none_or(|id| id == *view.id()) {
-                        alive = Some(*view.id());
-                    }
+                NodeState::Alive(view)
+                    if alive.is_none()
+                        && node_is_named(&view, &peer_name)
+                        && known.is_none_or(|id| id == *view.id()) =>
+                {
+                    alive = Some(*view.id());
                 }
                 NodeState::Dead(view) if node_is_named(&view, &peer_name) => dead.push(view),
                 _ => {}
