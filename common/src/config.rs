@@ -244,23 +244,35 @@ impl RunConfig {
         }
         let dt_ns = (s.dt * 1e9).round();
         if dt_ns < 1.0 || ((dt_ns * 1e-9 - s.dt) / s.dt).abs() > 1e-9 {
-            return Err(self.invalid("sim.dt", format!("{} s is not a whole number of nanoseconds", s.dt)));
+            return Err(self.invalid(
+                "sim.dt",
+                format!("{} s is not a whole number of nanoseconds", s.dt),
+            ));
         }
         if !(s.duration.is_finite() && s.duration > 0.0) {
-            return Err(self.invalid("sim.duration", format!("{} must be finite and > 0", s.duration)));
+            return Err(self.invalid(
+                "sim.duration",
+                format!("{} must be finite and > 0", s.duration),
+            ));
         }
         let steps = (s.duration / s.dt).round();
         if steps < 1.0 || (steps * s.dt - s.duration).abs() > 1e-9 * s.duration.max(1.0) {
             return Err(self.invalid(
                 "sim.duration",
-                format!("{} s is not a whole number of periods dt = {} s", s.duration, s.dt),
+                format!(
+                    "{} s is not a whole number of periods dt = {} s",
+                    s.duration, s.dt
+                ),
             ));
         }
         if steps > 1e10 {
             return Err(self.invalid("sim.duration", "more than 1e10 steps"));
         }
         if s.substeps == 0 || s.substeps > 1000 {
-            return Err(self.invalid("sim.substeps", format!("{} must be in 1..=1000", s.substeps)));
+            return Err(self.invalid(
+                "sim.substeps",
+                format!("{} must be in 1..=1000", s.substeps),
+            ));
         }
         self.task.validate().map_err(|e| self.invalid("task", e))?;
         let c = &self.controller;
@@ -268,11 +280,22 @@ impl RunConfig {
             if v.len() != len {
                 return Err(self.invalid(
                     format!("controller.{name}"),
-                    format!("needs {len} entries (one per {}), got {}", if name == "knull" { "null coordinate, r = n − m" } else { "task axis" }, v.len()),
+                    format!(
+                        "needs {len} entries (one per {}), got {}",
+                        if name == "knull" {
+                            "null coordinate, r = n − m"
+                        } else {
+                            "task axis"
+                        },
+                        v.len()
+                    ),
                 ));
             }
             if let Some(x) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
-                return Err(self.invalid(format!("controller.{name}"), format!("{x} must be finite and ≥ 0")));
+                return Err(self.invalid(
+                    format!("controller.{name}"),
+                    format!("{x} must be finite and ≥ 0"),
+                ));
             }
             Ok(())
         };
@@ -286,7 +309,10 @@ impl RunConfig {
             return Err(self.invalid("controller.null_damping", "must be finite and ≥ 0"));
         }
         let t = &self.transport;
-        for (name, v) in [("transport.step_timeout", t.step_timeout), ("transport.connect_timeout", t.connect_timeout)] {
+        for (name, v) in [
+            ("transport.step_timeout", t.step_timeout),
+            ("transport.connect_timeout", t.connect_timeout),
+        ] {
             if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
                 return Err(self.invalid(name, format!("{v} s must be in (0, 86400]")));
             }
@@ -328,7 +354,10 @@ impl RunConfig {
             .robot
             .link
             .iter()
-            .map(|l| l.torque_limit.map(|[lower, upper]| TorqueLimit { lower, upper }))
+            .map(|l| {
+                l.torque_limit
+                    .map(|[lower, upper]| TorqueLimit { lower, upper })
+            })
             .collect();
         RobotModel::new(self.robot.name.clone(), links, self.robot.gravity, limits)
             .map_err(|e| self.invalid("robot", e.to_string()))
@@ -349,7 +378,9 @@ impl RunConfig {
         match &self.initial.q {
             InitialQ::Explicit(q) => {
                 if q.len() != model.dof() || q.iter().any(|x| !x.is_finite()) {
-                    return Err(self.invalid("initial.q", format!("needs {} finite entries", model.dof())));
+                    return Err(
+                        self.invalid("initial.q", format!("needs {} finite entries", model.dof()))
+                    );
                 }
                 Ok(nalgebra::DVector::from_column_slice(q))
             }

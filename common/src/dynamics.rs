@@ -168,7 +168,12 @@ pub fn forward_kinematics<'d>(
 /// Task kinematics at (q, q̇): p, ṗ, J, J̇ and J̇q̇ (all stored in `data`).
 ///
 /// Column a of J is S (p − o_a); column a of J̇ is S (ṗ − ȯ_a).
-pub fn task_kinematics(model: &RobotModel, data: &mut RobotData, q: &DVector<f64>, qd: &DVector<f64>) {
+pub fn task_kinematics(
+    model: &RobotModel,
+    data: &mut RobotData,
+    q: &DVector<f64>,
+    qd: &DVector<f64>,
+) {
     forward_kinematics(model, data, q);
     let n = model.dof();
     let mut w = 0.0;
@@ -305,7 +310,12 @@ pub fn forward_dynamics<'d>(
 }
 
 /// Kinetic energy ½ q̇ᵀ M q̇ plus potential energy −Σ m_k g·c_k, J. Allocates nothing.
-pub fn energy(model: &RobotModel, data: &mut RobotData, q: &DVector<f64>, qd: &DVector<f64>) -> f64 {
+pub fn energy(
+    model: &RobotModel,
+    data: &mut RobotData,
+    q: &DVector<f64>,
+    qd: &DVector<f64>,
+) -> f64 {
     crba(model, data, q);
     let n = model.dof();
     let mut kinetic = 0.0;
@@ -330,20 +340,29 @@ pub fn energy(model: &RobotModel, data: &mut RobotData, q: &DVector<f64>, qd: &D
 /// With K = (J Jᵀ)⁻¹ and ∂J_j/∂q_i = S J_max(i,j):
 /// ∂m/∂q_i = m Σ_j J_jᵀ K S J_max(i,j); its time derivative follows from K̇ = −K (J̇Jᵀ + JJ̇ᵀ) K
 /// and d/dt (S J_a) = S J̇_a.
-pub fn manipulability(model: &RobotModel, data: &mut RobotData, qd: &DVector<f64>) -> Result<f64, DynamicsError> {
+pub fn manipulability(
+    model: &RobotModel,
+    data: &mut RobotData,
+    qd: &DVector<f64>,
+) -> Result<f64, DynamicsError> {
     let n = model.dof();
     let jac = &data.jac;
     let jd = &data.jac_dot;
     let (mut a, mut adot) = (Matrix2::zeros(), Matrix2::zeros());
     for j in 0..n {
-        let (c, cd) = (Vector2::new(jac[(0, j)], jac[(1, j)]), Vector2::new(jd[(0, j)], jd[(1, j)]));
+        let (c, cd) = (
+            Vector2::new(jac[(0, j)], jac[(1, j)]),
+            Vector2::new(jd[(0, j)], jd[(1, j)]),
+        );
         a += c * c.transpose();
         adot += cd * c.transpose() + c * cd.transpose();
     }
     let det = a.determinant();
     if det <= 0.0 || !det.is_finite() {
         data.manipulability = 0.0;
-        return Err(DynamicsError::Singular { manipulability: 0.0 });
+        return Err(DynamicsError::Singular {
+            manipulability: 0.0,
+        });
     }
     let w = det.sqrt();
     let k = Matrix2::new(a[(1, 1)], -a[(0, 1)], -a[(1, 0)], a[(0, 0)]) / det;
@@ -384,14 +403,18 @@ pub fn null_basis(model: &RobotModel, data: &mut RobotData) -> Result<(), Dynami
     match (model.dof(), model.redundancy()) {
         (_, 0) => Ok(()),
         (3, 1) => {
-            let row = |m: &DMatrix<f64>, r: usize| nalgebra::Vector3::new(m[(r, 0)], m[(r, 1)], m[(r, 2)]);
+            let row = |m: &DMatrix<f64>, r: usize| {
+                nalgebra::Vector3::new(m[(r, 0)], m[(r, 1)], m[(r, 2)])
+            };
             let (j1, j2) = (row(&data.jac, 0), row(&data.jac, 1));
             let (jd1, jd2) = (row(&data.jac_dot, 0), row(&data.jac_dot, 1));
             let nu = j1.cross(&j2);
             let nu_dot = jd1.cross(&j2) + j1.cross(&jd2);
             let len = nu.norm();
             if !(len > 0.0 && len.is_finite()) {
-                return Err(DynamicsError::Singular { manipulability: len });
+                return Err(DynamicsError::Singular {
+                    manipulability: len,
+                });
             }
             let nn = nu / len;
             let nd = (nu_dot - nn * nn.dot(&nu_dot)) / len;

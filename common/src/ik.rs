@@ -33,7 +33,11 @@ pub enum Elbow {
 /// p − l₃(cos φ, sin φ) and the first two joints follow from the two-link closed form. m is
 /// sampled on 3600 values of φ and the best sample refined by golden-section search to 1e-14
 /// rad, so Nᵀ∇m = 0 at the result up to that precision.
-pub fn max_manipulability_3r(model: &RobotModel, p: [f64; 2], elbow: Elbow) -> Result<DVector<f64>, IkError> {
+pub fn max_manipulability_3r(
+    model: &RobotModel,
+    p: [f64; 2],
+    elbow: Elbow,
+) -> Result<DVector<f64>, IkError> {
     if model.dof() != 3 {
         return Err(IkError::Unsupported(model.dof()));
     }

@@ -71,7 +71,9 @@ pub enum ModelError {
         rule: &'static str,
     },
     /// A torque limit with lower > upper or a non-finite bound.
-    #[error("joint {joint}: torque limit [{lower}, {upper}] is invalid: need finite lower < upper")]
+    #[error(
+        "joint {joint}: torque limit [{lower}, {upper}] is invalid: need finite lower < upper"
+    )]
     BadLimit {
         /// 1-based joint index.
         joint: usize,
@@ -341,8 +343,13 @@ mod tests {
         links[2].mass += 1e-12;
         let c = RobotModel::new("x", links, a.gravity(), a.torque_limits().to_vec()).unwrap();
         assert_ne!(a.hash(), c.hash());
-        let d = RobotModel::new("other", a.links().to_vec(), a.gravity(), a.torque_limits().to_vec())
-            .unwrap();
+        let d = RobotModel::new(
+            "other",
+            a.links().to_vec(),
+            a.gravity(),
+            a.torque_limits().to_vec(),
+        )
+        .unwrap();
         assert_eq!(a.hash(), d.hash());
     }
 

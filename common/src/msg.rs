@@ -110,17 +110,38 @@ pub struct HandshakeMismatch {
 impl Header {
     /// Checks the run constants of a peer's `Hello` against ours: protocol version, dof, task
     /// dimension, control period and model hash must all be equal.
-    pub fn check_peer(&self, peer: &Header, own_role: &'static str, peer_role: &'static str) -> Result<(), HandshakeMismatch> {
+    pub fn check_peer(
+        &self,
+        peer: &Header,
+        own_role: &'static str,
+        peer_role: &'static str,
+    ) -> Result<(), HandshakeMismatch> {
         let fields: [(&'static str, u64, u64, bool); 5] = [
-            ("protocol version", self.protocol.into(), peer.protocol.into(), false),
+            (
+                "protocol version",
+                self.protocol.into(),
+                peer.protocol.into(),
+                false,
+            ),
             ("dof", self.dof.into(), peer.dof.into(), false),
-            ("task dimension", self.task_dim.into(), peer.task_dim.into(), false),
+            (
+                "task dimension",
+                self.task_dim.into(),
+                peer.task_dim.into(),
+                false,
+            ),
             ("dt_ns", self.dt_ns, peer.dt_ns, false),
             ("model hash", self.model_hash, peer.model_hash, true),
         ];
         for (field, own, theirs, hex) in fields {
             if own != theirs {
-                let show = |v: u64| if hex { format!("{v:#018x}") } else { v.to_string() };
+                let show = |v: u64| {
+                    if hex {
+                        format!("{v:#018x}")
+                    } else {
+                        v.to_string()
+                    }
+                };
                 return Err(HandshakeMismatch {
                     field,
                     own_role,
@@ -223,7 +244,10 @@ mod tests {
         assert_eq!(offset_of!(PlantState, q), 40);
         assert_eq!(offset_of!(JointCommand, saturated), 40);
         assert_eq!(offset_of!(JointCommand, tau), 48);
-        assert_eq!(offset_of!(JointCommand, vnull_d), 48 + 2 * 8 * MAX_DOF + 2 * 8 * MAX_TASK);
+        assert_eq!(
+            offset_of!(JointCommand, vnull_d),
+            48 + 2 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
+        );
         assert_eq!(
             size_of::<JointCommand>(),
             48 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
@@ -233,13 +257,30 @@ mod tests {
 
     #[test]
     fn handshake_names_both_values() {
-        let a = Header { protocol: PROTOCOL_VERSION, dof: 3, task_dim: 2, dt_ns: 1_000_000, model_hash: 7, ..Header::default() };
+        let a = Header {
+            protocol: PROTOCOL_VERSION,
+            dof: 3,
+            task_dim: 2,
+            dt_ns: 1_000_000,
+            model_hash: 7,
+            ..Header::default()
+        };
         assert!(a.check_peer(&a, "plant", "controller").is_ok());
         let b = Header { dof: 4, ..a };
-        let e = a.check_peer(&b, "plant", "controller").unwrap_err().to_string();
-        assert_eq!(e, "handshake mismatch on dof: this plant has 3, the controller has 4");
+        let e = a
+            .check_peer(&b, "plant", "controller")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "handshake mismatch on dof: this plant has 3, the controller has 4"
+        );
         let c = Header { model_hash: 8, ..a };
-        assert!(a.check_peer(&c, "controller", "plant").unwrap_err().to_string().contains("0x0000000000000008"));
+        assert!(a
+            .check_peer(&c, "controller", "plant")
+            .unwrap_err()
+            .to_string()
+            .contains("0x0000000000000008"));
         let d = Header { dt_ns: 2, ..a };
         assert!(a.check_peer(&d, "p", "c").unwrap_err().field == "dt_ns");
     }

@@ -105,10 +105,17 @@ impl Trajectory {
                     return Err(format!("task.radius = {radius}: must be finite and > 0"));
                 }
                 if !(duration.is_finite() && duration > 0.0) {
-                    return Err(format!("task.duration = {duration}: must be finite and > 0"));
+                    return Err(format!(
+                        "task.duration = {duration}: must be finite and > 0"
+                    ));
                 }
-                if !(turns.is_finite() && start_angle.is_finite() && center.iter().all(|c| c.is_finite())) {
-                    return Err("task.center, task.turns and task.start_angle must be finite".into());
+                if !(turns.is_finite()
+                    && start_angle.is_finite()
+                    && center.iter().all(|c| c.is_finite()))
+                {
+                    return Err(
+                        "task.center, task.turns and task.start_angle must be finite".into(),
+                    );
                 }
                 Ok(())
             }
@@ -142,7 +149,10 @@ mod tests {
         let c = circle();
         for t in [0.0, 2.0, 2.5] {
             let s = c.sample(t);
-            assert!((s.p[0] - 0.5).abs() < 1e-12 && s.p[1].abs() < 1e-12, "{t}: {s:?}");
+            assert!(
+                (s.p[0] - 0.5).abs() < 1e-12 && s.p[1].abs() < 1e-12,
+                "{t}: {s:?}"
+            );
             assert!(s.v.iter().chain(&s.a).all(|x| x.abs() < 1e-12));
         }
         let s = c.sample(0.7);

@@ -43,7 +43,11 @@ pub fn parse_kind(name: &str) -> anyhow::Result<ControllerKind> {
         Some(k) => Ok(k),
         None => bail!(
             "unknown controller {name:?}; available: {}",
-            ControllerKind::ALL.iter().map(|k| k.name()).collect::<Vec<_>>().join(", ")
+            ControllerKind::ALL
+                .iter()
+                .map(|k| k.name())
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
     }
 }
@@ -67,7 +71,11 @@ pub fn main_with(args: &ControllerArgs) -> anyhow::Result<()> {
     let mut runtime = ControllerRuntime::new(&cfg, &model, kind)?;
     let mut link = Iox2ControllerLink::<iceoryx2::prelude::ipc::Service>::open(run_id)
         .with_context(|| format!("controller of run {run_id}"))?;
-    let steps = run(&mut runtime, &mut link, Timeouts::from_config(&cfg)).with_context(|| format!("controller of run {run_id}"))?;
-    eprintln!("cosim-controller: run {run_id}: {} answered {steps} steps", kind.name());
+    let steps = run(&mut runtime, &mut link, Timeouts::from_config(&cfg))
+        .with_context(|| format!("controller of run {run_id}"))?;
+    eprintln!(
+        "cosim-controller: run {run_id}: {} answered {steps} steps",
+        kind.name()
+    );
     Ok(())
 }

@@ -41,7 +41,11 @@ impl PlantLink for InProcessLink {
                 Ok(cmd) => self.pending = Some(cmd),
                 Err(e) => {
                     self.failure = Some(e.to_string());
-                    self.pending = Some(JointCommand::zeroed(Header::with(&self.runtime.hello(), MsgKind::Abort, state.header.step)));
+                    self.pending = Some(JointCommand::zeroed(Header::with(
+                        &self.runtime.hello(),
+                        MsgKind::Abort,
+                        state.header.step,
+                    )));
                 }
             },
             _ => self.pending = None,
@@ -55,7 +59,10 @@ impl PlantLink for InProcessLink {
             None => Err(TransportError::PeerGone {
                 run: self.run.clone(),
                 peer: Role::Controller,
-                detail: self.failure.clone().unwrap_or_else(|| "no state was sent to answer".into()),
+                detail: self
+                    .failure
+                    .clone()
+                    .unwrap_or_else(|| "no state was sent to answer".into()),
             }),
         }
     }

@@ -63,7 +63,11 @@ pub struct Kdc {
 
 impl Kdc {
     /// Builds the controller; fails when r = n − 2 is not 0 or 1 or the gain counts are wrong.
-    pub fn new(model: &RobotModel, gains: KdcGains, trajectory: Trajectory) -> Result<Self, ControlError> {
+    pub fn new(
+        model: &RobotModel,
+        gains: KdcGains,
+        trajectory: Trajectory,
+    ) -> Result<Self, ControlError> {
         let (n, r) = (model.dof(), model.redundancy());
         if r > 1 {
             return Err(ControlError::Config(format!(
@@ -71,7 +75,10 @@ impl Kdc {
             )));
         }
         if gains.knull.len() != r {
-            return Err(ControlError::Config(format!("knull needs {r} entries, got {}", gains.knull.len())));
+            return Err(ControlError::Config(format!(
+                "knull needs {r} entries, got {}",
+                gains.knull.len()
+            )));
         }
         Ok(Self {
             model: model.clone(),
@@ -110,7 +117,11 @@ impl Kdc {
 
     /// Evaluates eq. 5 at the input state into `out.tau_raw` (and fills the desired motion).
     /// Leaves M, its Cholesky factor, J and N of this state in [`Kdc::data`].
-    pub fn nominal_torque(&mut self, input: &ControlInput<'_>, out: &mut ControlOutput) -> Result<(), ControlError> {
+    pub fn nominal_torque(
+        &mut self,
+        input: &ControlInput<'_>,
+        out: &mut ControlOutput,
+    ) -> Result<(), ControlError> {
         let (n, r) = (self.model.dof(), self.model.redundancy());
         let step = input.step;
         let err = |source| ControlError::Dynamics { step, source };
@@ -126,14 +137,16 @@ impl Kdc {
         let des = self.trajectory.sample(input.t);
         let g = &self.gains;
         for i in 0..2 {
-            self.u_p[i] = des.a[i] + g.kv[i] * (des.v[i] - d.pdot[i]) + g.kp[i] * (des.p[i] - d.p[i]);
+            self.u_p[i] =
+                des.a[i] + g.kv[i] * (des.v[i] - d.pdot[i]) + g.kp[i] * (des.p[i] - d.p[i]);
             self.rhs[i] = self.u_p[i] - d.jdot_qdot[i];
         }
         out.p_d = des.p;
         out.v_d = des.v;
         // Eqs. 23–24 (r ≤ 1).
         for k in 0..r {
-            let (mut qn, mut grad_n, mut grad_dot_n, mut ndot_grad, mut ndot_qd) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            let (mut qn, mut grad_n, mut grad_dot_n, mut ndot_grad, mut ndot_qd) =
+                (0.0, 0.0, 0.0, 0.0, 0.0);
             for i in 0..n {
                 qn += d.null[(i, k)] * qd[i];
                 grad_n += d.null[(i, k)] * d.manip_grad[i];
@@ -202,7 +215,11 @@ pub struct KdcController {
 
 impl KdcController {
     /// Builds the controller from a run configuration.
-    pub fn new(cfg: &RunConfig, model: &RobotModel, handling: TorqueHandling) -> Result<Self, ControlError> {
+    pub fn new(
+        cfg: &RunConfig,
+        model: &RobotModel,
+        handling: TorqueHandling,
+    ) -> Result<Self, ControlError> {
         Ok(Self {
             kdc: Kdc::new(model, Kdc::gains_from(cfg), cfg.task.clone())?,
             handling,
@@ -227,7 +244,11 @@ impl Controller for KdcController {
 
     fn reset(&mut self) {}
 
-    fn compute(&mut self, input: &ControlInput<'_>, out: &mut ControlOutput) -> Result<(), ControlError> {
+    fn compute(
+        &mut self,
+        input: &ControlInput<'_>,
+        out: &mut ControlOutput,
+    ) -> Result<(), ControlError> {
         self.kdc.nominal_torque(input, out)?;
         out.task_not_held = false;
         match self.handling {
@@ -243,7 +264,10 @@ impl Controller for KdcController {
                 let report = self
                     .reconstruction
                     .reconstruct_torque(&self.kdc.model, &self.kdc.data, &out.tau_raw, &mut out.tau)
-                    .map_err(|source| ControlError::Dynamics { step: input.step, source })?;
+                    .map_err(|source| ControlError::Dynamics {
+                        step: input.step,
+                        source,
+                    })?;
                 out.saturated = report.saturated;
                 out.task_not_held = !report.task_held;
             }

@@ -110,7 +110,11 @@ pub trait Controller: Send {
     /// Clears all internal state; called before step 0.
     fn reset(&mut self);
     /// Computes the command for one step into `out`.
-    fn compute(&mut self, input: &ControlInput<'_>, out: &mut ControlOutput) -> Result<(), ControlError>;
+    fn compute(
+        &mut self,
+        input: &ControlInput<'_>,
+        out: &mut ControlOutput,
+    ) -> Result<(), ControlError>;
 }
 
 /// The built-in controllers, selectable by name.
@@ -128,7 +132,12 @@ pub enum ControllerKind {
 
 impl ControllerKind {
     /// All built-in controllers.
-    pub const ALL: [ControllerKind; 4] = [Self::Nolimit, Self::Clip, Self::Reconstruct, Self::ResolvedAcceleration];
+    pub const ALL: [ControllerKind; 4] = [
+        Self::Nolimit,
+        Self::Clip,
+        Self::Reconstruct,
+        Self::ResolvedAcceleration,
+    ];
 
     /// Command-line name.
     pub fn name(self) -> &'static str {
@@ -156,11 +165,27 @@ impl ControllerKind {
     }
 
     /// Builds the controller for a configuration.
-    pub fn build(self, cfg: &RunConfig, model: &RobotModel) -> Result<Box<dyn Controller>, ControlError> {
+    pub fn build(
+        self,
+        cfg: &RunConfig,
+        model: &RobotModel,
+    ) -> Result<Box<dyn Controller>, ControlError> {
         Ok(match self {
-            Self::Nolimit => Box::new(kdc::KdcController::new(cfg, model, kdc::TorqueHandling::AsComputed)?),
-            Self::Clip => Box::new(kdc::KdcController::new(cfg, model, kdc::TorqueHandling::Clip)?),
-            Self::Reconstruct => Box::new(kdc::KdcController::new(cfg, model, kdc::TorqueHandling::Reconstruct)?),
+            Self::Nolimit => Box::new(kdc::KdcController::new(
+                cfg,
+                model,
+                kdc::TorqueHandling::AsComputed,
+            )?),
+            Self::Clip => Box::new(kdc::KdcController::new(
+                cfg,
+                model,
+                kdc::TorqueHandling::Clip,
+            )?),
+            Self::Reconstruct => Box::new(kdc::KdcController::new(
+                cfg,
+                model,
+                kdc::TorqueHandling::Reconstruct,
+            )?),
             Self::ResolvedAcceleration => Box::new(ResolvedAcceleration::new(cfg, model)?),
         })
     }

@@ -54,7 +54,11 @@ impl Controller for ResolvedAcceleration {
 
     fn reset(&mut self) {}
 
-    fn compute(&mut self, input: &ControlInput<'_>, out: &mut ControlOutput) -> Result<(), ControlError> {
+    fn compute(
+        &mut self,
+        input: &ControlInput<'_>,
+        out: &mut ControlOutput,
+    ) -> Result<(), ControlError> {
         let n = self.model.dof();
         let d = &mut self.data;
         task_kinematics(&self.model, d, input.q, input.qd);
@@ -63,7 +67,9 @@ impl Controller for ResolvedAcceleration {
         let des = self.trajectory.sample(input.t);
         let mut rhs = [0.0; 2];
         for i in 0..2 {
-            rhs[i] = des.a[i] + self.kv[i] * (des.v[i] - d.pdot[i]) + self.kp[i] * (des.p[i] - d.p[i]) - d.jdot_qdot[i];
+            rhs[i] =
+                des.a[i] + self.kv[i] * (des.v[i] - d.pdot[i]) + self.kp[i] * (des.p[i] - d.p[i])
+                    - d.jdot_qdot[i];
         }
         let (mut a00, mut a01, mut a11) = (0.0, 0.0, 0.0);
         for j in 0..n {
@@ -75,7 +81,9 @@ impl Controller for ResolvedAcceleration {
         if !(det > 0.0 && det.is_finite()) {
             return Err(ControlError::Dynamics {
                 step: input.step,
-                source: cosim_common::dynamics::DynamicsError::Singular { manipulability: det.max(0.0).sqrt() },
+                source: cosim_common::dynamics::DynamicsError::Singular {
+                    manipulability: det.max(0.0).sqrt(),
+                },
             });
         }
         let (k00, k01, k11) = (a11 / det, -a01 / det, a00 / det);
@@ -88,7 +96,8 @@ impl Controller for ResolvedAcceleration {
         for j in 0..n {
             let proj = self.jpinv[(j, 0)] * jqd[0] + self.jpinv[(j, 1)] * jqd[1];
             self.tmp[j] = input.qd[j] - proj;
-            self.qdd_ref[j] = self.jpinv[(j, 0)] * rhs[0] + self.jpinv[(j, 1)] * rhs[1] - self.damping * self.tmp[j];
+            self.qdd_ref[j] = self.jpinv[(j, 0)] * rhs[0] + self.jpinv[(j, 1)] * rhs[1]
+                - self.damping * self.tmp[j];
         }
         out.tau_raw.copy_from(&d.h);
         out.tau_raw.gemv(1.0, &d.m, &self.qdd_ref, 1.0);

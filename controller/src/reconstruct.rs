@@ -1,7 +1,9 @@
 //! Reconstruction of a saturated control torque using the redundancy (eqs. 14–21).
 
 use cosim_common::dynamics::{DynamicsError, RobotData};
-use cosim_common::linalg::{cholesky_mut, cholesky_solve_mut, solve_lse, LseWorkspace, Mat, RANK_TOL};
+use cosim_common::linalg::{
+    cholesky_mut, cholesky_solve_mut, solve_lse, LseWorkspace, Mat, RANK_TOL,
+};
 use cosim_common::model::RobotModel;
 use cosim_common::msg::MAX_DOF;
 use nalgebra::{DMatrix, DVector};
@@ -134,10 +136,16 @@ impl Reconstruction {
             let nf = self.free.len();
             // d = (J M⁻¹)_S Δτ, f = Nᵀ (M⁻¹)_S Δτ (eqs. 14, 17).
             for i in 0..2 {
-                self.d[i] = (0..n).filter(|k| sat & (1 << k) != 0).map(|k| self.jm[(i, k)] * (tau[k] - hat[k])).sum();
+                self.d[i] = (0..n)
+                    .filter(|k| sat & (1 << k) != 0)
+                    .map(|k| self.jm[(i, k)] * (tau[k] - hat[k]))
+                    .sum();
             }
             for i in 0..r {
-                self.f[i] = (0..n).filter(|k| sat & (1 << k) != 0).map(|k| self.nm[(i, k)] * (tau[k] - hat[k])).sum();
+                self.f[i] = (0..n)
+                    .filter(|k| sat & (1 << k) != 0)
+                    .map(|k| self.nm[(i, k)] * (tau[k] - hat[k]))
+                    .sum();
             }
             // C = J M̂⁻¹ (eq. 19), E = Nᵀ M̂⁻¹ (eq. 18).
             self.c.reshape_zeroed(2, nf);
@@ -150,7 +158,15 @@ impl Reconstruction {
                     self.e[(i, jf)] = self.nm[(i, k)];
                 }
             }
-            let lse = solve_lse(&self.c, &self.d, &self.e, &self.f, RANK_TOL, &mut self.ws, &mut self.x);
+            let lse = solve_lse(
+                &self.c,
+                &self.d,
+                &self.e,
+                &self.f,
+                RANK_TOL,
+                &mut self.ws,
+                &mut self.x,
+            );
             // τ* = τ̂ + τ̃₀ (eq. 15).
             for k in 0..n {
                 tau_star[k] = hat[k];

@@ -5,7 +5,9 @@ use std::time::{Duration, Instant};
 
 use cosim_common::config::RunConfig;
 use cosim_common::model::RobotModel;
-use cosim_common::msg::{Header, HandshakeMismatch, JointCommand, MsgKind, PlantState, FLAG_TASK_NOT_HELD, MAX_DOF};
+use cosim_common::msg::{
+    HandshakeMismatch, Header, JointCommand, MsgKind, PlantState, FLAG_TASK_NOT_HELD, MAX_DOF,
+};
 use cosim_common::transport::{ControllerLink, TransportError};
 use nalgebra::DVector;
 
@@ -66,12 +68,20 @@ impl std::fmt::Debug for ControllerRuntime {
 
 impl ControllerRuntime {
     /// Builds the runtime for a built-in controller.
-    pub fn new(cfg: &RunConfig, model: &RobotModel, kind: ControllerKind) -> Result<Self, ControlError> {
+    pub fn new(
+        cfg: &RunConfig,
+        model: &RobotModel,
+        kind: ControllerKind,
+    ) -> Result<Self, ControlError> {
         Ok(Self::with_controller(cfg, model, kind.build(cfg, model)?))
     }
 
     /// Builds the runtime around any controller (e.g. a user's own).
-    pub fn with_controller(cfg: &RunConfig, model: &RobotModel, mut controller: Box<dyn Controller>) -> Self {
+    pub fn with_controller(
+        cfg: &RunConfig,
+        model: &RobotModel,
+        mut controller: Box<dyn Controller>,
+    ) -> Self {
         controller.reset();
         Self {
             controller,
@@ -105,11 +115,19 @@ impl ControllerRuntime {
         let n = self.q.len();
         let bad = |reason: String| ControllerError::BadState { step, reason };
         if state.header.dof as usize != n {
-            return Err(bad(format!("dof {} but the model has {n}", state.header.dof)));
+            return Err(bad(format!(
+                "dof {} but the model has {n}",
+                state.header.dof
+            )));
         }
         for i in 0..n {
             if !(state.q[i].is_finite() && state.qd[i].is_finite()) {
-                return Err(bad(format!("non-finite joint {} state q = {}, qd = {}", i + 1, state.q[i], state.qd[i])));
+                return Err(bad(format!(
+                    "non-finite joint {} state q = {}, qd = {}",
+                    i + 1,
+                    state.q[i],
+                    state.qd[i]
+                )));
             }
             self.q[i] = state.q[i];
             self.qd[i] = state.qd[i];
@@ -130,7 +148,11 @@ impl ControllerRuntime {
         let r = o.vnull_d.len().min(MAX_DOF);
         cmd.vnull_d[..r].copy_from_slice(&o.vnull_d.as_slice()[..r]);
         cmd.saturated = o.saturated;
-        cmd.flags = if o.task_not_held { FLAG_TASK_NOT_HELD } else { 0 };
+        cmd.flags = if o.task_not_held {
+            FLAG_TASK_NOT_HELD
+        } else {
+            0
+        };
         self.answered += 1;
         Ok(cmd)
     }
@@ -158,13 +180,23 @@ impl Timeouts {
 /// Runs the controller side of a lockstep run until the plant sends `End`; returns the number
 /// of steps answered. On a handshake mismatch or a failing control law it sends `Abort` to the
 /// plant before returning the error.
-pub fn run(runtime: &mut ControllerRuntime, link: &mut dyn ControllerLink, timeouts: Timeouts) -> Result<u64, ControllerError> {
+pub fn run(
+    runtime: &mut ControllerRuntime,
+    link: &mut dyn ControllerLink,
+    timeouts: Timeouts,
+) -> Result<u64, ControllerError> {
     let hello = runtime.hello();
     let transport = |step| move |source| ControllerError::Transport { step, source };
-    let peer = link.connect(&hello, Instant::now() + timeouts.connect).map_err(transport(0))?;
+    let peer = link
+        .connect(&hello, Instant::now() + timeouts.connect)
+        .map_err(transport(0))?;
     let abort = |link: &mut dyn ControllerLink, step| {
         // Best effort: the plant may already be gone.
-        let _ = link.send_command(&JointCommand::zeroed(Header::with(&hello, MsgKind::Abort, step)));
+        let _ = link.send_command(&JointCommand::zeroed(Header::with(
+            &hello,
+            MsgKind::Abort,
+            step,
+        )));
     };
     if let Err(e) = hello.check_peer(&peer, "controller", "plant") {
         abort(link, 0);
@@ -172,17 +204,25 @@ pub fn run(runtime: &mut ControllerRuntime, link: &mut dyn ControllerLink, timeo
     }
     loop {
         let next = runtime.answered();
-        let state = link.recv_state(Instant::now() + timeouts.step).map_err(transport(next))?;
+        let state = link
+            .recv_state(Instant::now() + timeouts.step)
+            .map_err(transport(next))?;
         match state.header.msg_kind() {
             Some(MsgKind::Step) => match runtime.respond(&state) {
-                Ok(cmd) => link.send_command(&cmd).map_err(transport(state.header.step))?,
+                Ok(cmd) => link
+                    .send_command(&cmd)
+                    .map_err(transport(state.header.step))?,
                 Err(e) => {
                     abort(link, state.header.step);
                     return Err(e);
                 }
             },
             Some(MsgKind::End) => return Ok(runtime.answered()),
-            Some(MsgKind::Abort) => return Err(ControllerError::PlantAborted { step: state.header.step }),
+            Some(MsgKind::Abort) => {
+                return Err(ControllerError::PlantAborted {
+                    step: state.header.step,
+                })
+            }
             Some(MsgKind::Hello) => continue,
             None => {
                 return Err(ControllerError::BadState {

@@ -1,1 +1,12 @@
-//! placeholder
+//! The `cosim` launcher: runs a plant and a controller as two processes over iceoryx2 (or in
+//! one process), and reproduces the paper's numerical section.
+//!
+//! `cosim` is a multi-call binary: `cosim plant …` and `cosim controller …` are the same
+//! programs as `cosim-plant` and `cosim-controller` (they call the same library functions), so
+//! the launcher spawns its own executable for both children and never depends on where cargo
+//! put the other binaries.
+#![warn(missing_docs)]
+
+pub mod cli;
+pub mod paper;
+pub mod supervisor;

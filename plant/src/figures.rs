@@ -35,7 +35,8 @@ pub struct FigureData {
     pub t: Vec<f64>,
     /// Applied torque per joint, `tau[j][k]`, N·m.
     pub tau: Vec<Vec<f64>>,
-    /// Torque limits `(lower, upper)` per joint, N·m, drawn as dashed lines when `Some`.
+    /// Torque limits `(lower, upper)` per joint, N·m, drawn as dashed lines when `Some` (the
+    /// y range of panel (a) always includes them).
     pub tau_limits: Vec<Option<(f64, f64)>>,
     /// Actual task velocity per axis, `v[i][k]`, m/s.
     pub v: Vec<Vec<f64>>,
@@ -69,7 +70,7 @@ pub enum FigureError {
         reason: String,
     },
     /// There is nothing to plot: no run, or a run whose time vector has no finite entry.
-    #[error("nothing to plot: the time vector is empty")]
+    #[error("nothing to plot: no run, or a run without finite time values")]
     Empty,
 }
 
@@ -83,6 +84,9 @@ pub fn plot_run(path: &Path, fig: &FigureData) -> Result<(), FigureError> {
 
 /// Side-by-side: one column per run (e.g. the paper's three scenarios), the same three rows;
 /// shared y ranges per row across columns so the runs compare at a glance. About 1800×1100 px.
+///
+/// Meant for a few runs (the paper's three); with many runs the columns get cramped and the
+/// legends are left out.
 ///
 /// `path` must end in `.png`. Returns [`FigureError::Empty`] when `figs` is empty or any run's
 /// time vector has no finite entry.
@@ -169,27 +173,33 @@ fn font() -> Result<&'static AxisLabels, FigureError> {
 
 /// Loads the first usable font (`COSIM_FONT`, then [`FONT_PATHS`]) and registers it.
 fn load_font() -> Result<AxisLabels, Vec<String>> {
-    let mut candidates: Vec<(PathBuf, &str)> = Vec::new();
+    let mut candidates = Vec::new();
     if let Some(path) = std::env::var_os("COSIM_FONT") {
-        candidates.push((PathBuf::from(path), "COSIM_FONT: "));
+        candidates.push((PathBuf::from(path), "COSIM_FONT="));
     }
     candidates.extend(FONT_PATHS.iter().map(|p| (PathBuf::from(p), "")));
+    register_first_font(&candidates)?;
+    Ok(axis_labels())
+}
 
+/// Registers the first readable, valid font file of `candidates` (path, note for the error
+/// message); on failure returns each path with the reason it was rejected.
+fn register_first_font(candidates: &[(PathBuf, &str)]) -> Result<(), Vec<String>> {
     let mut tried = Vec::new();
-    for (path, origin) in candidates {
-        match std::fs::read(&path) {
+    for (path, note) in candidates {
+        match std::fs::read(path) {
             Ok(bytes) => {
                 // plotters keeps a reference to the font for the rest of the process.
                 let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
                 if register_font(FONT_FAMILY, FontStyle::Normal, bytes).is_ok() {
-                    return Ok(axis_labels());
+                    return Ok(());
                 }
                 tried.push(format!(
-                    "{origin}{} (not a TrueType/OpenType font)",
+                    "{note}{} (not a TrueType/OpenType font)",
                     path.display()
                 ));
             }
-            Err(e) => tried.push(format!("{origin}{} ({e})", path.display())),
+            Err(e) => tried.push(format!("{note}{} ({e})", path.display())),
         }
     }
     Err(tried)
@@ -518,9 +528,13 @@ fn tick_formatter(range: &Range<f64>) -> impl Fn(&f64) -> String {
     let magnitude = range.start.abs().max(range.end.abs());
     let step = (range.end - range.start) / 8.0;
     let decimals = (-step.log10().floor()).clamp(0.0, 8.0) as usize + 1;
-    move |v: &f64| {
-        if magnitude >= 1e5 || magnitude < 1e-3 {
-            return format!("{v:.1e}");
+    move |&v: &f64| {
+        // Rounding noise of the tick positions, e.g. -3.4e-21 for the zero tick.
+        if v.abs() < step * 1e-6 {
+            return "0".to_string();
+        }
+        if !(1e-3..1e5).contains(&magnitude) {
+            return format!("{v:.1e}").replace(".0e", "e");
         }
         let s = format!("{v:.decimals$}");
         let s = if s.contains('.') {
@@ -528,11 +542,7 @@ fn tick_formatter(range: &Range<f64>) -> impl Fn(&f64) -> String {
         } else {
             &s
         };
-        if s == "-0" {
-            "0".to_string()
-        } else {
-            s.to_string()
-        }
+        s.to_string()
     }
 }
 
@@ -700,7 +710,13 @@ fn draw_panel(
     y_range: &Range<f64>,
 ) -> DrawResult {
     let (width, _) = area.dim_in_pixel();
-    let (chart_area, legend_area) = area.split_horizontally(width.saturating_sub(legend_width));
+    // In a cramped column the chart matters more than its legend.
+    let legend_width = if 5 * legend_width > 2 * width {
+        0
+    } else {
+        legend_width
+    };
+    let (chart_area, legend_area) = area.split_horizontally(width - legend_width);
 
     let mut chart = ChartBuilder::on(&chart_area)
         .margin(px(PANEL_MARGIN))
@@ -754,6 +770,12 @@ fn draw_panel(
     for trace in &panel.traces {
         let style = stroke(trace.color, trace.width);
         for run in finite_runs(t, trace.ys) {
+            if let [point] = run[..] {
+                // A lone sample would be an invisible zero-length line.
+                let dot = Circle::new(point, px(trace.width + 1), style.filled());
+                chart.draw_series(std::iter::once(dot))?;
+                continue;
+            }
             match trace.dash {
                 None => chart.draw_series(LineSeries::new(run, style))?,
                 Some((dash, gap)) => {
@@ -772,7 +794,10 @@ fn draw_panel(
         .plotting_area()
         .draw(&PathElement::new(top_right, stroke(BLACK, 1)))?;
 
-    draw_legend(&legend_area, legend, px(CAPTION_AREA + PANEL_MARGIN) as i32)
+    if legend_width > 0 {
+        draw_legend(&legend_area, legend, px(CAPTION_AREA + PANEL_MARGIN) as i32)?;
+    }
+    Ok(())
 }
 
 /// A legend laid out for a panel.
@@ -804,7 +829,7 @@ fn fit_legend(area: &Area, panel: &Panel) -> DrawResult<Legend> {
     };
     let count = (rows.len() as u32).max(1);
     let row_height = (max_height / count).clamp(10, full_row);
-    let font_size = row_height.saturating_sub(6).clamp(9, LEGEND_SIZE);
+    let font_size = row_height.saturating_sub(4).clamp(9, LEGEND_SIZE);
     let mut text_width = 0;
     for row in &rows {
         text_width = text_width.max(area.estimate_text_size(&row.label, &text(font_size))?.0);
@@ -847,7 +872,8 @@ fn draw_legend(area: &Area, legend: &Legend, top: i32) -> DrawResult {
 mod tests {
     use super::*;
 
-    /// A fresh directory under the system temp dir for this test's images.
+    /// A fresh directory under the system temp dir for this test's images (removed when the
+    /// test passes; set COSIM_FIG_SAMPLES=<dir> to keep copies of the two sample figures).
     fn out_dir(name: &str) -> PathBuf {
         let nanos = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -919,6 +945,7 @@ mod tests {
         if let Ok(samples) = std::env::var("COSIM_FIG_SAMPLES") {
             std::fs::copy(&path, Path::new(&samples).join("run.png")).expect("copy sample");
         }
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
@@ -934,6 +961,7 @@ mod tests {
         if let Ok(samples) = std::env::var("COSIM_FIG_SAMPLES") {
             std::fs::copy(&path, Path::new(&samples).join("comparison.png")).expect("copy sample");
         }
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
@@ -956,6 +984,7 @@ mod tests {
         };
         assert!(matches!(plot_run(&path, &nan), Err(FigureError::Empty)));
         assert!(!path.exists());
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
@@ -990,6 +1019,22 @@ mod tests {
         plot_comparison(&path, &[&tiny, &fig]).expect("comparison with bad data");
         assert_eq!(png_size(&path), COMPARISON_SIZE);
 
+        // Very small and very large magnitudes: scientific tick labels.
+        let mut scaled = synthetic("scaled", 3, 2, 2, 1.0);
+        scaled.tau.iter_mut().flatten().for_each(|x| *x *= 1e5);
+        scaled.tau_limits.clear();
+        scaled.v.iter_mut().flatten().for_each(|x| *x *= 1e-4);
+        scaled.v_d.iter_mut().flatten().for_each(|x| *x *= 1e-4);
+        let path = dir.join("scaled.png");
+        plot_run(&path, &scaled).expect("plot_run with scaled data");
+        assert_eq!(png_size(&path), RUN_SIZE);
+
+        // Far too many columns for the width: cramped, but no panic.
+        let many = vec![&scaled; 12];
+        let path = dir.join("many.png");
+        plot_comparison(&path, &many).expect("comparison of 12 runs");
+        assert_eq!(png_size(&path), COMPARISON_SIZE);
+
         // Values whose range overflows: an error, not a panic.
         let mut huge = synthetic("huge", 2, 2, 1, 1.0);
         huge.tau[0][0] = f64::MAX;
@@ -1000,6 +1045,32 @@ mod tests {
         // Wrong extension.
         let err = plot_run(&dir.join("fig.jpg"), &tiny).expect_err("not png");
         assert!(matches!(err, FigureError::Draw { .. }), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn font_is_found_and_failures_are_explained() {
+        font().expect("a font (install fonts-dejavu-core or set COSIM_FONT)");
+        assert!(renders('0'));
+        assert!(
+            !renders('\u{0378}'),
+            "unassigned code point must not render"
+        );
+
+        let dir = out_dir("font");
+        let junk = dir.join("junk.ttf");
+        std::fs::write(&junk, b"not a font").expect("write junk");
+        let candidates = [
+            (junk.clone(), "COSIM_FONT="),
+            (PathBuf::from("/nonexistent/font.ttf"), ""),
+        ];
+        let tried = register_first_font(&candidates).expect_err("no usable font");
+        assert_eq!(tried.len(), 2);
+        assert!(tried[0].starts_with("COSIM_FONT=") && tried[0].contains("not a TrueType"));
+        let message = FigureError::NoFont { tried }.to_string();
+        assert!(message.contains("/nonexistent/font.ttf"), "{message}");
+        assert!(message.contains("fonts-dejavu-core") && message.contains("COSIM_FONT"));
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
@@ -1015,5 +1086,9 @@ mod tests {
         let fmt = tick_formatter(&(-1.0..1.0));
         assert_eq!(fmt(&0.5), "0.5");
         assert_eq!(fmt(&-0.0), "0");
+        assert_eq!(fmt(&-1e-19), "0");
+        let fmt = tick_formatter(&(-2e-5..2e-5));
+        assert_eq!(fmt(&1e-5), "1e-5");
+        assert_eq!(fmt(&-1.5e-5), "-1.5e-5");
     }
 }

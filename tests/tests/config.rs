@@ -43,7 +43,11 @@ fn initial_configuration_maximises_manipulability_on_the_self_motion_manifold() 
     let m0 = manipulability(&model, &mut d, &zero).unwrap();
     null_basis(&model, &mut d).unwrap();
     let n = d.null.column(0).into_owned();
-    assert!(n.dot(&d.manip_grad).abs() < 1e-9, "Nᵀ∇m = {}", n.dot(&d.manip_grad));
+    assert!(
+        n.dot(&d.manip_grad).abs() < 1e-9,
+        "Nᵀ∇m = {}",
+        n.dot(&d.manip_grad)
+    );
     // Walk along the manifold both ways (step along N, then pull the tip back with J⁺).
     for sign in [-1.0, 1.0] {
         let mut q = q0.clone() + &n * (sign * 1e-3);
@@ -60,8 +64,12 @@ fn initial_configuration_maximises_manipulability_on_the_self_motion_manifold() 
 
 fn with(edit: &str, replace: &str) -> Result<RunConfig, String> {
     let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
-    assert!(text.contains(edit), "fixture text {edit:?} not in paper.toml");
-    RunConfig::from_toml_str(&text.replacen(edit, replace, 1), Path::new("test.toml")).map_err(|e| e.to_string())
+    assert!(
+        text.contains(edit),
+        "fixture text {edit:?} not in paper.toml"
+    );
+    RunConfig::from_toml_str(&text.replacen(edit, replace, 1), Path::new("test.toml"))
+        .map_err(|e| e.to_string())
 }
 
 #[test]
@@ -69,32 +77,61 @@ fn bad_values_are_refused_naming_file_field_and_rule() {
     let cases = [
         ("dt = 0.001", "dt = -0.001", "sim.dt"),
         ("dt = 0.001", "dt = 0.0", "sim.dt"),
-        ("duration = 2.0      # s, a", "duration = 2.0005      # s, a", "sim.duration"),
+        (
+            "duration = 2.0      # s, a",
+            "duration = 2.0005      # s, a",
+            "sim.duration",
+        ),
         ("mass = 20.0", "mass = -20.0", "mass = -20"),
         ("inertia = 0.15", "inertia = 0.0", "inertia"),
-        ("torque_limit = [-200.0, 200.0]", "torque_limit = [200.0, -200.0]", "joint 1"),
+        (
+            "torque_limit = [-200.0, 200.0]",
+            "torque_limit = [200.0, -200.0]",
+            "joint 1",
+        ),
         ("kp = [1000.0, 1000.0]", "kp = [1000.0]", "controller.kp"),
-        ("knull = [100.0]", "knull = [100.0, 1.0]", "controller.knull"),
+        (
+            "knull = [100.0]",
+            "knull = [100.0, 1.0]",
+            "controller.knull",
+        ),
         ("radius = 0.15", "radius = -0.15", "task.radius"),
-        ("q = \"max-manipulability\"", "q = [0.0, 0.0, 0.0]", "initial.q"),
+        (
+            "q = \"max-manipulability\"",
+            "q = [0.0, 0.0, 0.0]",
+            "initial.q",
+        ),
         ("q = \"max-manipulability\"", "q = \"best\"", "unknown rule"),
         ("q = \"max-manipulability\"", "q = [0.1, 0.2]", "initial.q"),
         ("qd = [0.0, 0.0, 0.0]", "qd = [0.0]", "initial.qd"),
         ("substeps = 1", "substeps = 0", "sim.substeps"),
-        ("step_timeout = 10.0", "step_timeout = 0.0", "transport.step_timeout"),
-        ("gravity = [0.0, 0.0]", "gravity = [0.0, 0.0]\ncolour = \"red\"", "unknown field"),
+        (
+            "step_timeout = 10.0",
+            "step_timeout = 0.0",
+            "transport.step_timeout",
+        ),
+        (
+            "gravity = [0.0, 0.0]",
+            "gravity = [0.0, 0.0]\ncolour = \"red\"",
+            "unknown field",
+        ),
         ("type = \"circle\"", "type = \"spiral\"", "spiral"),
         ("center = [0.35, 0.0]", "center = [3.35, 0.0]", "initial.q"),
     ];
     for (from, to, expect) in cases {
         let err = with(from, to).expect_err(to);
         assert!(err.contains("test.toml"), "{err}");
-        assert!(err.contains(expect), "{to}: {err} does not mention {expect}");
+        assert!(
+            err.contains(expect),
+            "{to}: {err} does not mention {expect}"
+        );
     }
 }
 
 #[test]
 fn missing_file_is_a_clear_error() {
-    let err = RunConfig::from_file(Path::new("/nonexistent/cosim.toml")).unwrap_err().to_string();
+    let err = RunConfig::from_file(Path::new("/nonexistent/cosim.toml"))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("/nonexistent/cosim.toml"), "{err}");
 }

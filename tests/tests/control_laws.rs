@@ -25,7 +25,12 @@ fn paper_cfg() -> RunConfig {
 }
 
 /// Applies τ to the plant dynamics and returns (p̈, q̈_null) with q̈_null = d/dt(Nᵀq̇) = Nᵀq̈ + Ṅᵀq̇.
-fn closed_loop(model: &RobotModel, q: &DVector<f64>, qd: &DVector<f64>, tau: &DVector<f64>) -> ([f64; 2], f64) {
+fn closed_loop(
+    model: &RobotModel,
+    q: &DVector<f64>,
+    qd: &DVector<f64>,
+    tau: &DVector<f64>,
+) -> ([f64; 2], f64) {
     let mut d = RobotData::new(model);
     let qdd = forward_dynamics(model, &mut d, q, qd, tau).unwrap().clone();
     task_kinematics(model, &mut d, q, qd);
@@ -45,7 +50,16 @@ fn well_conditioned(model: &RobotModel, q: &DVector<f64>) -> bool {
 #[test]
 fn kdc_decouples_task_and_null_motion() {
     let cfg = paper_cfg();
-    for model in [RobotModel::paper_3r(), RobotModel::new("g", RobotModel::paper_3r().links().to_vec(), [0.0, -9.81], vec![None; 3]).unwrap()] {
+    for model in [
+        RobotModel::paper_3r(),
+        RobotModel::new(
+            "g",
+            RobotModel::paper_3r().links().to_vec(),
+            [0.0, -9.81],
+            vec![None; 3],
+        )
+        .unwrap(),
+    ] {
         let mut kdc = Kdc::new(&model, gains(), cfg.task.clone()).unwrap();
         let mut out = ControlOutput::new(&model);
         let mut r = rng(20);
@@ -58,12 +72,30 @@ fn kdc_decouples_task_and_null_motion() {
             checked += 1;
             let qd = random_vec(&mut r, 3, 3.0);
             let t = r.random_range(0.0..2.0);
-            kdc.nominal_torque(&ControlInput { step: 0, t, q: &q, qd: &qd }, &mut out).unwrap();
+            kdc.nominal_torque(
+                &ControlInput {
+                    step: 0,
+                    t,
+                    q: &q,
+                    qd: &qd,
+                },
+                &mut out,
+            )
+            .unwrap();
             let (pdd, qndd) = closed_loop(&model, &q, &qd, &out.tau_raw);
             let scale = 1.0 + kdc.u_p[0].abs().max(kdc.u_p[1].abs()) + kdc.u_null[0].abs();
-            assert!((pdd[0] - kdc.u_p[0]).abs() < 1e-9 * scale, "p̈x {} vs {}", pdd[0], kdc.u_p[0]);
+            assert!(
+                (pdd[0] - kdc.u_p[0]).abs() < 1e-9 * scale,
+                "p̈x {} vs {}",
+                pdd[0],
+                kdc.u_p[0]
+            );
             assert!((pdd[1] - kdc.u_p[1]).abs() < 1e-9 * scale);
-            assert!((qndd - kdc.u_null[0]).abs() < 1e-9 * scale, "q̈null {qndd} vs {}", kdc.u_null[0]);
+            assert!(
+                (qndd - kdc.u_null[0]).abs() < 1e-9 * scale,
+                "q̈null {qndd} vs {}",
+                kdc.u_null[0]
+            );
         }
     }
 }
@@ -86,15 +118,36 @@ fn desired_null_acceleration_is_the_derivative_of_the_desired_null_velocity() {
         checked += 1;
         let qd = random_vec(&mut r, 3, 2.0);
         let mut vnd = |x: &DVector<f64>| {
-            kdc.nominal_torque(&ControlInput { step: 0, t: 0.5, q: x, qd: &qd }, &mut out).unwrap();
+            kdc.nominal_torque(
+                &ControlInput {
+                    step: 0,
+                    t: 0.5,
+                    q: x,
+                    qd: &qd,
+                },
+                &mut out,
+            )
+            .unwrap();
             out.vnull_d[0]
         };
         let fd = (vnd(&(&q + &qd * h)) - vnd(&(&q - &qd * h))) / (2.0 * h);
-        kdc.nominal_torque(&ControlInput { step: 0, t: 0.5, q: &q, qd: &qd }, &mut out).unwrap();
+        kdc.nominal_torque(
+            &ControlInput {
+                step: 0,
+                t: 0.5,
+                q: &q,
+                qd: &qd,
+            },
+            &mut out,
+        )
+        .unwrap();
         let qn: f64 = kdc.data().null.column(0).dot(&qd);
         // u_null = q̈_null,d + K_null (q̇_null,d − q̇_null)  ⇒  q̈_null,d = u_null − K_null(…)
         let anull_d = kdc.u_null[0] - 100.0 * (out.vnull_d[0] - qn);
-        assert!((anull_d - fd).abs() < 1e-6 * (1.0 + fd.abs()), "{anull_d} vs {fd}");
+        assert!(
+            (anull_d - fd).abs() < 1e-6 * (1.0 + fd.abs()),
+            "{anull_d} vs {fd}"
+        );
     }
 }
 
@@ -102,7 +155,10 @@ fn limited(limit: f64, joints: &[usize]) -> RobotModel {
     let base = RobotModel::paper_3r();
     let mut lims = vec![None; 3];
     for &j in joints {
-        lims[j] = Some(TorqueLimit { lower: -limit, upper: limit });
+        lims[j] = Some(TorqueLimit {
+            lower: -limit,
+            upper: limit,
+        });
     }
     RobotModel::new("lim", base.links().to_vec(), [0.0, 0.0], lims).unwrap()
 }
@@ -125,8 +181,19 @@ fn reconstruction_keeps_the_task_acceleration_under_saturation() {
             continue;
         }
         let qd = random_vec(&mut r, 3, 3.0);
-        kdc.nominal_torque(&ControlInput { step: 0, t: r.random_range(0.0..2.0), q: &q, qd: &qd }, &mut out).unwrap();
-        let rep = rec.reconstruct_torque(&model, kdc.data(), &out.tau_raw, &mut tau_star).unwrap();
+        kdc.nominal_torque(
+            &ControlInput {
+                step: 0,
+                t: r.random_range(0.0..2.0),
+                q: &q,
+                qd: &qd,
+            },
+            &mut out,
+        )
+        .unwrap();
+        let rep = rec
+            .reconstruct_torque(&model, kdc.data(), &out.tau_raw, &mut tau_star)
+            .unwrap();
         if out.tau_raw[0].abs() <= 20.0 {
             assert_eq!(tau_star, out.tau_raw, "nothing to reconstruct");
             continue;
@@ -134,7 +201,11 @@ fn reconstruction_keeps_the_task_acceleration_under_saturation() {
         saturated += 1;
         assert!(rep.task_held);
         assert_eq!(rep.saturated & 1, 1);
-        assert!((tau_star[0].abs() - 20.0).abs() < 1e-12, "joint 1 at its bound: {}", tau_star[0]);
+        assert!(
+            (tau_star[0].abs() - 20.0).abs() < 1e-12,
+            "joint 1 at its bound: {}",
+            tau_star[0]
+        );
         let d = kdc.data();
         let minv = d.m.clone().try_inverse().unwrap();
         let a = &d.jac * &minv * &out.tau_raw;
@@ -164,8 +235,19 @@ fn reconstruction_with_too_few_free_joints_is_flagged_and_finite() {
             continue;
         }
         let qd = random_vec(&mut r, 3, 3.0);
-        kdc.nominal_torque(&ControlInput { step: 0, t: 1.0, q: &q, qd: &qd }, &mut out).unwrap();
-        let rep = rec.reconstruct_torque(&model, kdc.data(), &out.tau_raw, &mut tau_star).unwrap();
+        kdc.nominal_torque(
+            &ControlInput {
+                step: 0,
+                t: 1.0,
+                q: &q,
+                qd: &qd,
+            },
+            &mut out,
+        )
+        .unwrap();
+        let rep = rec
+            .reconstruct_torque(&model, kdc.data(), &out.tau_raw, &mut tau_star)
+            .unwrap();
         assert!(tau_star.iter().all(|x| x.is_finite()));
         if rep.saturated & 0b11 == 0b11 {
             assert!(!rep.task_held || rep.task_residual < 1e-9);
@@ -186,7 +268,16 @@ fn every_builtin_controller_runs_the_paper_start() {
         let mut c = kind.build(&cfg, &model).unwrap();
         assert_eq!(c.name(), kind.name());
         let mut out = ControlOutput::new(&model);
-        c.compute(&ControlInput { step: 0, t: 0.0, q: &q, qd: &qd }, &mut out).unwrap();
+        c.compute(
+            &ControlInput {
+                step: 0,
+                t: 0.0,
+                q: &q,
+                qd: &qd,
+            },
+            &mut out,
+        )
+        .unwrap();
         assert!(out.tau.iter().all(|x| x.is_finite()));
         assert_eq!(out.p_d, [0.5, 0.0]);
     }

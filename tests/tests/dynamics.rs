@@ -2,7 +2,8 @@
 //! Lagrangian of the 3R arm, finite differences of every derivative, and identities.
 
 use cosim_common::dynamics::{
-    crba, energy, forward_dynamics, forward_kinematics, manipulability, null_basis, rnea, task_kinematics, RobotData,
+    crba, energy, forward_dynamics, forward_kinematics, manipulability, null_basis, rnea,
+    task_kinematics, RobotData,
 };
 use cosim_common::model::{Link, RobotModel};
 use cosim_tests::{random_vec, rng};
@@ -11,7 +12,13 @@ use nalgebra::{DMatrix, DVector, Vector2};
 /// The paper arm with gravity, so the gravity terms are exercised too.
 fn arm_with_gravity() -> RobotModel {
     let a = RobotModel::paper_3r();
-    RobotModel::new("g", a.links().to_vec(), [0.3, -9.81], a.torque_limits().to_vec()).unwrap()
+    RobotModel::new(
+        "g",
+        a.links().to_vec(),
+        [0.3, -9.81],
+        a.torque_limits().to_vec(),
+    )
+    .unwrap()
 }
 
 /// Entry (i, j) of the closed-form 3R inertia matrix as K0 + K2 c2 + K3 c3 + K23 c23, written out
@@ -34,7 +41,12 @@ fn m_coeffs(l: &[Link]) -> [[[f64; 4]; 3]; 3] {
         m3 * a1 * r3,
     ];
     let m13 = [i3 + m3 * r3 * r3, 0.0, m3 * a2 * r3, m3 * a1 * r3];
-    let m22 = [i2 + i3 + m2 * r2 * r2 + m3 * (a2 * a2 + r3 * r3), 0.0, 2.0 * m3 * a2 * r3, 0.0];
+    let m22 = [
+        i2 + i3 + m2 * r2 * r2 + m3 * (a2 * a2 + r3 * r3),
+        0.0,
+        2.0 * m3 * a2 * r3,
+        0.0,
+    ];
     let m23 = [i3 + m3 * r3 * r3, 0.0, m3 * a2 * r3, 0.0];
     let m33 = [i3 + m3 * r3 * r3, 0.0, 0.0, 0.0];
     [[m11, m12, m13], [m12, m22, m23], [m13, m23, m33]]
@@ -71,7 +83,12 @@ fn closed_form_gravity(l: &[Link], g: [f64; 2], q: &DVector<f64>) -> DVector<f64
 }
 
 /// Lagrangian inverse dynamics: M q̈ + Σ_jk Γ_ijk q̇_j q̇_k + G, Γ the Christoffel symbols.
-fn lagrangian_tau(model: &RobotModel, q: &DVector<f64>, qd: &DVector<f64>, qdd: &DVector<f64>) -> DVector<f64> {
+fn lagrangian_tau(
+    model: &RobotModel,
+    q: &DVector<f64>,
+    qd: &DVector<f64>,
+    qdd: &DVector<f64>,
+) -> DVector<f64> {
     let l = model.links();
     let (m, dm) = closed_form_m(l, q);
     let mut tau = &m * qdd + closed_form_gravity(l, model.gravity(), q);
@@ -101,7 +118,10 @@ fn rnea_and_crba_match_the_closed_form_lagrangian() {
         let qdd = random_vec(&mut r, 3, 50.0);
         let expect = lagrangian_tau(&model, &q, &qd, &qdd);
         let got = rnea(&model, &mut d, &q, &qd, &qdd).clone();
-        assert!((&got - &expect).amax() < 1e-10 * (1.0 + expect.amax()), "{got} vs {expect}");
+        assert!(
+            (&got - &expect).amax() < 1e-10 * (1.0 + expect.amax()),
+            "{got} vs {expect}"
+        );
         let m = crba(&model, &mut d, &q).clone();
         let (m_cf, _) = closed_form_m(model.links(), &q);
         assert!(max_abs(&(&m - &m_cf)) < 1e-13, "M {m} vs {m_cf}");
@@ -126,8 +146,13 @@ fn inertia_is_symmetric_positive_definite_and_consistent_with_rnea() {
         let tau = rnea(&model, &mut d, &q, &qd, &qdd).clone();
         assert!((&m * &qdd + &h - &tau).amax() < 1e-11);
         // forward(inverse) round trip
-        let acc = forward_dynamics(&model, &mut d, &q, &qd, &tau).unwrap().clone();
-        assert!((&acc - &qdd).amax() < 1e-10 * (1.0 + qdd.amax()), "{acc} vs {qdd}");
+        let acc = forward_dynamics(&model, &mut d, &q, &qd, &tau)
+            .unwrap()
+            .clone();
+        assert!(
+            (&acc - &qdd).amax() < 1e-10 * (1.0 + qdd.amax()),
+            "{acc} vs {qdd}"
+        );
     }
 }
 
@@ -136,17 +161,31 @@ fn reusing_data_gives_identical_results() {
     let model = RobotModel::paper_3r();
     let mut d = RobotData::new(&model);
     let mut r = rng(3);
-    let (q, qd, tau) = (random_vec(&mut r, 3, 2.0), random_vec(&mut r, 3, 2.0), random_vec(&mut r, 3, 50.0));
-    let first = forward_dynamics(&model, &mut d, &q, &qd, &tau).unwrap().clone();
+    let (q, qd, tau) = (
+        random_vec(&mut r, 3, 2.0),
+        random_vec(&mut r, 3, 2.0),
+        random_vec(&mut r, 3, 50.0),
+    );
+    let first = forward_dynamics(&model, &mut d, &q, &qd, &tau)
+        .unwrap()
+        .clone();
     for _ in 0..3 {
         // Disturb the buffers with another state in between.
         forward_dynamics(&model, &mut d, &qd, &q, &q).unwrap();
-        assert_eq!(forward_dynamics(&model, &mut d, &q, &qd, &tau).unwrap(), &first);
+        assert_eq!(
+            forward_dynamics(&model, &mut d, &q, &qd, &tau).unwrap(),
+            &first
+        );
     }
 }
 
 /// Central difference of `f` along direction `dir` at `q`.
-fn fd<F: FnMut(&DVector<f64>) -> DVector<f64>>(mut f: F, q: &DVector<f64>, dir: &DVector<f64>, h: f64) -> DVector<f64> {
+fn fd<F: FnMut(&DVector<f64>) -> DVector<f64>>(
+    mut f: F,
+    q: &DVector<f64>,
+    dir: &DVector<f64>,
+    h: f64,
+) -> DVector<f64> {
     (f(&(q + dir * h)) - f(&(q - dir * h))) / (2.0 * h)
 }
 
@@ -167,35 +206,87 @@ fn task_derivatives_match_finite_differences() {
         checked += 1;
         null_basis(&model, &mut d).unwrap();
         let (jac, jdot, jdq) = (d.jac.clone(), d.jac_dot.clone(), d.jdot_qdot);
-        let (grad, grad_dot, n, ndot) = (d.manip_grad.clone(), d.manip_grad_dot.clone(), d.null.clone(), d.null_dot.clone());
+        let (grad, grad_dot, n, ndot) = (
+            d.manip_grad.clone(),
+            d.manip_grad_dot.clone(),
+            d.null.clone(),
+            d.null_dot.clone(),
+        );
         let mut dd = RobotData::new(&model);
         let zero = DVector::zeros(3);
         // J: columns are derivatives of p.
         for k in 0..3 {
             let e = DVector::from_fn(3, |i, _| if i == k { 1.0 } else { 0.0 });
-            let col = fd(|x| { let p = forward_kinematics(&model, &mut dd, x); DVector::from_vec(vec![p.x, p.y]) }, &q, &e, h);
+            let col = fd(
+                |x| {
+                    let p = forward_kinematics(&model, &mut dd, x);
+                    DVector::from_vec(vec![p.x, p.y])
+                },
+                &q,
+                &e,
+                h,
+            );
             assert!((col[0] - jac[(0, k)]).abs() < 1e-8 && (col[1] - jac[(1, k)]).abs() < 1e-8);
         }
         // J̇ = d/dt J along q̇, and J̇q̇.
-        let jdot_fd = fd(|x| { task_kinematics(&model, &mut dd, x, &zero); DVector::from_column_slice(dd.jac.as_slice()) }, &q, &qd, h);
+        let jdot_fd = fd(
+            |x| {
+                task_kinematics(&model, &mut dd, x, &zero);
+                DVector::from_column_slice(dd.jac.as_slice())
+            },
+            &q,
+            &qd,
+            h,
+        );
         assert!((jdot_fd - DVector::from_column_slice(jdot.as_slice())).amax() < 1e-7);
         let jdq_expect = &jdot * &qd;
         assert!((jdq - Vector2::new(jdq_expect[0], jdq_expect[1])).amax() < 1e-12);
         // ∇m
         for k in 0..3 {
             let e = DVector::from_fn(3, |i, _| if i == k { 1.0 } else { 0.0 });
-            let g = fd(|x| { task_kinematics(&model, &mut dd, x, &zero); DVector::from_element(1, manipulability(&model, &mut dd, &zero).unwrap()) }, &q, &e, h);
-            assert!((g[0] - grad[k]).abs() < 1e-8, "grad {k}: {} vs {}", g[0], grad[k]);
+            let g = fd(
+                |x| {
+                    task_kinematics(&model, &mut dd, x, &zero);
+                    DVector::from_element(1, manipulability(&model, &mut dd, &zero).unwrap())
+                },
+                &q,
+                &e,
+                h,
+            );
+            assert!(
+                (g[0] - grad[k]).abs() < 1e-8,
+                "grad {k}: {} vs {}",
+                g[0],
+                grad[k]
+            );
         }
         // d/dt ∇m along q̇
-        let gd = fd(|x| { task_kinematics(&model, &mut dd, x, &zero); manipulability(&model, &mut dd, &zero).unwrap(); dd.manip_grad.clone() }, &q, &qd, h);
+        let gd = fd(
+            |x| {
+                task_kinematics(&model, &mut dd, x, &zero);
+                manipulability(&model, &mut dd, &zero).unwrap();
+                dd.manip_grad.clone()
+            },
+            &q,
+            &qd,
+            h,
+        );
         assert!((&gd - &grad_dot).amax() < 1e-7, "{gd} vs {grad_dot}");
         // N: unit, in the null space, positively oriented; Ṅ along q̇.
         assert!((n.norm() - 1.0).abs() < 1e-14);
         assert!((&jac * &n).amax() < 1e-14);
         let b = DMatrix::from_fn(3, 3, |i, j| if i < 2 { jac[(i, j)] } else { n[(j, 0)] });
         assert!(b.determinant() > 0.0);
-        let nd_fd = fd(|x| { task_kinematics(&model, &mut dd, x, &zero); null_basis(&model, &mut dd).unwrap(); dd.null.column(0).into_owned() }, &q, &qd, h);
+        let nd_fd = fd(
+            |x| {
+                task_kinematics(&model, &mut dd, x, &zero);
+                null_basis(&model, &mut dd).unwrap();
+                dd.null.column(0).into_owned()
+            },
+            &q,
+            &qd,
+            h,
+        );
         assert!((&nd_fd - ndot.column(0)).amax() < 1e-7, "{nd_fd} vs {ndot}");
     }
 }
@@ -207,7 +298,9 @@ fn rk4_energy_drift(model: &RobotModel, dt: f64) -> f64 {
     let mut qd = DVector::from_vec(vec![2.0, -1.0, 3.0]);
     let e0 = energy(model, &mut d, &q, &qd);
     let zero = DVector::zeros(3);
-    let f = |d: &mut RobotData, q: &DVector<f64>, qd: &DVector<f64>| forward_dynamics(model, d, q, qd, &zero).unwrap().clone();
+    let f = |d: &mut RobotData, q: &DVector<f64>, qd: &DVector<f64>| {
+        forward_dynamics(model, d, q, qd, &zero).unwrap().clone()
+    };
     let mut worst: f64 = 0.0;
     for _ in 0..(1.0 / dt).round() as usize {
         let k1v = f(&mut d, &q, &qd);
@@ -234,6 +327,9 @@ fn free_motion_conserves_energy_at_fourth_order() {
         let fine = rk4_energy_drift(&model, 2e-3);
         assert!(rk4_energy_drift(&model, 1e-3) < 1e-6, "drift at 1 ms");
         let ratio = coarse / fine;
-        assert!((8.0..32.0).contains(&ratio), "drift ratio {ratio} (coarse {coarse}, fine {fine}) is not ~16");
+        assert!(
+            (8.0..32.0).contains(&ratio),
+            "drift ratio {ratio} (coarse {coarse}, fine {fine}) is not ~16"
+        );
     }
 }

@@ -32,7 +32,10 @@ fn pinv_matches_nalgebra_and_the_penrose_conditions() {
         assert_eq!(got_rank, rank, "{a}");
         let p = out.to_dmatrix();
         let reference = a.clone().pseudo_inverse(1e-9).unwrap();
-        assert!((&p - &reference).amax() < 1e-9 * (1.0 + reference.amax()), "{p} vs {reference}");
+        assert!(
+            (&p - &reference).amax() < 1e-9 * (1.0 + reference.amax()),
+            "{p} vs {reference}"
+        );
         // Penrose: A A⁺ A = A, A⁺ A A⁺ = A⁺, A A⁺ and A⁺ A symmetric.
         assert!((&a * &p * &a - &a).amax() < 1e-10);
         assert!((&p * &a * &p - &p).amax() < 1e-9 * (1.0 + p.amax()));
@@ -44,7 +47,12 @@ fn pinv_matches_nalgebra_and_the_penrose_conditions() {
 
 /// Reference solution from the optimality (KKT) system [EᵀE Cᵀ; C 0] (x; λ) = (Eᵀf; d), solved
 /// by nalgebra's SVD. Its x part is unique exactly when the LSE solution is.
-fn kkt_solution(c: &DMatrix<f64>, d: &DVector<f64>, e: &DMatrix<f64>, f: &DVector<f64>) -> DVector<f64> {
+fn kkt_solution(
+    c: &DMatrix<f64>,
+    d: &DVector<f64>,
+    e: &DMatrix<f64>,
+    f: &DVector<f64>,
+) -> DVector<f64> {
     let (nx, mc) = (c.ncols(), c.nrows());
     let ete = e.transpose() * e;
     let k = DMatrix::from_fn(nx + mc, nx + mc, |i, j| match (i < nx, j < nx) {
@@ -76,10 +84,22 @@ fn lse_solution_is_feasible_optimal_minimal_and_matches_the_null_space_method() 
         // Consistent right-hand side.
         let d = &c * DVector::from_fn(nx, |_, _| r.random_range(-1.0..1.0));
         let f = DVector::from_fn(me, |_, _| r.random_range(-1.0..1.0));
-        let rep = solve_lse(&mat(&c), d.as_slice(), &mat(&e), f.as_slice(), RANK_TOL, &mut ws, &mut x);
+        let rep = solve_lse(
+            &mat(&c),
+            d.as_slice(),
+            &mat(&e),
+            f.as_slice(),
+            RANK_TOL,
+            &mut ws,
+            &mut x,
+        );
         let xs = DVector::from_column_slice(&x[..nx]);
         // Feasible.
-        assert!((&c * &xs - &d).amax() < 1e-10, "constraint {} {c} {e}", (&c * &xs - &d).amax());
+        assert!(
+            (&c * &xs - &d).amax() < 1e-10,
+            "constraint {} {c} {e}",
+            (&c * &xs - &d).amax()
+        );
         assert!(rep.constraint_residual < 1e-10);
         assert_eq!(rep.rank_c, rank_c);
         // KKT: the objective gradient Eᵀ(Ex − f) lies in range(Cᵀ), i.e. vanishes on null(C).
@@ -88,11 +108,21 @@ fn lse_solution_is_feasible_optimal_minimal_and_matches_the_null_space_method() 
         let g = e.transpose() * (&e * &xs - &f);
         assert!((&z * &g).amax() < 1e-9, "KKT {}", (&z * &g).amax());
         // Minimal length: x lies in the row space of [C; E].
-        let stacked = DMatrix::from_fn(mc + me, nx, |i, j| if i < mc { c[(i, j)] } else { e[(i - mc, j)] });
+        let stacked =
+            DMatrix::from_fn(
+                mc + me,
+                nx,
+                |i, j| if i < mc { c[(i, j)] } else { e[(i - mc, j)] },
+            );
         let proj = stacked.clone().pseudo_inverse(1e-9).unwrap() * &stacked;
         assert!((&proj * &xs - &xs).amax() < 1e-9, "not minimal length");
         // Uniqueness exactly when rank [C; E] = n (Theorem A.1).
-        let rank_stacked = stacked.svd(false, false).singular_values.iter().filter(|s| **s > 1e-9).count();
+        let rank_stacked = stacked
+            .svd(false, false)
+            .singular_values
+            .iter()
+            .filter(|s| **s > 1e-9)
+            .count();
         assert_eq!(rep.unique, rank_stacked == nx);
         unique_seen[rep.unique as usize] += 1;
         // Where the solution is unique, a second algorithm gives the same x.
@@ -100,9 +130,26 @@ fn lse_solution_is_feasible_optimal_minimal_and_matches_the_null_space_method() 
             continue;
         }
         let reference = kkt_solution(&c, &d, &e, &f);
-        assert!((&reference - &xs).amax() < 1e-6 * (1.0 + xs.amax()), "diff {} obj {} {} norm {} {} cons {} unique {} ranks {:?} {} {} {}", (&reference - &xs).amax(), (&e * &xs - &f).norm(), (&e * &reference - &f).norm(), xs.norm(), reference.norm(), (&c * &reference - &d).amax(), rep.unique, rep, nx, mc, me);
+        assert!(
+            (&reference - &xs).amax() < 1e-6 * (1.0 + xs.amax()),
+            "diff {} obj {} {} norm {} {} cons {} unique {} ranks {:?} {} {} {}",
+            (&reference - &xs).amax(),
+            (&e * &xs - &f).norm(),
+            (&e * &reference - &f).norm(),
+            xs.norm(),
+            reference.norm(),
+            (&c * &reference - &d).amax(),
+            rep.unique,
+            rep,
+            nx,
+            mc,
+            me
+        );
     }
-    assert!(unique_seen[0] > 20 && unique_seen[1] > 20, "{unique_seen:?}");
+    assert!(
+        unique_seen[0] > 20 && unique_seen[1] > 20,
+        "{unique_seen:?}"
+    );
 }
 
 /// When C has full column rank, Z = I − C⁺C is zero in theory but rounding noise in practice; a
@@ -118,10 +165,20 @@ fn full_column_rank_constraint_is_not_amplified_by_rounding_noise() {
         let e = random_matrix(&mut r, 1, 2, 1) * 10.0;
         let d = DVector::from_fn(2, |_, _| r.random_range(-1.0..1.0));
         let f = DVector::from_element(1, 1e3);
-        let rep = solve_lse(&mat(&c), d.as_slice(), &mat(&e), f.as_slice(), RANK_TOL, &mut ws, &mut x);
+        let rep = solve_lse(
+            &mat(&c),
+            d.as_slice(),
+            &mat(&e),
+            f.as_slice(),
+            RANK_TOL,
+            &mut ws,
+            &mut x,
+        );
         let exact = c.clone().try_inverse().unwrap() * &d;
         assert_eq!(rep.rank_ez, 0);
         assert!(rep.unique);
-        assert!((DVector::from_column_slice(&x[..2]) - &exact).amax() < 1e-9 * (1.0 + exact.amax()));
+        assert!(
+            (DVector::from_column_slice(&x[..2]) - &exact).amax() < 1e-9 * (1.0 + exact.amax())
+        );
     }
 }

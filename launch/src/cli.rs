@@ -1,0 +1,79 @@
+//! Command-line interface of `cosim`.
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+/// Co-simulation of robot manipulators: a plant process integrates the dynamics, a controller
+/// process computes joint torques, exchanging state and torque over iceoryx2 shared memory in
+/// deterministic lockstep.
+#[derive(Debug, Parser)]
+#[command(name = "cosim", version, propagate_version = true)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Cmd {
+    /// Reproduce the paper's Figures 1-3: runs the nolimit, clip and reconstruct scenarios
+    /// (plant and controller as two processes each) and writes logs, summaries, figures and a
+    /// comparison table.
+    Paper(PaperArgs),
+    /// One run from a TOML configuration.
+    Run(RunArgs),
+    /// The plant process (same as `cosim-plant`).
+    #[command(hide = true)]
+    Plant(cosim_plant::cli::PlantArgs),
+    /// The controller process (same as `cosim-controller`).
+    #[command(hide = true)]
+    Controller(cosim_controller::cli::ControllerArgs),
+}
+
+/// How plant and controller talk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Transport {
+    /// Two processes over iceoryx2 shared memory.
+    Ipc,
+    /// One process, the plant calling the controller directly (the determinism reference).
+    InProcess,
+}
+
+/// Arguments of `cosim paper`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PaperArgs {
+    /// Output directory.
+    #[arg(long, value_name = "DIR", default_value = "out/paper")]
+    pub out: PathBuf,
+    /// Configuration to use instead of the built-in copy of configs/paper.toml.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Transport of the three runs.
+    #[arg(long, value_enum, default_value = "ipc")]
+    pub transport: Transport,
+}
+
+/// Arguments of `cosim run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Run configuration (TOML); see configs/paper.toml for every field.
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// Controller (nolimit, clip, reconstruct, resolved-acceleration).
+    #[arg(long, value_name = "NAME", default_value = "reconstruct")]
+    pub controller: String,
+    /// Output directory [default: out/<run id>].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Transport between plant and controller.
+    #[arg(long, value_enum, default_value = "ipc")]
+    pub transport: Transport,
+    /// Run id naming the iceoryx2 services [default: generated, unique per invocation].
+    #[arg(long = "run-id", value_name = "ID")]
+    pub run_id: Option<String>,
+    /// Remove every actuator torque limit (the paper's Fig. 1 setting).
+    #[arg(long)]
+    pub no_torque_limits: bool,
+}

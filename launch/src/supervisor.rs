@@ -1,0 +1,149 @@
+//! Runs one plant/controller pair, as two child processes or in one process.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use cosim_common::config::RunConfig;
+use cosim_controller::inprocess::InProcessLink;
+use cosim_controller::runtime::ControllerRuntime;
+use cosim_controller::ControllerKind;
+use cosim_plant::output::Summary;
+
+use crate::cli::Transport;
+
+/// One fully resolved run.
+#[derive(Debug, Clone)]
+pub struct RunSpec {
+    /// Run id (names the iceoryx2 services).
+    pub run_id: String,
+    /// Configuration file given to both sides.
+    pub config: PathBuf,
+    /// Controller.
+    pub controller: ControllerKind,
+    /// Output directory.
+    pub out: PathBuf,
+    /// Label in summary and figure.
+    pub label: String,
+    /// Remove the actuator limits on both sides.
+    pub no_torque_limits: bool,
+    /// Transport.
+    pub transport: Transport,
+}
+
+/// A run id unique to this invocation: process id and wall-clock nanoseconds.
+pub fn fresh_run_id(prefix: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() % 1_000_000_000_000)
+        .unwrap_or(0);
+    format!("{prefix}-{}-{nanos}", std::process::id())
+}
+
+/// Runs the spec and returns the plant's summary.
+pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
+    let mut cfg = RunConfig::from_file(&spec.config)?;
+    if spec.no_torque_limits {
+        cfg.remove_torque_limits();
+    }
+    match spec.transport {
+        Transport::InProcess => {
+            let model = cfg.model()?;
+            let runtime = ControllerRuntime::new(&cfg, &model, spec.controller)?;
+            let mut link = InProcessLink::new(runtime, spec.run_id.clone());
+            cosim_plant::cli::run_with_outputs(&spec.run_id, cfg, &spec.label, &spec.out, &mut link)
+        }
+        Transport::Ipc => run_processes(spec, &cfg),
+    }
+}
+
+fn child(exe: &Path, args: &[String]) -> anyhow::Result<Child> {
+    Command::new(exe)
+        .args(args)
+        .stdin(Stdio::null())
+        .spawn()
+        .with_context(|| format!("cannot start {} {}", exe.display(), args.join(" ")))
+}
+
+/// Spawns `cosim plant` and `cosim controller` for the run and waits for both. If one fails,
+/// the other is given the configured step timeout to notice and stop by itself, then killed,
+/// so no child outlives the launcher.
+fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
+    let exe = std::env::current_exe().context("cannot locate the cosim executable")?;
+    let config = spec.config.display().to_string();
+    let mut plant_args = vec![
+        "plant".to_string(),
+        "--run".into(),
+        spec.run_id.clone(),
+        "--config".into(),
+        config.clone(),
+        "--out".into(),
+        spec.out.display().to_string(),
+        "--label".into(),
+        spec.label.clone(),
+    ];
+    let mut ctrl_args = vec![
+        "controller".to_string(),
+        "--run".into(),
+        spec.run_id.clone(),
+        "--config".into(),
+        config,
+        "--controller".into(),
+        spec.controller.name().into(),
+    ];
+    if spec.no_torque_limits {
+        plant_args.push("--no-torque-limits".into());
+        ctrl_args.push("--no-torque-limits".into());
+    }
+    let mut children = [
+        ("plant", child(&exe, &plant_args)?),
+        ("controller", child(&exe, &ctrl_args)?),
+    ];
+    let grace = Duration::from_secs_f64(cfg.transport.step_timeout) + Duration::from_secs(2);
+    let mut status: [Option<ExitStatus>; 2] = [None, None];
+    let mut first_failure: Option<Instant> = None;
+    loop {
+        for (i, (_, c)) in children.iter_mut().enumerate() {
+            if status[i].is_none() {
+                if let Some(s) = c.try_wait()? {
+                    status[i] = Some(s);
+                    if !s.success() && first_failure.is_none() {
+                        first_failure = Some(Instant::now());
+                    }
+                }
+            }
+        }
+        if status.iter().all(Option::is_some) {
+            break;
+        }
+        if first_failure.is_some_and(|t| t.elapsed() > grace) {
+            for (i, (_, c)) in children.iter_mut().enumerate() {
+                if status[i].is_none() {
+                    let _ = c.kill();
+                    status[i] = Some(c.wait()?);
+                }
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let failed: Vec<String> = children
+        .iter()
+        .zip(&status)
+        .filter(|(_, s)| !s.is_some_and(|s| s.success()))
+        .map(|((name, _), s)| format!("{name} ({})", s.map_or("unknown".into(), |s| s.to_string())))
+        .collect();
+    if !failed.is_empty() {
+        bail!(
+            "run {}: {} failed; outputs so far are in {}",
+            spec.run_id,
+            failed.join(" and "),
+            spec.out.display()
+        );
+    }
+    let text = std::fs::read_to_string(spec.out.join("summary.json"))
+        .with_context(|| format!("run {}: no summary.json", spec.run_id))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("run {}: unreadable summary.json", spec.run_id))
+}

@@ -1,0 +1,430 @@
+//! What a run leaves behind: `log.csv` (one row per control step, full f64 precision),
+//! `summary.json` (error and torque figures) and `figure.png` (the paper's panels a/b/c).
+//!
+//! The log is written row by row and flushed when the run ends, successfully or not, so a run
+//! that fails keeps every step it had recorded.
+
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use cosim_common::model::RobotModel;
+use cosim_common::msg::{JointCommand, PlantState, MAX_DOF};
+use serde::{Deserialize, Serialize};
+
+use crate::figures::{plot_run, FigureData};
+
+/// Everything recorded about one control step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    /// Number of joints n.
+    pub n: usize,
+    /// Null-space dimension r.
+    pub r: usize,
+    /// Step k.
+    pub step: u64,
+    /// t_k, s.
+    pub t: f64,
+    /// q(t_k), rad.
+    pub q: [f64; MAX_DOF],
+    /// q̇(t_k), rad/s.
+    pub qd: [f64; MAX_DOF],
+    /// Nominal torque before limit handling, N·m.
+    pub tau_raw: [f64; MAX_DOF],
+    /// Torque the controller commanded, N·m.
+    pub tau_cmd: [f64; MAX_DOF],
+    /// Torque the plant applied, N·m.
+    pub tau: [f64; MAX_DOF],
+    /// Task position p(t_k), m.
+    pub p: [f64; 2],
+    /// Desired p_d(t_k), m.
+    pub p_d: [f64; 2],
+    /// Task velocity ṗ(t_k), m/s.
+    pub v: [f64; 2],
+    /// Desired ṗ_d(t_k), m/s.
+    pub v_d: [f64; 2],
+    /// Null velocity Nᵀq̇, rad/s.
+    pub vnull: [f64; MAX_DOF],
+    /// Desired null velocity, rad/s.
+    pub vnull_d: [f64; MAX_DOF],
+    /// Joints at their torque limit (applied), bit i = joint i+1.
+    pub saturated: u32,
+}
+
+impl StepRecord {
+    /// A zeroed record for n joints and r null coordinates.
+    pub fn new(n: usize, r: usize) -> Self {
+        Self {
+            n,
+            r,
+            step: 0,
+            t: 0.0,
+            q: [0.0; MAX_DOF],
+            qd: [0.0; MAX_DOF],
+            tau_raw: [0.0; MAX_DOF],
+            tau_cmd: [0.0; MAX_DOF],
+            tau: [0.0; MAX_DOF],
+            p: [0.0; 2],
+            p_d: [0.0; 2],
+            v: [0.0; 2],
+            v_d: [0.0; 2],
+            vnull: [0.0; MAX_DOF],
+            vnull_d: [0.0; MAX_DOF],
+            saturated: 0,
+        }
+    }
+
+    /// Fills the state and command part of step `k`.
+    pub fn fill(
+        &mut self,
+        k: u64,
+        t: f64,
+        state: &PlantState,
+        cmd: &JointCommand,
+        p: [f64; 2],
+        v: [f64; 2],
+        vnull: &[f64; MAX_DOF],
+    ) {
+        self.step = k;
+        self.t = t;
+        self.q = state.q;
+        self.qd = state.qd;
+        self.tau_raw = cmd.tau_raw;
+        self.tau_cmd = cmd.tau;
+        self.p = p;
+        self.v = v;
+        self.p_d = [cmd.p_d[0], cmd.p_d[1]];
+        self.v_d = [cmd.v_d[0], cmd.v_d[1]];
+        self.vnull = *vnull;
+        self.vnull_d = cmd.vnull_d;
+    }
+
+    /// Sets the applied torque and the at-limit mask.
+    pub fn set_applied(&mut self, tau: &[f64], saturated: u32) {
+        self.tau[..tau.len()].copy_from_slice(tau);
+        self.saturated = saturated;
+    }
+}
+
+/// Receives every step of a run.
+pub trait Recorder {
+    /// Records one step.
+    fn record(&mut self, rec: &StepRecord) -> std::io::Result<()>;
+}
+
+/// Keeps the records in memory (tests).
+impl Recorder for Vec<StepRecord> {
+    fn record(&mut self, rec: &StepRecord) -> std::io::Result<()> {
+        self.push(rec.clone());
+        Ok(())
+    }
+}
+
+/// The `log.csv` column names for n joints and r null coordinates.
+pub fn csv_header(n: usize, r: usize) -> String {
+    let mut cols = vec!["step".to_string(), "t".to_string()];
+    for prefix in ["q", "qd", "tau_raw", "tau_cmd", "tau"] {
+        cols.extend((1..=n).map(|i| format!("{prefix}{i}")));
+    }
+    for name in ["p1", "p2", "p_d1", "p_d2", "v1", "v2", "v_d1", "v_d2"] {
+        cols.push(name.into());
+    }
+    cols.extend((1..=r).map(|i| format!("vnull{i}")));
+    cols.extend((1..=r).map(|i| format!("vnull_d{i}")));
+    cols.push("saturated".into());
+    cols.join(",")
+}
+
+/// Per-run figures written to `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// Run id.
+    pub run: String,
+    /// Label of the run (scenario or controller name).
+    pub label: String,
+    /// `"ok"` or `"failed"`.
+    pub status: String,
+    /// The error of a failed run.
+    pub error: Option<String>,
+    /// Control steps recorded.
+    pub steps: u64,
+    /// Control period, s.
+    pub dt: f64,
+    /// Model hash (hex).
+    pub model_hash: String,
+    /// Per joint: peak |τ| applied, N·m.
+    pub peak_abs_tau: Vec<f64>,
+    /// Per joint: peak |τ| of the nominal law, N·m.
+    pub peak_abs_tau_raw: Vec<f64>,
+    /// Per joint: fraction of steps at the torque limit.
+    pub saturated_fraction: Vec<f64>,
+    /// Task position error |p_d − p|, m.
+    pub position_error: ErrorStats,
+    /// Task velocity error |ṗ_d − ṗ|, m/s.
+    pub velocity_error: ErrorStats,
+    /// Null velocity error |q̇_null,d − q̇_null|, rad/s.
+    pub null_velocity_error: ErrorStats,
+    /// Wall-clock duration of the run, s (not deterministic; not in the log).
+    pub wall_time_s: f64,
+}
+
+/// RMS and maximum of an error norm over the run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct ErrorStats {
+    /// Root mean square.
+    pub rms: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+#[derive(Debug, Clone, Default)]
+struct ErrAcc {
+    sum_sq: f64,
+    max: f64,
+}
+
+impl ErrAcc {
+    fn add(&mut self, e: f64) {
+        self.sum_sq += e * e;
+        self.max = self.max.max(e);
+    }
+    fn stats(&self, n: u64) -> ErrorStats {
+        ErrorStats {
+            rms: if n == 0 {
+                0.0
+            } else {
+                (self.sum_sq / n as f64).sqrt()
+            },
+            max: self.max,
+        }
+    }
+}
+
+fn norm(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Writes `log.csv` as the run goes and `summary.json` and `figure.png` at the end.
+#[derive(Debug)]
+pub struct RunOutputs {
+    dir: PathBuf,
+    log: BufWriter<File>,
+    label: String,
+    run: String,
+    n: usize,
+    r: usize,
+    dt: f64,
+    model_hash: u64,
+    limits: Vec<Option<(f64, f64)>>,
+    steps: u64,
+    peak: Vec<f64>,
+    peak_raw: Vec<f64>,
+    sat_count: Vec<u64>,
+    pos: ErrAcc,
+    vel: ErrAcc,
+    null: ErrAcc,
+    line: String,
+}
+
+impl RunOutputs {
+    /// Creates `dir` and `dir/log.csv` for a run of `model`.
+    pub fn create(
+        dir: &Path,
+        run: &str,
+        label: &str,
+        model: &RobotModel,
+        dt: f64,
+    ) -> std::io::Result<Self> {
+        std::fs::create_dir_all(dir)?;
+        let path = dir.join("log.csv");
+        let mut log = BufWriter::new(
+            File::create(&path)
+                .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?,
+        );
+        let (n, r) = (model.dof(), model.redundancy());
+        writeln!(log, "{}", csv_header(n, r))?;
+        Ok(Self {
+            dir: dir.to_owned(),
+            log,
+            label: label.into(),
+            run: run.into(),
+            n,
+            r,
+            dt,
+            model_hash: model.hash(),
+            limits: model
+                .torque_limits()
+                .iter()
+                .map(|l| l.map(|l| (l.lower, l.upper)))
+                .collect(),
+            steps: 0,
+            peak: vec![0.0; n],
+            peak_raw: vec![0.0; n],
+            sat_count: vec![0; n],
+            pos: ErrAcc::default(),
+            vel: ErrAcc::default(),
+            null: ErrAcc::default(),
+            line: String::with_capacity(1024),
+        })
+    }
+
+    /// Output directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Flushes the log and writes `summary.json` (with `error` for a failed run) and
+    /// `figure.png`. The figure is skipped, with its error returned in the second slot, when it
+    /// cannot be drawn (e.g. no font); the log and summary are written regardless.
+    pub fn finish(
+        mut self,
+        error: Option<String>,
+        wall_time_s: f64,
+    ) -> std::io::Result<(Summary, Option<String>)> {
+        self.log.flush()?;
+        let summary = Summary {
+            run: self.run.clone(),
+            label: self.label.clone(),
+            status: if error.is_none() { "ok" } else { "failed" }.into(),
+            error,
+            steps: self.steps,
+            dt: self.dt,
+            model_hash: format!("{:#018x}", self.model_hash),
+            peak_abs_tau: self.peak.clone(),
+            peak_abs_tau_raw: self.peak_raw.clone(),
+            saturated_fraction: self
+                .sat_count
+                .iter()
+                .map(|&c| {
+                    if self.steps == 0 {
+                        0.0
+                    } else {
+                        c as f64 / self.steps as f64
+                    }
+                })
+                .collect(),
+            position_error: self.pos.stats(self.steps),
+            velocity_error: self.vel.stats(self.steps),
+            null_velocity_error: self.null.stats(self.steps),
+            wall_time_s,
+        };
+        let json = serde_json::to_string_pretty(&summary).map_err(std::io::Error::other)?;
+        std::fs::write(self.dir.join("summary.json"), json + "\n")?;
+        let fig_err = if self.steps > 0 {
+            figure_data_from_log(&self.dir.join("log.csv"), &self.label, &self.limits)
+                .and_then(|fig| {
+                    plot_run(&self.dir.join("figure.png"), &fig).map_err(|e| e.to_string())
+                })
+                .err()
+        } else {
+            Some("no step recorded".into())
+        };
+        Ok((summary, fig_err))
+    }
+}
+
+impl Recorder for RunOutputs {
+    fn record(&mut self, rec: &StepRecord) -> std::io::Result<()> {
+        use std::fmt::Write as _;
+        let (n, r) = (self.n, self.r);
+        let l = &mut self.line;
+        l.clear();
+        // f64 Display prints the shortest text that parses back to the same number.
+        let _ = write!(l, "{},{}", rec.step, rec.t);
+        for arr in [&rec.q, &rec.qd, &rec.tau_raw, &rec.tau_cmd, &rec.tau] {
+            for x in &arr[..n] {
+                let _ = write!(l, ",{x}");
+            }
+        }
+        for x in rec.p.iter().chain(&rec.p_d).chain(&rec.v).chain(&rec.v_d) {
+            let _ = write!(l, ",{x}");
+        }
+        for x in rec.vnull[..r].iter().chain(&rec.vnull_d[..r]) {
+            let _ = write!(l, ",{x}");
+        }
+        let _ = write!(l, ",{}", rec.saturated);
+        writeln!(self.log, "{l}")?;
+        self.steps += 1;
+        for i in 0..n {
+            self.peak[i] = self.peak[i].max(rec.tau[i].abs());
+            self.peak_raw[i] = self.peak_raw[i].max(rec.tau_raw[i].abs());
+            if rec.saturated & (1 << i) != 0 {
+                self.sat_count[i] += 1;
+            }
+        }
+        self.pos.add(norm(&rec.p, &rec.p_d));
+        self.vel.add(norm(&rec.v, &rec.v_d));
+        self.null.add(norm(&rec.vnull[..r], &rec.vnull_d[..r]));
+        Ok(())
+    }
+}
+
+/// Reads a `log.csv` back into the series of a figure (at most ~20 000 points per series, by
+/// uniform decimation). `limits` are the actuator limits drawn in panel (a).
+pub fn figure_data_from_log(
+    path: &Path,
+    title: &str,
+    limits: &[Option<(f64, f64)>],
+) -> Result<FigureData, String> {
+    let file = File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut lines = BufReader::new(file).lines();
+    let header = lines
+        .next()
+        .ok_or("empty log")?
+        .map_err(|e| e.to_string())?;
+    let cols: Vec<&str> = header.split(',').collect();
+    let idx = |name: &str| cols.iter().position(|c| *c == name);
+    let n = (1..)
+        .take_while(|i| idx(&format!("tau{i}")).is_some())
+        .count();
+    let r = (1..)
+        .take_while(|i| idx(&format!("vnull{i}")).is_some())
+        .count();
+    let col = |name: String| idx(&name).ok_or(format!("{}: no column {name}", path.display()));
+    let t_i = col("t".into())?;
+    let tau_i: Vec<usize> = (1..=n)
+        .map(|i| col(format!("tau{i}")))
+        .collect::<Result<_, _>>()?;
+    let v_i: Vec<usize> = (1..=2)
+        .map(|i| col(format!("v{i}")))
+        .collect::<Result<_, _>>()?;
+    let vd_i: Vec<usize> = (1..=2)
+        .map(|i| col(format!("v_d{i}")))
+        .collect::<Result<_, _>>()?;
+    let vn_i: Vec<usize> = (1..=r)
+        .map(|i| col(format!("vnull{i}")))
+        .collect::<Result<_, _>>()?;
+    let vnd_i: Vec<usize> = (1..=r)
+        .map(|i| col(format!("vnull_d{i}")))
+        .collect::<Result<_, _>>()?;
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| {
+            l.map_err(|e| e.to_string()).map(|l| {
+                l.split(',')
+                    .map(|x| x.parse().unwrap_or(f64::NAN))
+                    .collect()
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let stride = rows.len().div_ceil(20_000).max(1);
+    let rows: Vec<&Vec<f64>> = rows.iter().step_by(stride).collect();
+    let series = |i: usize| {
+        rows.iter()
+            .map(|row| row.get(i).copied().unwrap_or(f64::NAN))
+            .collect::<Vec<f64>>()
+    };
+    Ok(FigureData {
+        title: title.into(),
+        t: series(t_i),
+        tau: tau_i.iter().map(|&i| series(i)).collect(),
+        tau_limits: (0..n).map(|i| limits.get(i).copied().flatten()).collect(),
+        v: v_i.iter().map(|&i| series(i)).collect(),
+        v_d: vd_i.iter().map(|&i| series(i)).collect(),
+        vnull: vn_i.iter().map(|&i| series(i)).collect(),
+        vnull_d: vnd_i.iter().map(|&i| series(i)).collect(),
+    })
+}
