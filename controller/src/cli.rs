@@ -54,10 +54,11 @@ pub fn parse_kind(name: &str) -> anyhow::Result<ControllerKind> {
 
 /// Runs the controller process: connects to the plant of run `--run` over iceoryx2 and answers
 /// its states until the plant ends the run.
-pub fn main_with(args: &ControllerArgs) -> anyhow::Result<()> {
+/// Returns the number of steps answered (0 for `--list`).
+pub fn main_with(args: &ControllerArgs) -> anyhow::Result<u64> {
     if args.list {
         print!("{}", list_text());
-        return Ok(());
+        return Ok(0);
     }
     let (Some(run_id), Some(config)) = (&args.run, &args.config) else {
         bail!("--run and --config are required");
@@ -71,11 +72,8 @@ pub fn main_with(args: &ControllerArgs) -> anyhow::Result<()> {
     let mut runtime = ControllerRuntime::new(&cfg, &model, kind)?;
     let mut link = Iox2ControllerLink::<iceoryx2::prelude::ipc::Service>::open(run_id)
         .with_context(|| format!("controller of run {run_id}"))?;
+    // The error's Display already tells the whole story; keep anyhow from repeating its sources.
     let steps = run(&mut runtime, &mut link, Timeouts::from_config(&cfg))
-        .with_context(|| format!("controller of run {run_id}"))?;
-    eprintln!(
-        "cosim-controller: run {run_id}: {} answered {steps} steps",
-        kind.name()
-    );
-    Ok(())
+        .map_err(|e| anyhow::anyhow!("controller of run {run_id}: {e}"))?;
+    Ok(steps)
 }

@@ -13,7 +13,12 @@ struct Cli {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     match cosim_controller::cli::main_with(&cli.args) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
+        Ok(steps) => {
+            if !cli.args.list {
+                eprintln!("cosim-controller: {} answered {steps} steps", cli.args.controller);
+            }
+            std::process::ExitCode::SUCCESS
+        }
         Err(e) => {
             eprintln!("cosim-controller: error: {e:#}");
             std::process::ExitCode::FAILURE

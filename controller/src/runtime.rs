@@ -25,7 +25,7 @@ pub enum ControllerError {
         source: TransportError,
     },
     /// The plant runs another robot, period or protocol.
-    #[error("{0}")]
+    #[error(transparent)]
     Handshake(#[from] HandshakeMismatch),
     /// The plant gave up.
     #[error("the plant aborted the run at step {step}")]

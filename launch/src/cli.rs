@@ -64,7 +64,7 @@ pub struct RunArgs {
     /// Controller (nolimit, clip, reconstruct, resolved-acceleration).
     #[arg(long, value_name = "NAME", default_value = "reconstruct")]
     pub controller: String,
-    /// Output directory [default: out/<run id>].
+    /// Output directory [default: out/RUN_ID].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Transport between plant and controller.

@@ -20,7 +20,7 @@ pub struct PlantArgs {
     /// Run configuration (TOML).
     #[arg(long, value_name = "FILE")]
     pub config: PathBuf,
-    /// Directory for log.csv, summary.json and figure.png [default: out/<run id>].
+    /// Directory for log.csv, summary.json and figure.png [default: out/RUN_ID].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Label of the run in the summary and the figure title [default: the run id].
@@ -65,7 +65,11 @@ pub fn run_with_outputs(
     let start = Instant::now();
     let result = run(&spec, link, &mut outputs);
     let wall = start.elapsed().as_secs_f64();
-    let error = result.as_ref().err().map(|e| format!("run {run_id}: {e}"));
+    let error = result.as_ref().err().map(|e| match e {
+        // Transport errors already name the run.
+        crate::PlantError::Transport { .. } => e.to_string(),
+        _ => format!("run {run_id}: {e}"),
+    });
     let (summary, fig_err) = outputs
         .finish(error.clone(), wall)
         .with_context(|| format!("cannot write outputs in {}", out.display()))?;

@@ -37,7 +37,7 @@ pub enum PlantError {
         source: TransportError,
     },
     /// The controller runs another robot, period or protocol.
-    #[error("{0}")]
+    #[error(transparent)]
     Handshake(#[from] HandshakeMismatch),
     /// The controller gave up.
     #[error("the controller aborted the run at step {step}")]
