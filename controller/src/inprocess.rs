@@ -48,6 +48,14 @@ impl PlantLink for InProcessLink {
                     )));
                 }
             },
+            // The in-process controller acknowledges End and Abort at once.
+            Some(MsgKind::End | MsgKind::Abort) => {
+                self.pending = Some(JointCommand::zeroed(Header::with(
+                    &self.runtime.hello(),
+                    MsgKind::End,
+                    state.header.step,
+                )));
+            }
             _ => self.pending = None,
         }
         Ok(())

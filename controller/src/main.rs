@@ -15,7 +15,10 @@ fn main() -> std::process::ExitCode {
     match cosim_controller::cli::main_with(&cli.args) {
         Ok(steps) => {
             if !cli.args.list {
-                eprintln!("cosim-controller: {} answered {steps} steps", cli.args.controller);
+                eprintln!(
+                    "cosim-controller: {} answered {steps} steps",
+                    cli.args.controller
+                );
             }
             std::process::ExitCode::SUCCESS
         }

@@ -177,6 +177,18 @@ impl Timeouts {
     }
 }
 
+/// Longest wait for the plant to acknowledge an Abort.
+const LINGER: Duration = Duration::from_secs(2);
+
+/// Waits until the plant answers with `Abort`/`End` or disappears, or until `deadline`.
+fn linger(link: &mut dyn ControllerLink, deadline: Instant) {
+    while let Ok(s) = link.recv_state(deadline) {
+        if matches!(s.header.msg_kind(), Some(MsgKind::Abort | MsgKind::End)) {
+            return;
+        }
+    }
+}
+
 /// Runs the controller side of a lockstep run until the plant sends `End`; returns the number
 /// of steps answered. On a handshake mismatch or a failing control law it sends `Abort` to the
 /// plant before returning the error.
@@ -200,6 +212,9 @@ pub fn run(
     };
     if let Err(e) = hello.check_peer(&peer, "controller", "plant") {
         abort(link, 0);
+        // Stay until the plant has read the Hello reply and answered with its own Abort (or
+        // left): samples of a publisher that is gone can no longer be read.
+        linger(link, Instant::now() + LINGER);
         return Err(e.into());
     }
     loop {
@@ -217,7 +232,15 @@ pub fn run(
                     return Err(e);
                 }
             },
-            Some(MsgKind::End) => return Ok(runtime.answered()),
+            Some(MsgKind::End) => {
+                // Acknowledge, so the plant knows the end was seen before it leaves.
+                let _ = link.send_command(&JointCommand::zeroed(Header::with(
+                    &hello,
+                    MsgKind::End,
+                    state.header.step,
+                )));
+                return Ok(runtime.answered());
+            }
             Some(MsgKind::Abort) => {
                 return Err(ControllerError::PlantAborted {
                     step: state.header.step,

@@ -11,7 +11,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let (who, result) = match &cli.cmd {
         Cmd::Plant(a) => ("cosim plant", cosim_plant::cli::main_with(a).map(|_| ())),
-        Cmd::Controller(a) => ("cosim controller", cosim_controller::cli::main_with(a).map(|_| ())),
+        Cmd::Controller(a) => (
+            "cosim controller",
+            cosim_controller::cli::main_with(a).map(|_| ()),
+        ),
         Cmd::Run(a) => ("cosim run", run(a)),
         Cmd::Paper(a) => ("cosim paper", paper(a)),
     };

@@ -21,7 +21,11 @@ fn paper_toml() -> PathBuf {
 /// A fresh directory and run id for one test.
 fn scratch(name: &str) -> (PathBuf, String) {
     static N: AtomicU32 = AtomicU32::new(0);
-    let id = format!("t-{name}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed));
+    let id = format!(
+        "t-{name}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    );
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&id);
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -29,7 +33,11 @@ fn scratch(name: &str) -> (PathBuf, String) {
 }
 
 fn cosim(args: &[&str]) -> Output {
-    Command::new(COSIM).args(args).stdin(Stdio::null()).output().expect("cosim runs")
+    Command::new(COSIM)
+        .args(args)
+        .stdin(Stdio::null())
+        .output()
+        .expect("cosim runs")
 }
 
 fn spawn(args: &[&str]) -> Child {
@@ -52,7 +60,10 @@ fn wait_bounded(mut c: Child, limit: Duration) -> (Output, Duration) {
         if start.elapsed() > limit {
             let _ = c.kill();
             let out = c.wait_with_output().unwrap();
-            panic!("process still running after {limit:?}; stderr: {}", String::from_utf8_lossy(&out.stderr));
+            panic!(
+                "process still running after {limit:?}; stderr: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
         }
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -119,7 +130,11 @@ fn paper_reproduces_the_claims_and_is_deterministic() {
             assert!(out.join(s).join(f).is_file(), "{s}/{f}");
         }
     }
-    let (nl, cl, rc) = (summary(&out.join("nolimit")), summary(&out.join("clip")), summary(&out.join("reconstruct")));
+    let (nl, cl, rc) = (
+        summary(&out.join("nolimit")),
+        summary(&out.join("clip")),
+        summary(&out.join("reconstruct")),
+    );
     let num = |v: &serde_json::Value, path: &[&str]| -> f64 {
         let mut x = v;
         for p in path {
@@ -129,21 +144,52 @@ fn paper_reproduces_the_claims_and_is_deterministic() {
     };
     let peak1 = |v: &serde_json::Value| v["peak_abs_tau"][0].as_f64().unwrap();
     assert!(peak1(&nl) > 200.0, "nolimit peak {}", peak1(&nl));
-    assert!(peak1(&rc) <= 200.0 + 1e-9, "reconstruct peak {}", peak1(&rc));
-    assert!(rc["saturated_fraction"][0].as_f64().unwrap() > 0.0, "the limit must be active");
+    assert!(
+        peak1(&rc) <= 200.0 + 1e-9,
+        "reconstruct peak {}",
+        peak1(&rc)
+    );
+    assert!(
+        rc["saturated_fraction"][0].as_f64().unwrap() > 0.0,
+        "the limit must be active"
+    );
     let vel = |v: &serde_json::Value| num(v, &["velocity_error", "rms"]);
     let null = |v: &serde_json::Value| num(v, &["null_velocity_error", "rms"]);
-    assert!(vel(&rc) <= 1.05 * vel(&nl), "reconstruct {} vs nolimit {}", vel(&rc), vel(&nl));
-    assert!(vel(&cl) >= 10.0 * vel(&nl), "clip {} vs nolimit {}", vel(&cl), vel(&nl));
-    assert!(null(&rc) < null(&cl), "null: reconstruct {} vs clip {}", null(&rc), null(&cl));
+    assert!(
+        vel(&rc) <= 1.05 * vel(&nl),
+        "reconstruct {} vs nolimit {}",
+        vel(&rc),
+        vel(&nl)
+    );
+    assert!(
+        vel(&cl) >= 10.0 * vel(&nl),
+        "clip {} vs nolimit {}",
+        vel(&cl),
+        vel(&nl)
+    );
+    assert!(
+        null(&rc) < null(&cl),
+        "null: reconstruct {} vs clip {}",
+        null(&rc),
+        null(&cl)
+    );
     assert_eq!(nl["steps"], 2000);
 
     // Byte-identical to the in-process reference.
     let inproc = dir.join("inproc");
-    let o = cosim(&["paper", "--out", inproc.to_str().unwrap(), "--transport", "in-process"]);
+    let o = cosim(&[
+        "paper",
+        "--out",
+        inproc.to_str().unwrap(),
+        "--transport",
+        "in-process",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     for s in ["nolimit", "clip", "reconstruct"] {
-        assert_logs_equal(&out.join(s).join("log.csv"), &inproc.join(s).join("log.csv"));
+        assert_logs_equal(
+            &out.join(s).join("log.csv"),
+            &inproc.join(s).join("log.csv"),
+        );
     }
 }
 
@@ -152,7 +198,11 @@ fn assert_logs_equal(a: &Path, b: &Path) {
     if x != y {
         let (xs, ys) = (String::from_utf8_lossy(&x), String::from_utf8_lossy(&y));
         let first = xs.lines().zip(ys.lines()).position(|(p, q)| p != q);
-        panic!("{} and {} differ (first differing line {first:?})", a.display(), b.display());
+        panic!(
+            "{} and {} differ (first differing line {first:?})",
+            a.display(),
+            b.display()
+        );
     }
 }
 
@@ -160,14 +210,25 @@ fn assert_logs_equal(a: &Path, b: &Path) {
 #[test]
 fn two_process_runs_are_byte_identical() {
     let (dir, id) = scratch("det");
-    let cfg = config_with(&dir, &[("duration = 2.0      # s, a", "duration = 0.5      # s, a")]);
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 0.5      # s, a")],
+    );
     let a = dir.join("a");
     let b = dir.join("b");
     let oa = run_cmd(&cfg, "reconstruct", &a, "ipc", &format!("{id}-a"));
     let ob = run_cmd(&cfg, "reconstruct", &b, "ipc", &format!("{id}-b"));
-    assert!(oa.status.success() && ob.status.success(), "{} {}", stderr(&oa), stderr(&ob));
+    assert!(
+        oa.status.success() && ob.status.success(),
+        "{} {}",
+        stderr(&oa),
+        stderr(&ob)
+    );
     assert_logs_equal(&a.join("log.csv"), &b.join("log.csv"));
-    let lines = String::from_utf8(read(&a.join("log.csv"))).unwrap().lines().count();
+    let lines = String::from_utf8(read(&a.join("log.csv")))
+        .unwrap()
+        .lines()
+        .count();
     assert_eq!(lines, 501);
 }
 
@@ -176,7 +237,15 @@ fn plant_args<'a>(id: &'a str, cfg: &'a str, out: &'a str) -> Vec<&'a str> {
 }
 
 fn ctrl_args<'a>(id: &'a str, cfg: &'a str, name: &'a str) -> Vec<&'a str> {
-    vec!["controller", "--run", id, "--config", cfg, "--controller", name]
+    vec![
+        "controller",
+        "--run",
+        id,
+        "--config",
+        cfg,
+        "--controller",
+        name,
+    ]
 }
 
 /// Plant and controller started by hand find each other by run id in either order, and the
@@ -184,7 +253,10 @@ fn ctrl_args<'a>(id: &'a str, cfg: &'a str, name: &'a str) -> Vec<&'a str> {
 #[test]
 fn manual_start_in_either_order_matches_the_launcher() {
     let (dir, id) = scratch("order");
-    let cfg = config_with(&dir, &[("duration = 2.0      # s, a", "duration = 0.3      # s, a")]);
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 0.3      # s, a")],
+    );
     let cfgs = cfg.to_str().unwrap();
     let reference = dir.join("ref");
     let o = run_cmd(&cfg, "clip", &reference, "in-process", &format!("{id}-ref"));
@@ -203,7 +275,12 @@ fn manual_start_in_either_order_matches_the_launcher() {
         let b = spawn(&second);
         let (oa, _) = wait_bounded(a, Duration::from_secs(30));
         let (ob, _) = wait_bounded(b, Duration::from_secs(30));
-        assert!(oa.status.success() && ob.status.success(), "{}\n{}", stderr(&oa), stderr(&ob));
+        assert!(
+            oa.status.success() && ob.status.success(),
+            "{}\n{}",
+            stderr(&oa),
+            stderr(&ob)
+        );
         assert_logs_equal(&out.join("log.csv"), &reference.join("log.csv"));
     }
 }
@@ -214,7 +291,13 @@ fn manual_start_in_either_order_matches_the_launcher() {
 fn killed_controller_is_reported_by_the_plant_and_outputs_are_kept() {
     let (dir, id) = scratch("killc");
     // A long run (600 s of simulated time) that is killed after a moment.
-    let cfg = config_with(&dir, &[("duration = 2.0      # s, a", "duration = 600.0      # s, a"), ("step_timeout = 10.0", "step_timeout = 20.0")]);
+    let cfg = config_with(
+        &dir,
+        &[
+            ("duration = 2.0      # s, a", "duration = 600.0      # s, a"),
+            ("step_timeout = 10.0", "step_timeout = 20.0"),
+        ],
+    );
     let cfgs = cfg.to_str().unwrap();
     let out = dir.join("out");
     let plant = spawn(&plant_args(&id, cfgs, out.to_str().unwrap()));
@@ -225,13 +308,19 @@ fn killed_controller_is_reported_by_the_plant_and_outputs_are_kept() {
     let (o, took) = wait_bounded(plant, Duration::from_secs(15));
     assert!(!o.status.success());
     let err = stderr(&o);
-    assert!(err.contains(&id) && err.contains("controller") && err.contains("step"), "{err}");
+    assert!(
+        err.contains(&id) && err.contains("controller") && err.contains("step"),
+        "{err}"
+    );
     assert!(took < Duration::from_secs(5), "detected after {took:?}");
     let s = summary(&out);
     assert_eq!(s["status"], "failed");
     let steps = s["steps"].as_u64().unwrap();
     assert!(steps > 0);
-    let lines = String::from_utf8(read(&out.join("log.csv"))).unwrap().lines().count() as u64;
+    let lines = String::from_utf8(read(&out.join("log.csv")))
+        .unwrap()
+        .lines()
+        .count() as u64;
     assert_eq!(lines, steps + 1, "every recorded step is in the log");
 }
 
@@ -239,7 +328,13 @@ fn killed_controller_is_reported_by_the_plant_and_outputs_are_kept() {
 #[test]
 fn killed_plant_is_reported_by_the_controller() {
     let (dir, id) = scratch("killp");
-    let cfg = config_with(&dir, &[("duration = 2.0      # s, a", "duration = 600.0      # s, a"), ("step_timeout = 10.0", "step_timeout = 20.0")]);
+    let cfg = config_with(
+        &dir,
+        &[
+            ("duration = 2.0      # s, a", "duration = 600.0      # s, a"),
+            ("step_timeout = 10.0", "step_timeout = 20.0"),
+        ],
+    );
     let cfgs = cfg.to_str().unwrap();
     let out = dir.join("out");
     let mut plant = spawn(&plant_args(&id, cfgs, out.to_str().unwrap()));
@@ -279,7 +374,10 @@ fn handshake_mismatch_is_refused_at_start() {
 #[test]
 fn concurrent_runs_are_isolated() {
     let (dir, id) = scratch("iso");
-    let cfg = config_with(&dir, &[("duration = 2.0      # s, a", "duration = 0.4      # s, a")]);
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 0.4      # s, a")],
+    );
     let cfgs = cfg.to_str().unwrap();
     let solo = |name: &str| {
         let out = dir.join(format!("solo-{name}"));
@@ -290,11 +388,36 @@ fn concurrent_runs_are_isolated() {
     let (ref_a, ref_b) = (solo("clip"), solo("reconstruct"));
     let (oa, ob) = (dir.join("a"), dir.join("b"));
     let (ra, rb) = (format!("{id}-a"), format!("{id}-b"));
-    let ca = spawn(&["run", "--config", cfgs, "--controller", "clip", "--out", oa.to_str().unwrap(), "--run-id", &ra]);
-    let cb = spawn(&["run", "--config", cfgs, "--controller", "reconstruct", "--out", ob.to_str().unwrap(), "--run-id", &rb]);
+    let ca = spawn(&[
+        "run",
+        "--config",
+        cfgs,
+        "--controller",
+        "clip",
+        "--out",
+        oa.to_str().unwrap(),
+        "--run-id",
+        &ra,
+    ]);
+    let cb = spawn(&[
+        "run",
+        "--config",
+        cfgs,
+        "--controller",
+        "reconstruct",
+        "--out",
+        ob.to_str().unwrap(),
+        "--run-id",
+        &rb,
+    ]);
     let (xa, _) = wait_bounded(ca, Duration::from_secs(60));
     let (xb, _) = wait_bounded(cb, Duration::from_secs(60));
-    assert!(xa.status.success() && xb.status.success(), "{}\n{}", stderr(&xa), stderr(&xb));
+    assert!(
+        xa.status.success() && xb.status.success(),
+        "{}\n{}",
+        stderr(&xa),
+        stderr(&xb)
+    );
     assert_logs_equal(&oa.join("log.csv"), &ref_a.join("log.csv"));
     assert_logs_equal(&ob.join("log.csv"), &ref_b.join("log.csv"));
 }
@@ -304,37 +427,85 @@ fn concurrent_runs_are_isolated() {
 #[test]
 fn run_id_reused_after_a_crash_works() {
     let (dir, id) = scratch("reuse");
-    let long = config_with(&dir, &[("duration = 2.0      # s, a", "duration = 600.0      # s, a")]);
+    let long = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 600.0      # s, a")],
+    );
     let out = dir.join("crashed");
-    let mut p = spawn(&plant_args(&id, long.to_str().unwrap(), out.to_str().unwrap()));
+    let mut p = spawn(&plant_args(
+        &id,
+        long.to_str().unwrap(),
+        out.to_str().unwrap(),
+    ));
     let mut c = spawn(&ctrl_args(&id, long.to_str().unwrap(), "clip"));
     std::thread::sleep(Duration::from_millis(600));
     p.kill().unwrap();
     c.kill().unwrap();
     let _ = (p.wait(), c.wait());
     let short = dir.join("short.toml");
-    std::fs::write(&short, std::fs::read_to_string(&long).unwrap().replacen("duration = 600.0      # s, a", "duration = 0.2      # s, a", 1)).unwrap();
+    std::fs::write(
+        &short,
+        std::fs::read_to_string(&long).unwrap().replacen(
+            "duration = 600.0      # s, a",
+            "duration = 0.2      # s, a",
+            1,
+        ),
+    )
+    .unwrap();
     let o = run_cmd(&short, "clip", &dir.join("again"), "ipc", &id);
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
 #[test]
 fn help_documents_every_command_and_bad_arguments_are_refused() {
-    for args in [vec!["--help"], vec!["paper", "--help"], vec!["run", "--help"], vec!["plant", "--help"], vec!["controller", "--help"]] {
+    for args in [
+        vec!["--help"],
+        vec!["paper", "--help"],
+        vec!["run", "--help"],
+        vec!["plant", "--help"],
+        vec!["controller", "--help"],
+    ] {
         let o = cosim(&args);
         assert!(o.status.success(), "{args:?}");
-        assert!(String::from_utf8_lossy(&o.stdout).contains("Usage"), "{args:?}");
+        assert!(
+            String::from_utf8_lossy(&o.stdout).contains("Usage"),
+            "{args:?}"
+        );
     }
     let o = cosim(&["controller", "--list"]);
     let list = String::from_utf8_lossy(&o.stdout);
     for name in ["nolimit", "clip", "reconstruct", "resolved-acceleration"] {
         assert!(list.contains(name), "{list}");
     }
-    let o = cosim(&["run", "--config", paper_toml().to_str().unwrap(), "--controller", "pid"]);
+    let o = cosim(&[
+        "run",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--controller",
+        "pid",
+    ]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("unknown controller \"pid\""), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("unknown controller \"pid\""),
+        "{}",
+        stderr(&o)
+    );
     let o = cosim(&["run", "--config", "/nonexistent.toml"]);
-    assert!(!o.status.success() && stderr(&o).contains("/nonexistent.toml"), "{}", stderr(&o));
-    let o = cosim(&["run", "--config", paper_toml().to_str().unwrap(), "--run-id", "bad id!"]);
-    assert!(!o.status.success() && stderr(&o).contains("invalid run id"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("/nonexistent.toml"),
+        "{}",
+        stderr(&o)
+    );
+    let o = cosim(&[
+        "run",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--run-id",
+        "bad id!",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("invalid run id"),
+        "{}",
+        stderr(&o)
+    );
 }

@@ -410,3 +410,62 @@ fn validate(cmd: &JointCommand, k: u64, n: usize) -> Result<Option<JointCommand>
     }
     Ok(Some(*cmd))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Zero-order hold: one control period with RK4 substeps equals integrating the same held
+    /// torque with the substep size, and time comes from the integer clock.
+    #[test]
+    fn substeps_integrate_the_held_torque_and_time_is_integer() {
+        let model = RobotModel::paper_3r().without_torque_limits();
+        let q0 = DVector::from_vec(vec![0.1, 0.5, -0.3]);
+        let qd0 = DVector::from_vec(vec![0.2, -0.1, 0.4]);
+        let mut a = Plant::new(model.clone(), q0.clone(), qd0.clone(), 1_000_000, 4);
+        let mut b = Plant::new(model.clone(), q0, qd0, 250_000, 1);
+        let tau = [3.0, -2.0, 0.5];
+        for _ in 0..10 {
+            a.advance(&tau).unwrap();
+            for _ in 0..4 {
+                b.advance(&tau).unwrap();
+            }
+        }
+        assert!((a.q() - b.q()).amax() < 1e-15 && (a.qd() - b.qd()).amax() < 1e-15);
+        assert_eq!(a.step(), 10);
+        assert_eq!(a.time(), 0.01);
+        let mut c = Plant::new(model, DVector::zeros(3), DVector::zeros(3), 1_000_000, 1);
+        for _ in 0..3_000_000 {
+            c.step += 1;
+        }
+        assert_eq!(c.time(), 3000.0, "no drift from accumulating dt");
+    }
+
+    #[test]
+    fn plant_clamps_and_reports_the_applied_torque() {
+        let model = RobotModel::paper_3r();
+        let mut p = Plant::new(model, DVector::zeros(3), DVector::zeros(3), 1_000_000, 1);
+        let mask = p.advance(&[500.0, 7.0, -1.0]).unwrap();
+        assert_eq!(mask, 1);
+        assert_eq!(p.applied_torque(), &[200.0, 7.0, -1.0]);
+        let s = p.observe(&Header::default());
+        assert_eq!(s.tau_applied[..3], [200.0, 7.0, -1.0]);
+        assert_eq!(s.header.step, 1);
+        let mask = p.advance(&[-200.0, 0.0, 0.0]).unwrap();
+        assert_eq!(mask, 1, "at the bound counts as saturated");
+    }
+
+    #[test]
+    fn diverging_state_is_an_error_not_garbage() {
+        let model = RobotModel::paper_3r().without_torque_limits();
+        let mut p = Plant::new(model, DVector::zeros(3), DVector::zeros(3), 1_000_000, 1);
+        let e = p.advance(&[1e308, 1e308, 1e308]).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                PlantError::Diverged { step: 0, .. } | PlantError::Dynamics { step: 0, .. }
+            ),
+            "{e}"
+        );
+    }
+}

@@ -1,0 +1,95 @@
+//! In-process lockstep runs through the real plant loop and controller runtime: every built-in
+//! controller swaps in, runs are repeatable bit for bit, and replaying the recorded states into a
+//! fresh controller reproduces the recorded commands.
+
+use cosim_common::config::RunConfig;
+use cosim_common::msg::{Header, MsgKind, PlantState};
+use cosim_controller::inprocess::InProcessLink;
+use cosim_controller::runtime::ControllerRuntime;
+use cosim_controller::ControllerKind;
+use cosim_plant::output::StepRecord;
+use cosim_plant::{run, PlantSpec};
+use cosim_tests::workspace_file;
+
+fn cfg(duration: f64) -> RunConfig {
+    let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
+    let text = text.replacen(
+        "duration = 2.0      # s, a",
+        &format!("duration = {duration:?}      # s, a"),
+        1,
+    );
+    RunConfig::from_toml_str(&text, std::path::Path::new("paper.toml")).unwrap()
+}
+
+fn lockstep(cfg: &RunConfig, kind: ControllerKind) -> Vec<StepRecord> {
+    let model = cfg.model().unwrap();
+    let runtime = ControllerRuntime::new(cfg, &model, kind).unwrap();
+    let mut link = InProcessLink::new(runtime, "test");
+    let mut records = Vec::new();
+    let stats = run(
+        &PlantSpec::new("test", cfg.clone()),
+        &mut link,
+        &mut records,
+    )
+    .unwrap();
+    assert_eq!(stats.steps, cfg.steps());
+    records
+}
+
+#[test]
+fn every_controller_swaps_in_and_tracks_the_circle() {
+    let mut c = cfg(2.0);
+    c.remove_torque_limits();
+    for kind in ControllerKind::ALL {
+        let recs = lockstep(&c, kind);
+        let worst = recs
+            .iter()
+            .map(|r| ((r.p[0] - r.p_d[0]).powi(2) + (r.p[1] - r.p_d[1]).powi(2)).sqrt())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-3, "{}: position error {worst} m", kind.name());
+    }
+}
+
+#[test]
+fn repeated_runs_are_bit_identical_and_replay_reproduces_commands() {
+    let c = cfg(1.0);
+    let a = lockstep(&c, ControllerKind::Reconstruct);
+    let b = lockstep(&c, ControllerKind::Reconstruct);
+    if let Some(k) = a.iter().zip(&b).position(|(x, y)| x != y) {
+        panic!("runs differ first at step {k}");
+    }
+    // Replay the recorded states into a fresh controller.
+    let model = c.model().unwrap();
+    let mut fresh = ControllerRuntime::new(&c, &model, ControllerKind::Reconstruct).unwrap();
+    let hello = Header::for_run(&model, c.dt_ns());
+    for r in &a {
+        let mut s = PlantState::zeroed(Header::with(&hello, MsgKind::Step, r.step));
+        s.q = r.q;
+        s.qd = r.qd;
+        let cmd = fresh.respond(&s).unwrap();
+        assert_eq!(cmd.tau, r.tau_cmd, "step {}", r.step);
+        assert_eq!(cmd.tau_raw, r.tau_raw, "step {}", r.step);
+    }
+}
+
+/// The plant enforces the limit whatever the controller sends, and reports what it applied.
+#[test]
+fn plant_clamps_to_the_actuator_limit_and_reports_it() {
+    let c = cfg(2.0);
+    let recs = lockstep(&c, ControllerKind::Clip);
+    let over: Vec<_> = recs.iter().filter(|r| r.tau_cmd[0].abs() > 200.0).collect();
+    assert!(!over.is_empty(), "the clip run must exceed the limit");
+    for r in &recs {
+        assert!(r.tau[0].abs() <= 200.0);
+        assert_eq!(r.tau[1], r.tau_cmd[1]);
+        assert_eq!(
+            r.saturated & 1 == 1,
+            r.tau_cmd[0].abs() >= 200.0,
+            "step {}",
+            r.step
+        );
+    }
+    for r in over {
+        assert_eq!(r.tau[0], 200.0f64.copysign(r.tau_cmd[0]));
+    }
+}

@@ -1,0 +1,67 @@
+//! The per-step work of both sides allocates nothing: a counting global allocator watches one
+//! hundred lockstep steps of the plant and of every controller after a warm-up step.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use cosim_common::config::RunConfig;
+use cosim_common::msg::Header;
+use cosim_controller::runtime::ControllerRuntime;
+use cosim_controller::ControllerKind;
+use cosim_plant::Plant;
+use cosim_tests::workspace_file;
+
+struct Counting;
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator unchanged, only counting calls.
+#[allow(unsafe_code)]
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn lockstep_steps_allocate_nothing() {
+    let cfg = RunConfig::from_file(&workspace_file("configs/paper.toml")).unwrap();
+    let model = cfg.model().unwrap();
+    let hello = Header::for_run(&model, cfg.dt_ns());
+    for kind in ControllerKind::ALL {
+        let mut plant = Plant::from_config(&cfg).unwrap();
+        let mut ctrl = ControllerRuntime::new(&cfg, &model, kind).unwrap();
+        // Run to the saturated part of the circle, then count.
+        let mut counted = 0;
+        for k in 0..900 {
+            let before = ALLOCS.load(Ordering::Relaxed);
+            let state = plant.observe(&hello);
+            let cmd = ctrl.respond(&state).unwrap();
+            let _ = plant.task_state();
+            plant.advance(&cmd.tau[..3]).unwrap();
+            if k >= 800 {
+                counted += ALLOCS.load(Ordering::Relaxed) - before;
+            }
+        }
+        assert_eq!(
+            counted,
+            0,
+            "{}: {counted} allocations in 100 steps",
+            kind.name()
+        );
+    }
+}
