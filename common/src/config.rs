@@ -238,6 +238,15 @@ impl RunConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let model = self.model()?;
         let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
+        if n > crate::msg::MAX_DOF {
+            return Err(self.invalid(
+                "robot.link",
+                format!(
+                    "{n} links; the wire protocol carries at most {} joints",
+                    crate::msg::MAX_DOF
+                ),
+            ));
+        }
         let s = &self.sim;
         if !(s.dt.is_finite() && s.dt > 0.0) {
             return Err(self.invalid("sim.dt", format!("{} must be finite and > 0", s.dt)));

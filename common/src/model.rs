@@ -9,7 +9,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::msg::MAX_DOF;
+/// Largest number of links a model may have. Runs are further limited by the wire format to
+/// [`crate::msg::MAX_DOF`] joints (checked by the configuration); longer chains serve the
+/// dynamics benchmarks.
+pub const MAX_LINKS: usize = 64;
 
 /// One link of a planar serial chain (SI units).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -107,7 +110,7 @@ pub struct RobotModel {
 impl RobotModel {
     /// Builds and validates a model. `torque_limits` has one entry per joint (`None`: unlimited).
     ///
-    /// Fails when there are fewer than 2 or more than [`MAX_DOF`] links, when a length, mass or
+    /// Fails when there are fewer than 2 or more than [`MAX_LINKS`] links, when a length, mass or
     /// inertia is not finite and positive (a centre of mass may sit anywhere on the link line,
     /// but must be finite), or when a limit is inverted.
     pub fn new(
@@ -116,10 +119,10 @@ impl RobotModel {
         gravity: [f64; 2],
         torque_limits: Vec<Option<TorqueLimit>>,
     ) -> Result<Self, ModelError> {
-        if links.len() < 2 || links.len() > MAX_DOF {
+        if links.len() < 2 || links.len() > MAX_LINKS {
             return Err(ModelError::DofOutOfRange {
                 got: links.len(),
-                max: MAX_DOF,
+                max: MAX_LINKS,
             });
         }
         if torque_limits.len() != links.len() {

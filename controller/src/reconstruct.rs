@@ -71,13 +71,13 @@ impl Reconstruction {
             col: DVector::zeros(n),
             jm: DMatrix::zeros(2, n),
             nm: DMatrix::zeros(r, n),
-            c: Mat::with_capacity(MAX_DOF, MAX_DOF),
-            e: Mat::with_capacity(MAX_DOF, MAX_DOF),
-            d: vec![0.0; MAX_DOF],
-            f: vec![0.0; MAX_DOF],
-            x: vec![0.0; MAX_DOF],
-            free: Vec::with_capacity(MAX_DOF),
-            ws: LseWorkspace::new(MAX_DOF),
+            c: Mat::with_capacity(n, n),
+            e: Mat::with_capacity(n, n),
+            d: vec![0.0; n],
+            f: vec![0.0; n],
+            x: vec![0.0; n],
+            free: Vec::with_capacity(n),
+            ws: LseWorkspace::new(n),
         }
     }
 
@@ -121,6 +121,7 @@ impl Reconstruction {
         }
         let limits = model.torque_limits();
         let mut hat = [0.0; MAX_DOF];
+        debug_assert!(n <= MAX_DOF);
         for pass in 1..=n as u32 {
             report.passes = pass;
             for k in 0..n {

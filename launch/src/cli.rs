@@ -24,6 +24,9 @@ pub enum Cmd {
     Paper(PaperArgs),
     /// One run from a TOML configuration.
     Run(RunArgs),
+    /// Benchmarks of whole lockstep runs: in-process vs two processes, waiting strategies,
+    /// scaling with the number of joints.
+    Bench(crate::bench::BenchArgs),
     /// The plant process (same as `cosim-plant`).
     #[command(hide = true)]
     Plant(cosim_plant::cli::PlantArgs),

@@ -7,6 +7,7 @@
 //! put the other binaries.
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod cli;
 pub mod paper;
 pub mod supervisor;

@@ -17,6 +17,7 @@ fn main() -> ExitCode {
         ),
         Cmd::Run(a) => ("cosim run", run(a)),
         Cmd::Paper(a) => ("cosim paper", paper(a)),
+        Cmd::Bench(a) => ("cosim bench", cosim_launch::bench::main_with(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
