@@ -60,6 +60,15 @@ pub struct RunConfig {
     /// Lockstep timeouts.
     #[serde(default)]
     pub transport: TransportConfig,
+    /// Plant safety: state bounds and the policy for a step without a valid command.
+    #[serde(default)]
+    pub plant: PlantConfig,
+    /// Real-time mode (`--mode realtime`): schedule, deadlines, fault policies, OS knobs.
+    #[serde(default)]
+    pub realtime: RealtimeConfig,
+    /// What is written.
+    #[serde(default)]
+    pub output: OutputConfig,
     /// Where the configuration was read from (not part of the file).
     #[serde(skip)]
     pub source: PathBuf,
@@ -202,6 +211,129 @@ impl Default for TransportConfig {
     }
 }
 
+/// What the plant applies over a step that has no valid command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum MissPolicy {
+    /// Keep the torque applied over the previous step.
+    #[default]
+    Hold,
+    /// Zero torque on every joint.
+    Zero,
+    /// Joint damping τ = −D q̇ (D = `plant.damping`), within the actuator limits.
+    Damp,
+    /// End the run with an error.
+    Stop,
+}
+
+impl MissPolicy {
+    /// Name as written in the configuration.
+    pub fn name(self) -> &'static str {
+        match self {
+            MissPolicy::Hold => "hold",
+            MissPolicy::Zero => "zero",
+            MissPolicy::Damp => "damp",
+            MissPolicy::Stop => "stop",
+        }
+    }
+}
+
+/// `[plant]`: safety rules of the plant.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantConfig {
+    /// A joint speed beyond this ends the run as diverged, rad/s (default 1e4).
+    pub max_joint_velocity: f64,
+    /// A joint angle beyond this ends the run as diverged, rad (default 1e6).
+    pub max_joint_position: f64,
+    /// Torque over a step whose command was rejected (NaN/Inf, wrong dof, wrong step or
+    /// protocol) or, in real-time mode, missed its deadline (default "hold").
+    pub on_miss: MissPolicy,
+    /// D of the "damp" policy, N·m·s/rad (default 5).
+    pub damping: f64,
+}
+
+impl Default for PlantConfig {
+    fn default() -> Self {
+        Self {
+            max_joint_velocity: 1e4,
+            max_joint_position: 1e6,
+            on_miss: MissPolicy::Hold,
+            damping: 5.0,
+        }
+    }
+}
+
+/// How the real-time plant waits for the next period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RtWait {
+    /// Sleep until the deadline (cheapest; wakes late by the timer slack).
+    Sleep,
+    /// Busy-wait until the deadline (punctual; burns a core).
+    Spin,
+    /// Sleep until `spin_margin` before the deadline, then spin.
+    #[default]
+    Hybrid,
+}
+
+/// `[realtime]`: the plant against the wall clock.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeConfig {
+    /// Share of the period the plant waits for the command after publishing the state
+    /// (default 0.5); a later command is counted late and the step uses `plant.on_miss`.
+    pub command_budget: f64,
+    /// Consecutive steps without a valid command after which the controller counts as lost
+    /// (default 20).
+    pub lost_after: u32,
+    /// Torque while the controller is lost (default "damp"; "stop" ends the run).
+    pub on_lost: MissPolicy,
+    /// Waiting strategy for the period (default "hybrid").
+    pub wait: RtWait,
+    /// With `wait = "hybrid"`: spin for this long before each deadline, s (default 2e-4).
+    pub spin_margin: f64,
+    /// Pin the plant's thread to this CPU (warning if not permitted).
+    pub cpu: Option<usize>,
+    /// Run the plant with SCHED_FIFO at this priority, 1..=99 (warning if not permitted).
+    pub fifo_priority: Option<u8>,
+    /// Lock the plant's memory with mlockall (warning if not permitted).
+    pub lock_memory: bool,
+}
+
+impl Default for RealtimeConfig {
+    fn default() -> Self {
+        Self {
+            command_budget: 0.5,
+            lost_after: 20,
+            on_lost: MissPolicy::Damp,
+            wait: RtWait::Hybrid,
+            spin_margin: 2e-4,
+            cpu: None,
+            fifo_priority: None,
+            lock_memory: false,
+        }
+    }
+}
+
+/// `[output]`: what the plant writes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OutputConfig {
+    /// Write every k-th step to log.csv (default 1: every step). The summary always covers
+    /// every step.
+    pub log_every: u64,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        Self { log_every: 1 }
+    }
+}
+
+/// Smallest manipulability sqrt(det(J Jᵀ)) accepted at the start, m².
+pub const MIN_START_MANIPULABILITY: f64 = 1e-6;
+
 /// Tolerance on the initial tip position against p_d(0), m.
 pub const START_TOLERANCE: f64 = 1e-6;
 
@@ -331,12 +463,65 @@ impl RunConfig {
                 return Err(self.invalid("initial.qd", format!("needs {n} finite entries")));
             }
         }
+        let pc = &self.plant;
+        for (name, v) in [
+            ("plant.max_joint_velocity", pc.max_joint_velocity),
+            ("plant.max_joint_position", pc.max_joint_position),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(self.invalid(name, format!("{v} must be finite and > 0")));
+            }
+        }
+        if !(pc.damping.is_finite() && pc.damping >= 0.0) {
+            return Err(self.invalid(
+                "plant.damping",
+                format!("{} must be finite and ≥ 0", pc.damping),
+            ));
+        }
+        let rt = &self.realtime;
+        if !(rt.command_budget > 0.0 && rt.command_budget <= 1.0) {
+            return Err(self.invalid(
+                "realtime.command_budget",
+                format!(
+                    "{} must be in (0, 1] (a share of the period)",
+                    rt.command_budget
+                ),
+            ));
+        }
+        if rt.lost_after == 0 {
+            return Err(self.invalid("realtime.lost_after", "must be ≥ 1"));
+        }
+        if !(rt.spin_margin.is_finite() && rt.spin_margin >= 0.0 && rt.spin_margin <= s.dt) {
+            return Err(self.invalid(
+                "realtime.spin_margin",
+                format!("{} s must be in [0, dt = {}]", rt.spin_margin, s.dt),
+            ));
+        }
+        if let Some(p) = rt.fifo_priority {
+            if !(1..=99).contains(&p) {
+                return Err(
+                    self.invalid("realtime.fifo_priority", format!("{p} must be in 1..=99"))
+                );
+            }
+        }
+        if self.output.log_every == 0 {
+            return Err(self.invalid("output.log_every", "must be ≥ 1"));
+        }
         let q0 = self.initial_q(&model)?;
         // The start must sit on the path: the controller's first error would otherwise be a jump.
         let mut data = crate::dynamics::RobotData::new(&model);
-        let p = crate::dynamics::forward_kinematics(&model, &mut data, &q0);
+        let p = *crate::dynamics::forward_kinematics(&model, &mut data, &q0);
         let pd = self.task.sample(0.0).p;
         let err = ((p.x - pd[0]).powi(2) + (p.y - pd[1]).powi(2)).sqrt();
+        let qd0 = nalgebra::DVector::zeros(n);
+        crate::dynamics::task_kinematics(&model, &mut data, &q0, &qd0);
+        let w = crate::dynamics::manipulability(&model, &mut data, &qd0).unwrap_or(0.0);
+        if w < MIN_START_MANIPULABILITY {
+            return Err(self.invalid(
+                "initial.q",
+                format!("the start configuration is singular (manipulability {w:.3e} < {MIN_START_MANIPULABILITY:e})"),
+            ));
+        }
         if err > START_TOLERANCE {
             return Err(self.invalid(
                 "initial.q",

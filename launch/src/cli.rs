@@ -79,4 +79,7 @@ pub struct RunArgs {
     /// Remove every actuator torque limit (the paper's Fig. 1 setting).
     #[arg(long)]
     pub no_torque_limits: bool,
+    /// Lockstep (deterministic) or real time against the wall clock (two processes only).
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub mode: cosim_plant::cli::Mode,
 }

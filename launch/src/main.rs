@@ -9,6 +9,10 @@ use cosim_launch::supervisor::{self, fresh_run_id, RunSpec};
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if matches!(cli.cmd, Cmd::Run(_) | Cmd::Paper(_)) {
+        // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
+        cosim_plant::cli::install_stop_handler();
+    }
     let (who, result) = match &cli.cmd {
         Cmd::Plant(a) => ("cosim plant", cosim_plant::cli::main_with(a).map(|_| ())),
         Cmd::Controller(a) => (
@@ -44,6 +48,7 @@ fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
         label: format!("{} ({})", controller.name(), a.config.display()),
         no_torque_limits: a.no_torque_limits,
         transport: a.transport,
+        mode: a.mode,
     };
     let s = supervisor::run(&spec).with_context(|| format!("run {run_id}"))?;
     println!(

@@ -91,6 +91,7 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
             label: sc.title.into(),
             no_torque_limits: sc.no_torque_limits,
             transport: args.transport,
+            mode: cosim_plant::cli::Mode::Lockstep,
         };
         let summary = supervisor::run(&spec).with_context(|| format!("scenario {}", sc.name))?;
         summaries.push((sc, summary));

@@ -12,6 +12,8 @@ use cosim_controller::ControllerKind;
 use cosim_plant::output::Summary;
 
 use crate::cli::Transport;
+use cosim_plant::cli::Mode;
+use std::sync::atomic::Ordering;
 
 /// One fully resolved run.
 #[derive(Debug, Clone)]
@@ -30,6 +32,8 @@ pub struct RunSpec {
     pub no_torque_limits: bool,
     /// Transport.
     pub transport: Transport,
+    /// Lockstep or real time.
+    pub mode: Mode,
 }
 
 /// A run id unique to this invocation: process id and wall-clock nanoseconds.
@@ -46,6 +50,9 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     let mut cfg = RunConfig::from_file(&spec.config)?;
     if spec.no_torque_limits {
         cfg.remove_torque_limits();
+    }
+    if spec.mode == Mode::Realtime && spec.transport == Transport::InProcess {
+        bail!("real-time mode needs plant and controller in two processes: drop --transport in-process (or use --mode lockstep)");
     }
     match spec.transport {
         Transport::InProcess => {
@@ -96,6 +103,10 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
         plant_args.push("--no-torque-limits".into());
         ctrl_args.push("--no-torque-limits".into());
     }
+    if spec.mode == Mode::Realtime {
+        plant_args.extend(["--mode".into(), "realtime".into()]);
+    }
+    plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
     let mut children = [
         ("plant", child(&exe, &plant_args)?),
         ("controller", child(&exe, &ctrl_args)?),
@@ -103,6 +114,7 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
     let grace = Duration::from_secs_f64(cfg.transport.step_timeout) + Duration::from_secs(2);
     let mut status: [Option<ExitStatus>; 2] = [None, None];
     let mut first_failure: Option<Instant> = None;
+    let mut interrupted: Option<Instant> = None;
     loop {
         for (i, (_, c)) in children.iter_mut().enumerate() {
             if status[i].is_none() {
@@ -117,7 +129,19 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
         if status.iter().all(Option::is_some) {
             break;
         }
-        if first_failure.is_some_and(|t| t.elapsed() > grace) {
+        if cosim_plant::STOP.load(Ordering::Relaxed) && interrupted.is_none() {
+            // Ctrl-C or SIGTERM: ask the plant to stop (it flushes its outputs and tells the
+            // controller), then the controller; kill whatever is left after the grace period.
+            interrupted = Some(Instant::now());
+            // Only the plant: it stops at its next step and tells the controller, which then
+            // exits by itself (a controller killed first would turn the stop into a fault).
+            if status[0].is_none() {
+                let pid = nix::unistd::Pid::from_raw(children[0].1.id() as i32);
+                let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+            }
+        }
+        let expired = |t: Option<Instant>, limit: Duration| t.is_some_and(|t| t.elapsed() > limit);
+        if expired(first_failure, grace) || expired(interrupted, Duration::from_secs(5)) {
             for (i, (_, c)) in children.iter_mut().enumerate() {
                 if status[i].is_none() {
                     let _ = c.kill();
@@ -134,6 +158,9 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
         .filter(|(_, s)| !s.is_some_and(|s| s.success()))
         .map(|((name, _), s)| format!("{name} ({})", s.map_or("unknown".into(), |s| s.to_string())))
         .collect();
+    if interrupted.is_some() {
+        bail!("interrupted; outputs so far are in {}", spec.out.display());
+    }
     if !failed.is_empty() {
         bail!(
             "run {}: {} failed; outputs so far are in {}",

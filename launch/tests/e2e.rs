@@ -3,111 +3,11 @@
 //!
 //! Every test uses its own run id and output directory, so the tests may run in parallel.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::sync::atomic::{AtomicU32, Ordering};
-use std::time::{Duration, Instant};
+mod common;
 
-const COSIM: &str = env!("CARGO_BIN_EXE_cosim");
+use std::time::Duration;
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn paper_toml() -> PathBuf {
-    workspace().join("configs/paper.toml")
-}
-
-/// A fresh directory and run id for one test.
-fn scratch(name: &str) -> (PathBuf, String) {
-    static N: AtomicU32 = AtomicU32::new(0);
-    let id = format!(
-        "t-{name}-{}-{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    );
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&id);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    (dir, id)
-}
-
-fn cosim(args: &[&str]) -> Output {
-    Command::new(COSIM)
-        .args(args)
-        .stdin(Stdio::null())
-        .output()
-        .expect("cosim runs")
-}
-
-fn spawn(args: &[&str]) -> Child {
-    Command::new(COSIM)
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("cosim starts")
-}
-
-/// Waits for a child at most `limit`; kills it and fails the test if it is still running.
-fn wait_bounded(mut c: Child, limit: Duration) -> (Output, Duration) {
-    let start = Instant::now();
-    loop {
-        if c.try_wait().unwrap().is_some() {
-            return (c.wait_with_output().unwrap(), start.elapsed());
-        }
-        if start.elapsed() > limit {
-            let _ = c.kill();
-            let out = c.wait_with_output().unwrap();
-            panic!(
-                "process still running after {limit:?}; stderr: {}",
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn read(p: &Path) -> Vec<u8> {
-    std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
-}
-
-fn summary(dir: &Path) -> serde_json::Value {
-    serde_json::from_slice(&read(&dir.join("summary.json"))).unwrap()
-}
-
-/// A copy of the paper config with some text replaced, written into `dir`.
-fn config_with(dir: &Path, edits: &[(&str, &str)]) -> PathBuf {
-    let mut text = std::fs::read_to_string(paper_toml()).unwrap();
-    for (from, to) in edits {
-        assert!(text.contains(from), "{from:?} not in paper.toml");
-        text = text.replacen(from, to, 1);
-    }
-    let p = dir.join("config.toml");
-    std::fs::write(&p, text).unwrap();
-    p
-}
-
-fn run_cmd(config: &Path, controller: &str, out: &Path, transport: &str, run_id: &str) -> Output {
-    cosim(&[
-        "run",
-        "--config",
-        config.to_str().unwrap(),
-        "--controller",
-        controller,
-        "--out",
-        out.to_str().unwrap(),
-        "--transport",
-        transport,
-        "--run-id",
-        run_id,
-    ])
-}
+use common::*;
 
 /// The paper's claims, asserted on the outputs of `cosim paper` (two processes per scenario):
 /// the unlimited torque exceeds 200 N·m on joint 1; the reconstruction keeps joint 1 within its
@@ -193,19 +93,6 @@ fn paper_reproduces_the_claims_and_is_deterministic() {
     }
 }
 
-fn assert_logs_equal(a: &Path, b: &Path) {
-    let (x, y) = (read(a), read(b));
-    if x != y {
-        let (xs, ys) = (String::from_utf8_lossy(&x), String::from_utf8_lossy(&y));
-        let first = xs.lines().zip(ys.lines()).position(|(p, q)| p != q);
-        panic!(
-            "{} and {} differ (first differing line {first:?})",
-            a.display(),
-            b.display()
-        );
-    }
-}
-
 /// Two two-process runs of the same configuration give byte-identical logs.
 #[test]
 fn two_process_runs_are_byte_identical() {
@@ -230,22 +117,6 @@ fn two_process_runs_are_byte_identical() {
         .lines()
         .count();
     assert_eq!(lines, 501);
-}
-
-fn plant_args<'a>(id: &'a str, cfg: &'a str, out: &'a str) -> Vec<&'a str> {
-    vec!["plant", "--run", id, "--config", cfg, "--out", out]
-}
-
-fn ctrl_args<'a>(id: &'a str, cfg: &'a str, name: &'a str) -> Vec<&'a str> {
-    vec![
-        "controller",
-        "--run",
-        id,
-        "--config",
-        cfg,
-        "--controller",
-        name,
-    ]
 }
 
 /// Plant and controller started by hand find each other by run id in either order, and the

@@ -1,15 +1,28 @@
 //! Command line of the plant process (`cosim-plant`, also `cosim plant`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
 use cosim_common::config::RunConfig;
 use cosim_common::transport::iox2::Iox2PlantLink;
 use cosim_common::transport::PlantLink;
+use iceoryx2::prelude::ipc;
 
 use crate::output::{RunOutputs, Summary};
-use crate::{run, PlantSpec};
+use crate::realtime::run_realtime;
+use crate::session::{run, PlantSpec, STOP};
+
+/// How the plant paces its steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Mode {
+    /// Wait for the command answering each step (deterministic; the default).
+    #[default]
+    Lockstep,
+    /// Step against the wall clock; late or missing commands get the fallback policies.
+    Realtime,
+}
 
 /// Arguments of the plant process.
 #[derive(Debug, Clone, clap::Args)]
@@ -29,6 +42,13 @@ pub struct PlantArgs {
     /// Remove every actuator torque limit from the configuration (must match the controller).
     #[arg(long)]
     pub no_torque_limits: bool,
+    /// Lockstep (deterministic) or real time against the wall clock.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub mode: Mode,
+    /// Stop when the process with this pid is no longer the parent (set by the launcher, so
+    /// that no plant outlives it).
+    #[arg(long, value_name = "PID", hide = true)]
+    pub exit_with_parent: Option<u32>,
 }
 
 impl PlantArgs {
@@ -41,7 +61,7 @@ impl PlantArgs {
 }
 
 /// Loads the configuration named by the arguments, with limits removed if asked.
-pub fn load_config(path: &std::path::Path, no_torque_limits: bool) -> anyhow::Result<RunConfig> {
+pub fn load_config(path: &Path, no_torque_limits: bool) -> anyhow::Result<RunConfig> {
     let mut cfg = RunConfig::from_file(path)?;
     if no_torque_limits {
         cfg.remove_torque_limits();
@@ -49,21 +69,34 @@ pub fn load_config(path: &std::path::Path, no_torque_limits: bool) -> anyhow::Re
     Ok(cfg)
 }
 
-/// Runs a plant against `link`, writing the outputs to `out`; the outputs are finished (log
-/// flushed, summary written) whether the run succeeds or fails.
+/// Runs a lockstep plant against `link`, writing the outputs to `out`; the outputs are
+/// finished (log flushed, summary written) whether the run succeeds or fails.
 pub fn run_with_outputs(
     run_id: &str,
     cfg: RunConfig,
     label: &str,
-    out: &std::path::Path,
+    out: &Path,
     link: &mut dyn PlantLink,
 ) -> anyhow::Result<Summary> {
-    let model = cfg.model()?;
-    let mut outputs = RunOutputs::create(out, run_id, label, &model, cfg.sim.dt)
-        .with_context(|| format!("cannot create outputs in {}", out.display()))?;
     let spec = PlantSpec::new(run_id, cfg);
+    with_outputs(&spec, label, out, |spec, outputs| {
+        run(spec, link, outputs).map(|_| ())
+    })
+}
+
+/// Creates the outputs, runs `body`, and finishes the outputs whatever happened.
+fn with_outputs(
+    spec: &PlantSpec,
+    label: &str,
+    out: &Path,
+    body: impl FnOnce(&PlantSpec, &mut RunOutputs) -> Result<(), crate::PlantError>,
+) -> anyhow::Result<Summary> {
+    let run_id = &spec.run_id;
+    let model = spec.cfg.model()?;
+    let mut outputs = RunOutputs::create(out, run_id, label, &model, spec.cfg.sim.dt)
+        .with_context(|| format!("cannot create outputs in {}", out.display()))?;
     let start = Instant::now();
-    let result = run(&spec, link, &mut outputs);
+    let result = body(spec, &mut outputs);
     let wall = start.elapsed().as_secs_f64();
     let error = result.as_ref().err().map(|e| match e {
         // Transport errors already name the run.
@@ -82,12 +115,35 @@ pub fn run_with_outputs(
     }
 }
 
+/// Makes SIGINT and SIGTERM stop the plant at its next step, outputs flushed.
+pub fn install_stop_handler() {
+    // A second installation (tests, embedding) is not an error worth reporting.
+    let _ = ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed));
+}
+
 /// Runs the plant process: waits for the controller of run `--run` over iceoryx2, steps the
-/// dynamics in lockstep with it and writes the outputs.
+/// dynamics with it (lockstep or real time) and writes the outputs.
 pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
+    install_stop_handler();
     let cfg = load_config(&args.config, args.no_torque_limits)?;
-    let mut link = Iox2PlantLink::<iceoryx2::prelude::ipc::Service>::open(&args.run)
-        .with_context(|| format!("plant of run {}", args.run))?;
     let label = args.label.clone().unwrap_or_else(|| args.run.clone());
-    run_with_outputs(&args.run, cfg, &label, &args.out_dir(), &mut link)
+    let mut spec = PlantSpec::new(&args.run, cfg);
+    spec.parent = args.exit_with_parent;
+    let run_id = args.run.clone();
+    let open =
+        || Iox2PlantLink::<ipc::Service>::open(&run_id).map(|l| Box::new(l) as Box<dyn PlantLink>);
+    match args.mode {
+        Mode::Lockstep => {
+            let mut link = open().with_context(|| format!("plant of run {}", args.run))?;
+            with_outputs(&spec, &label, &args.out_dir(), |spec, outputs| {
+                run(spec, link.as_mut(), outputs).map(|_| ())
+            })
+        }
+        Mode::Realtime => {
+            let mut open = open;
+            with_outputs(&spec, &label, &args.out_dir(), |spec, outputs| {
+                run_realtime(spec, &mut open, outputs).map(|_| ())
+            })
+        }
+    }
 }

@@ -868,6 +868,93 @@ fn draw_legend(area: &Area, legend: &Legend, top: i32) -> DrawResult {
     Ok(())
 }
 
+/// Histograms of real-time timing figures on logarithmic axes (time 0.1 µs … 1 s, count),
+/// one outlined series per entry, median and p99 marked in the legend. PNG at `path`,
+/// 900×500 px.
+pub fn plot_latency(
+    path: &Path,
+    title: &str,
+    series: &[(&str, &crate::output::Histogram)],
+) -> Result<(), FigureError> {
+    let draw_error = |reason: String| FigureError::Draw {
+        path: path.display().to_string(),
+        reason,
+    };
+    if series.iter().all(|(_, h)| h.count() == 0) {
+        return Err(FigureError::Empty);
+    }
+    font()?;
+    // Rebin onto 20 logarithmic bins per decade.
+    let (lo, hi, per_decade) = (1e-7f64, 1.0f64, 20.0f64);
+    let nbins = ((hi / lo).log10() * per_decade) as usize;
+    let edge = |i: usize| lo * 10f64.powf(i as f64 / per_decade);
+    let rebinned: Vec<Vec<u64>> = series
+        .iter()
+        .map(|(_, h)| {
+            let mut out = vec![0u64; nbins];
+            for (x, w, c) in h.bins() {
+                let mid = (x + 0.5 * w).max(lo);
+                let i = (((mid / lo).log10() * per_decade) as usize).min(nbins - 1);
+                out[i] += c;
+            }
+            out
+        })
+        .collect();
+    let ymax = rebinned.iter().flatten().copied().max().unwrap_or(1).max(1) as f64 * 2.0;
+    let draw = || -> DrawResult {
+        let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, (FONT_FAMILY, 18).into_font())
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d((lo..hi).log_scale(), (0.5f64..ymax).log_scale())?;
+        chart
+            .configure_mesh()
+            .x_desc("time [s]")
+            .y_desc("steps")
+            .label_style((FONT_FAMILY, 13).into_font())
+            .axis_desc_style((FONT_FAMILY, 14).into_font())
+            .x_label_formatter(&|x| format!("{x:.0e}"))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()?;
+        for (si, ((name, h), bins)) in series.iter().zip(&rebinned).enumerate() {
+            let c = color(si);
+            let mut points = Vec::new();
+            for (i, &count) in bins.iter().enumerate() {
+                let y = (count as f64).max(0.5);
+                points.push((edge(i), y));
+                points.push((edge(i + 1), y));
+            }
+            let s = h.stats();
+            let label = format!(
+                "{name}: median {:.1} µs, p99 {:.1} µs, max {:.1} µs",
+                s.median * 1e6,
+                s.p99 * 1e6,
+                s.max * 1e6
+            );
+            chart
+                .draw_series(LineSeries::new(points, c.stroke_width(2)))?
+                .label(label)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .label_font((FONT_FAMILY, 13).into_font())
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()?;
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| draw_error(e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,19 +11,17 @@
 pub mod cli;
 pub mod figures;
 pub mod output;
+pub mod realtime;
+pub mod session;
 
-use std::time::{Duration, Instant};
-
-use cosim_common::config::RunConfig;
+use cosim_common::config::{MissPolicy, RunConfig};
 use cosim_common::dynamics::{
     forward_dynamics, null_basis, task_kinematics, DynamicsError, RobotData,
 };
 use cosim_common::model::RobotModel;
-use cosim_common::msg::{HandshakeMismatch, Header, JointCommand, MsgKind, PlantState, MAX_DOF};
-use cosim_common::transport::{PlantLink, TransportError};
+use cosim_common::msg::{HandshakeMismatch, Header, MsgKind, PlantState, MAX_DOF};
+use cosim_common::transport::TransportError;
 use nalgebra::DVector;
-
-use output::{Recorder, StepRecord};
 
 /// Why a plant run stopped early.
 #[derive(Debug, thiserror::Error)]
@@ -68,6 +66,37 @@ pub enum PlantError {
         step: u64,
         /// What failed.
         source: DynamicsError,
+    },
+    /// A step had no valid command and the policy is `stop`.
+    #[error("step {step}: no valid command ({reason}) and the policy is \"stop\"")]
+    Missed {
+        /// Step.
+        step: u64,
+        /// Why.
+        reason: String,
+    },
+    /// The controller was lost in real-time mode and the policy is `stop`, or it was still
+    /// lost when the run ended.
+    #[error("step {step}: the controller is lost ({detail})")]
+    ControllerLost {
+        /// Step at which it was declared lost.
+        step: u64,
+        /// What happened.
+        detail: String,
+    },
+    /// SIGINT/SIGTERM asked the plant to stop.
+    #[error("interrupted at step {step}")]
+    Interrupted {
+        /// Step.
+        step: u64,
+    },
+    /// The launcher that started this plant is gone.
+    #[error("step {step}: the parent process {parent} is gone; stopping")]
+    Orphaned {
+        /// Step.
+        step: u64,
+        /// Its pid.
+        parent: u32,
     },
     /// Writing the outputs failed.
     #[error("writing outputs: {0}")]
@@ -138,6 +167,8 @@ pub struct Plant {
     step: u64,
     dt_ns: u64,
     substeps: u32,
+    max_q: f64,
+    max_qd: f64,
 }
 
 impl Plant {
@@ -160,8 +191,18 @@ impl Plant {
             step: 0,
             dt_ns,
             substeps: substeps.max(1),
+            max_q: f64::INFINITY,
+            max_qd: f64::INFINITY,
             model,
         }
+    }
+
+    /// Sets the state bounds beyond which [`Plant::advance`] reports divergence.
+    #[must_use]
+    pub fn with_bounds(mut self, max_q: f64, max_qd: f64) -> Self {
+        self.max_q = max_q;
+        self.max_qd = max_qd;
+        self
     }
 
     /// The plant of a configuration (initial state computed from its rule).
@@ -169,7 +210,8 @@ impl Plant {
         let model = cfg.model()?;
         let q0 = cfg.initial_q(&model)?;
         let qd0 = cfg.initial_qd(&model);
-        Ok(Self::new(model, q0, qd0, cfg.dt_ns(), cfg.sim.substeps))
+        Ok(Self::new(model, q0, qd0, cfg.dt_ns(), cfg.sim.substeps)
+            .with_bounds(cfg.plant.max_joint_position, cfg.plant.max_joint_velocity))
     }
 
     /// The model.
@@ -227,16 +269,38 @@ impl Plant {
                 )
                 .map_err(|source| PlantError::Dynamics { step, source })?;
         }
-        if let Some(i) =
-            (0..self.q.len()).find(|&i| !(self.q[i].is_finite() && self.qd[i].is_finite()))
+        // NaN fails both comparisons, so it is caught here too.
+        if let Some(i) = (0..self.q.len())
+            .find(|&i| !(self.q[i].abs() <= self.max_q && self.qd[i].abs() <= self.max_qd))
         {
             return Err(PlantError::Diverged {
                 step,
-                reason: format!("joint {} q = {}, qd = {}", i + 1, self.q[i], self.qd[i]),
+                reason: format!(
+                    "joint {}: q = {} rad, qd = {} rad/s (bounds {} rad, {} rad/s)",
+                    i + 1,
+                    self.q[i],
+                    self.qd[i],
+                    self.max_q,
+                    self.max_qd
+                ),
             });
         }
         self.step += 1;
         Ok(at_limit)
+    }
+
+    /// Writes the torque of a fallback `policy` into `out` (n entries): the previous applied
+    /// torque (`hold`), zero, or −D q̇ (`damp`). `stop` is handled by the caller.
+    pub fn fallback_torque(&self, policy: MissPolicy, damping: f64, out: &mut [f64]) {
+        match policy {
+            MissPolicy::Hold => out.copy_from_slice(self.tau.as_slice()),
+            MissPolicy::Zero | MissPolicy::Stop => out.fill(0.0),
+            MissPolicy::Damp => {
+                for (o, v) in out.iter_mut().zip(self.qd.iter()) {
+                    *o = -damping * v;
+                }
+            }
+        }
     }
 
     /// Torque the actuators applied during the last step (after limits), N·m.
@@ -269,147 +333,7 @@ impl Plant {
     }
 }
 
-/// Everything a plant run needs besides the link and the recorder.
-#[derive(Debug, Clone)]
-pub struct PlantSpec {
-    /// Run id (for messages).
-    pub run_id: String,
-    /// Configuration (limits already removed if asked).
-    pub cfg: RunConfig,
-    /// Wait for the controller to appear.
-    pub connect_timeout: Duration,
-    /// Wait for each command.
-    pub step_timeout: Duration,
-}
-
-impl PlantSpec {
-    /// A spec with the timeouts of the configuration.
-    pub fn new(run_id: impl Into<String>, cfg: RunConfig) -> Self {
-        Self {
-            run_id: run_id.into(),
-            connect_timeout: Duration::from_secs_f64(cfg.transport.connect_timeout),
-            step_timeout: Duration::from_secs_f64(cfg.transport.step_timeout),
-            cfg,
-        }
-    }
-}
-
-/// Counts of a finished run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct RunStats {
-    /// Control steps integrated.
-    pub steps: u64,
-    /// Stale commands (answering an earlier step) that were skipped.
-    pub stale_commands: u64,
-}
-
-/// Runs the plant side of a lockstep run: handshake, then for every step publish the state,
-/// wait for the command answering it, record, integrate; finally tell the controller the run
-/// ended. Every recorded step stays recorded when the run fails; the caller finishes the
-/// recorder either way.
-pub fn run(
-    spec: &PlantSpec,
-    link: &mut dyn PlantLink,
-    rec: &mut dyn Recorder,
-) -> Result<RunStats, PlantError> {
-    let mut plant = Plant::from_config(&spec.cfg).map_err(|e| PlantError::BadCommand {
-        step: 0,
-        reason: e.to_string(),
-    })?;
-    let model = plant.model().clone();
-    let n = model.dof();
-    let hello = Header::for_run(&model, spec.cfg.dt_ns());
-    let transport = |step| move |source| PlantError::Transport { step, source };
-    let peer = link
-        .connect(&hello, Instant::now() + spec.connect_timeout)
-        .map_err(transport(0))?;
-    if peer.msg_kind() == Some(MsgKind::Abort) {
-        return Err(PlantError::ControllerAborted { step: 0 });
-    }
-    if let Err(e) = hello.check_peer(&peer, "plant", "controller") {
-        let _ = link.send_state(&PlantState::zeroed(Header::with(&hello, MsgKind::Abort, 0)));
-        return Err(e.into());
-    }
-    let steps = spec.cfg.steps();
-    let mut stats = RunStats {
-        steps: 0,
-        stale_commands: 0,
-    };
-    let mut record = StepRecord::new(n, model.redundancy());
-    let result = (|| {
-        for k in 0..steps {
-            let state = plant.observe(&hello);
-            link.send_state(&state).map_err(transport(k))?;
-            let cmd = loop {
-                let cmd = link
-                    .recv_command(Instant::now() + spec.step_timeout)
-                    .map_err(transport(k))?;
-                match validate(&cmd, k, n)? {
-                    Some(cmd) => break cmd,
-                    None => {
-                        stats.stale_commands +=
-                            u64::from(cmd.header.msg_kind() == Some(MsgKind::Step))
-                    }
-                }
-            };
-            let (p, v, vnull) = plant.task_state();
-            record.fill(k, plant.time(), &state, &cmd, p, v, &vnull);
-            let at_limit = plant.advance(&cmd.tau[..n])?;
-            record.set_applied(plant.applied_torque(), at_limit);
-            rec.record(&record)?;
-            stats.steps = k + 1;
-        }
-        Ok::<(), PlantError>(())
-    })();
-    let end_kind = if result.is_ok() {
-        MsgKind::End
-    } else {
-        MsgKind::Abort
-    };
-    let _ = link.send_state(&PlantState::zeroed(Header::with(
-        &hello,
-        end_kind,
-        plant.step(),
-    )));
-    result.map(|()| stats)
-}
-
-/// Accepts the command answering step `k`; `Ok(None)` skips a stale one (a repeated handshake
-/// reply or a command for an earlier step).
-fn validate(cmd: &JointCommand, k: u64, n: usize) -> Result<Option<JointCommand>, PlantError> {
-    let bad = |reason: String| PlantError::BadCommand { step: k, reason };
-    match cmd.header.msg_kind() {
-        Some(MsgKind::Step) => {}
-        Some(MsgKind::Hello) => return Ok(None),
-        Some(MsgKind::Abort) => {
-            return Err(PlantError::ControllerAborted {
-                step: cmd.header.step,
-            })
-        }
-        Some(MsgKind::End) => return Err(bad("unexpected End from the controller".into())),
-        None => return Err(bad(format!("unknown message kind {}", cmd.header.kind))),
-    }
-    if cmd.header.step < k {
-        return Ok(None);
-    }
-    if cmd.header.step > k {
-        return Err(bad(format!(
-            "answers step {} but step {k} is pending",
-            cmd.header.step
-        )));
-    }
-    if cmd.header.dof as usize != n {
-        return Err(bad(format!("dof {} but the model has {n}", cmd.header.dof)));
-    }
-    if let Some(i) = (0..n).find(|&i| !cmd.tau[i].is_finite()) {
-        return Err(bad(format!(
-            "non-finite torque {} on joint {}",
-            cmd.tau[i],
-            i + 1
-        )));
-    }
-    Ok(Some(*cmd))
-}
+pub use session::{classify, run, PlantSpec, Rejection, RunStats, Verdict, STOP};
 
 #[cfg(test)]
 mod tests {

@@ -106,18 +106,230 @@ impl StepRecord {
     }
 }
 
+/// Something that happened during a run besides the regular step.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event<'a> {
+    /// A command was rejected (see [`crate::classify`]).
+    Rejected {
+        /// Pending step.
+        step: u64,
+        /// Why.
+        reason: crate::Rejection,
+        /// Details.
+        detail: &'a str,
+    },
+    /// A command for an earlier step arrived (duplicate or late) and was skipped.
+    Stale {
+        /// Pending step.
+        step: u64,
+        /// The step it answered.
+        answered: u64,
+    },
+    /// No command arrived within the real-time budget.
+    Missed {
+        /// Step.
+        step: u64,
+    },
+    /// The step was integrated with a fallback torque.
+    Fallback {
+        /// Step.
+        step: u64,
+        /// The policy used.
+        policy: cosim_common::config::MissPolicy,
+    },
+    /// The controller counts as lost from this step on.
+    ControllerLost {
+        /// Step.
+        step: u64,
+        /// How it was noticed.
+        detail: &'a str,
+    },
+    /// A controller (re)connected; its commands are applied from this step on.
+    ControllerBack {
+        /// Step.
+        step: u64,
+    },
+    /// A warning (e.g. a real-time knob that could not be applied).
+    Warning(&'a str),
+}
+
+/// Wall-clock timing of one real-time step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timing {
+    /// Step.
+    pub step: u64,
+    /// How late the step started against its deadline start + k·dt, s.
+    pub lateness: f64,
+    /// State published → its command received, s (NaN when none arrived in time).
+    pub latency: f64,
+    /// Work of the step from its start to the end of integration and recording, s.
+    pub busy: f64,
+}
+
 /// Receives every step of a run.
 pub trait Recorder {
-    /// Records one step.
-    fn record(&mut self, rec: &StepRecord) -> std::io::Result<()>;
+    /// Records one step; `write_row` says whether it goes to the log (see `output.log_every`);
+    /// summaries count every step either way.
+    fn record(&mut self, rec: &StepRecord, write_row: bool) -> std::io::Result<()>;
+    /// Records an event.
+    fn event(&mut self, _event: &Event<'_>) -> std::io::Result<()> {
+        Ok(())
+    }
+    /// Records the timing of a real-time step.
+    fn timing(&mut self, _timing: &Timing) -> std::io::Result<()> {
+        Ok(())
+    }
 }
 
 /// Keeps the records in memory (tests).
 impl Recorder for Vec<StepRecord> {
-    fn record(&mut self, rec: &StepRecord) -> std::io::Result<()> {
+    fn record(&mut self, rec: &StepRecord, _write_row: bool) -> std::io::Result<()> {
         self.push(rec.clone());
         Ok(())
     }
+}
+
+/// A latency histogram of constant size: 0.1 µs bins up to 10 ms, then 10 µs bins up to 1 s,
+/// and the maximum kept exactly. Quantiles are exact to the bin width.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Histogram {
+    fine: Vec<u64>,
+    coarse: Vec<u64>,
+    over: u64,
+    count: u64,
+    max: f64,
+}
+
+const FINE_BIN: f64 = 1e-7;
+const FINE_BINS: usize = 100_000;
+const COARSE_BIN: f64 = 1e-5;
+const COARSE_BINS: usize = 100_000;
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Self {
+            fine: vec![0; FINE_BINS],
+            coarse: vec![0; COARSE_BINS],
+            over: 0,
+            count: 0,
+            max: 0.0,
+        }
+    }
+}
+
+impl Histogram {
+    /// Adds a duration in seconds (negative values count as 0; NaN is ignored).
+    pub fn add(&mut self, x: f64) {
+        if x.is_nan() {
+            return;
+        }
+        let x = x.max(0.0);
+        self.count += 1;
+        self.max = self.max.max(x);
+        let i = (x / FINE_BIN) as usize;
+        if i < FINE_BINS {
+            self.fine[i] += 1;
+            return;
+        }
+        let j = (x / COARSE_BIN) as usize;
+        if j < COARSE_BINS {
+            self.coarse[j] += 1;
+        } else {
+            self.over += 1;
+        }
+    }
+
+    /// Number of samples.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// The q-quantile (0 ≤ q ≤ 1), s: the upper edge of the bin holding it (the maximum for
+    /// q = 1); 0 when empty.
+    pub fn quantile(&self, q: f64) -> f64 {
+        if self.count == 0 {
+            return 0.0;
+        }
+        if q >= 1.0 {
+            return self.max;
+        }
+        let rank = ((q * self.count as f64).ceil() as u64).max(1);
+        let mut seen = 0;
+        for (i, c) in self.fine.iter().enumerate() {
+            seen += c;
+            if seen >= rank {
+                return ((i + 1) as f64 * FINE_BIN).min(self.max);
+            }
+        }
+        for (j, c) in self.coarse.iter().enumerate() {
+            seen += c;
+            if seen >= rank {
+                return ((j + 1) as f64 * COARSE_BIN).min(self.max);
+            }
+        }
+        self.max
+    }
+
+    /// Median, p99, p99.9 and maximum, s.
+    pub fn stats(&self) -> QuantileStats {
+        QuantileStats {
+            count: self.count,
+            median: self.quantile(0.5),
+            p99: self.quantile(0.99),
+            p999: self.quantile(0.999),
+            max: self.max,
+        }
+    }
+
+    /// Non-empty bins as (lower edge s, width s, count), for plotting.
+    pub fn bins(&self) -> Vec<(f64, f64, u64)> {
+        let mut out: Vec<(f64, f64, u64)> = Vec::new();
+        for (i, &c) in self.fine.iter().enumerate() {
+            if c > 0 {
+                out.push((i as f64 * FINE_BIN, FINE_BIN, c));
+            }
+        }
+        for (j, &c) in self.coarse.iter().enumerate() {
+            if c > 0 {
+                out.push((j as f64 * COARSE_BIN, COARSE_BIN, c));
+            }
+        }
+        out
+    }
+}
+
+/// Quantiles of a timing figure, s.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct QuantileStats {
+    /// Samples.
+    pub count: u64,
+    /// Median.
+    pub median: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// 99.9th percentile.
+    pub p999: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+/// Real-time figures of a run, in `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct RealtimeSummary {
+    /// Controller latency (state published → command received), s.
+    pub latency: QuantileStats,
+    /// Lateness of each step's start against its absolute deadline, s.
+    pub lateness: QuantileStats,
+    /// Work per step, s.
+    pub busy: QuantileStats,
+    /// Steps without a command in time.
+    pub missed_steps: u64,
+    /// Commands that arrived after their step's budget.
+    pub late_commands: u64,
+    /// Steps at which the controller was declared lost.
+    pub controller_lost_at: Vec<u64>,
+    /// Steps at which a controller (re)connected after being lost.
+    pub controller_back_at: Vec<u64>,
 }
 
 /// The `log.csv` column names for n joints and r null coordinates.
@@ -164,8 +376,30 @@ pub struct Summary {
     pub velocity_error: ErrorStats,
     /// Null velocity error |q̇_null,d − q̇_null|, rad/s.
     pub null_velocity_error: ErrorStats,
+    /// Rejected commands by reason (see docs/robustness.md).
+    pub rejected: std::collections::BTreeMap<String, u64>,
+    /// Commands for an earlier step that were skipped.
+    pub stale_commands: u64,
+    /// Steps integrated with a fallback torque instead of a valid command.
+    pub fallback_steps: u64,
+    /// Real-time figures (`--mode realtime` only).
+    pub realtime: Option<RealtimeSummary>,
+    /// Resident memory of the plant process at the first and the last step, KiB (Linux).
+    pub rss_kib: [u64; 2],
     /// Wall-clock duration of the run, s (not deterministic; not in the log).
     pub wall_time_s: f64,
+}
+
+/// Resident set size of this process, KiB (0 where /proc is not available).
+pub fn rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
+        })
+        .unwrap_or(0)
 }
 
 /// RMS and maximum of an error norm over the run.
@@ -179,21 +413,27 @@ pub struct ErrorStats {
 
 #[derive(Debug, Clone, Default)]
 struct ErrAcc {
+    n: u64,
     sum_sq: f64,
     max: f64,
 }
 
 impl ErrAcc {
+    /// Adds a sample; NaN (a step without a valid command has no desired motion) is skipped.
     fn add(&mut self, e: f64) {
+        if e.is_nan() {
+            return;
+        }
+        self.n += 1;
         self.sum_sq += e * e;
         self.max = self.max.max(e);
     }
-    fn stats(&self, n: u64) -> ErrorStats {
+    fn stats(&self) -> ErrorStats {
         ErrorStats {
-            rms: if n == 0 {
+            rms: if self.n == 0 {
                 0.0
             } else {
-                (self.sum_sq / n as f64).sqrt()
+                (self.sum_sq / self.n as f64).sqrt()
             },
             max: self.max,
         }
@@ -228,6 +468,24 @@ pub struct RunOutputs {
     vel: ErrAcc,
     null: ErrAcc,
     line: String,
+    events: Option<BufWriter<File>>,
+    timing: Option<BufWriter<File>>,
+    rejected: std::collections::BTreeMap<String, u64>,
+    stale: u64,
+    fallback: u64,
+    realtime: Option<RealtimeAcc>,
+    rss_start: u64,
+}
+
+/// Accumulators of the real-time figures.
+#[derive(Debug, Default)]
+struct RealtimeAcc {
+    latency: Histogram,
+    lateness: Histogram,
+    busy: Histogram,
+    missed: u64,
+    lost_at: Vec<u64>,
+    back_at: Vec<u64>,
 }
 
 impl RunOutputs {
@@ -269,7 +527,26 @@ impl RunOutputs {
             vel: ErrAcc::default(),
             null: ErrAcc::default(),
             line: String::with_capacity(1024),
+            events: None,
+            timing: None,
+            rejected: Default::default(),
+            stale: 0,
+            fallback: 0,
+            realtime: None,
+            rss_start: 0,
         })
+    }
+
+    fn open_side_file(&self, name: &str, header: Option<&str>) -> std::io::Result<BufWriter<File>> {
+        let path = self.dir.join(name);
+        let mut w = BufWriter::new(
+            File::create(&path)
+                .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?,
+        );
+        if let Some(h) = header {
+            writeln!(w, "{h}")?;
+        }
+        Ok(w)
     }
 
     /// Output directory.
@@ -286,6 +563,19 @@ impl RunOutputs {
         wall_time_s: f64,
     ) -> std::io::Result<(Summary, Option<String>)> {
         self.log.flush()?;
+        for w in [&mut self.events, &mut self.timing].into_iter().flatten() {
+            w.flush()?;
+        }
+        let realtime = self.realtime.as_ref().map(|a| RealtimeSummary {
+            latency: a.latency.stats(),
+            lateness: a.lateness.stats(),
+            busy: a.busy.stats(),
+            missed_steps: a.missed,
+            // In real time a command for an earlier step is one that came too late.
+            late_commands: self.stale,
+            controller_lost_at: a.lost_at.clone(),
+            controller_back_at: a.back_at.clone(),
+        });
         let summary = Summary {
             run: self.run.clone(),
             label: self.label.clone(),
@@ -307,9 +597,14 @@ impl RunOutputs {
                     }
                 })
                 .collect(),
-            position_error: self.pos.stats(self.steps),
-            velocity_error: self.vel.stats(self.steps),
-            null_velocity_error: self.null.stats(self.steps),
+            position_error: self.pos.stats(),
+            velocity_error: self.vel.stats(),
+            null_velocity_error: self.null.stats(),
+            rejected: self.rejected.clone(),
+            stale_commands: self.stale,
+            fallback_steps: self.fallback,
+            realtime,
+            rss_kib: [self.rss_start, rss_kib()],
             wall_time_s,
         };
         let json = serde_json::to_string_pretty(&summary).map_err(std::io::Error::other)?;
@@ -323,35 +618,56 @@ impl RunOutputs {
         } else {
             Some("no step recorded".into())
         };
+        let fig_err = match (&self.realtime, fig_err) {
+            (Some(a), e) => {
+                let hist = crate::figures::plot_latency(
+                    &self.dir.join("latency.png"),
+                    &format!("{}: controller latency and step lateness", self.label),
+                    &[
+                        ("controller latency", &a.latency),
+                        ("step lateness", &a.lateness),
+                    ],
+                );
+                e.or(hist.err().map(|e| e.to_string()))
+            }
+            (None, e) => e,
+        };
         Ok((summary, fig_err))
     }
 }
 
 impl Recorder for RunOutputs {
-    fn record(&mut self, rec: &StepRecord) -> std::io::Result<()> {
+    fn record(&mut self, rec: &StepRecord, write_row: bool) -> std::io::Result<()> {
         use std::fmt::Write as _;
         let (n, r) = (self.n, self.r);
-        let l = &mut self.line;
-        l.clear();
-        // f64 Display prints the shortest text that parses back to the same number.
-        let _ = write!(l, "{},{}", rec.step, rec.t);
-        for arr in [&rec.q, &rec.qd, &rec.tau_raw, &rec.tau_cmd, &rec.tau] {
-            for x in &arr[..n] {
+        if self.steps == 0 {
+            self.rss_start = rss_kib();
+        }
+        if write_row {
+            let l = &mut self.line;
+            l.clear();
+            // f64 Display prints the shortest text that parses back to the same number.
+            let _ = write!(l, "{},{}", rec.step, rec.t);
+            for arr in [&rec.q, &rec.qd, &rec.tau_raw, &rec.tau_cmd, &rec.tau] {
+                for x in &arr[..n] {
+                    let _ = write!(l, ",{x}");
+                }
+            }
+            for x in rec.p.iter().chain(&rec.p_d).chain(&rec.v).chain(&rec.v_d) {
                 let _ = write!(l, ",{x}");
             }
+            for x in rec.vnull[..r].iter().chain(&rec.vnull_d[..r]) {
+                let _ = write!(l, ",{x}");
+            }
+            let _ = write!(l, ",{}", rec.saturated);
+            writeln!(self.log, "{l}")?;
         }
-        for x in rec.p.iter().chain(&rec.p_d).chain(&rec.v).chain(&rec.v_d) {
-            let _ = write!(l, ",{x}");
-        }
-        for x in rec.vnull[..r].iter().chain(&rec.vnull_d[..r]) {
-            let _ = write!(l, ",{x}");
-        }
-        let _ = write!(l, ",{}", rec.saturated);
-        writeln!(self.log, "{l}")?;
         self.steps += 1;
         for i in 0..n {
             self.peak[i] = self.peak[i].max(rec.tau[i].abs());
-            self.peak_raw[i] = self.peak_raw[i].max(rec.tau_raw[i].abs());
+            if rec.tau_raw[i].is_finite() {
+                self.peak_raw[i] = self.peak_raw[i].max(rec.tau_raw[i].abs());
+            }
             if rec.saturated & (1 << i) != 0 {
                 self.sat_count[i] += 1;
             }
@@ -359,6 +675,79 @@ impl Recorder for RunOutputs {
         self.pos.add(norm(&rec.p, &rec.p_d));
         self.vel.add(norm(&rec.v, &rec.v_d));
         self.null.add(norm(&rec.vnull[..r], &rec.vnull_d[..r]));
+        Ok(())
+    }
+
+    fn event(&mut self, event: &Event<'_>) -> std::io::Result<()> {
+        let text = match event {
+            Event::Rejected {
+                step,
+                reason,
+                detail,
+            } => {
+                *self.rejected.entry(reason.name().into()).or_default() += 1;
+                format!(
+                    "step {step}: rejected command ({}): {detail}",
+                    reason.name()
+                )
+            }
+            Event::Stale { step, answered } => {
+                self.stale += 1;
+                format!("step {step}: skipped a command for step {answered}")
+            }
+            Event::Missed { step } => {
+                self.realtime.get_or_insert_with(Default::default).missed += 1;
+                format!("step {step}: no command within the budget")
+            }
+            Event::Fallback { step, policy } => {
+                self.fallback += 1;
+                format!("step {step}: fallback torque \"{}\"", policy.name())
+            }
+            Event::ControllerLost { step, detail } => {
+                self.realtime
+                    .get_or_insert_with(Default::default)
+                    .lost_at
+                    .push(*step);
+                format!("step {step}: controller lost ({detail})")
+            }
+            Event::ControllerBack { step } => {
+                self.realtime
+                    .get_or_insert_with(Default::default)
+                    .back_at
+                    .push(*step);
+                format!("step {step}: controller connected; its commands apply again")
+            }
+            Event::Warning(w) => format!("warning: {w}"),
+        };
+        if self.events.is_none() {
+            self.events = Some(self.open_side_file("events.log", None)?);
+        }
+        if let Some(w) = self.events.as_mut() {
+            writeln!(w, "{text}")?;
+        }
+        Ok(())
+    }
+
+    fn timing(&mut self, t: &Timing) -> std::io::Result<()> {
+        if self.timing.is_none() {
+            self.timing = Some(
+                self.open_side_file("timing.csv", Some("step,lateness_us,latency_us,busy_us"))?,
+            );
+        }
+        let a = self.realtime.get_or_insert_with(Default::default);
+        a.latency.add(t.latency);
+        a.lateness.add(t.lateness);
+        a.busy.add(t.busy);
+        if let Some(w) = self.timing.as_mut() {
+            writeln!(
+                w,
+                "{},{},{},{}",
+                t.step,
+                t.lateness * 1e6,
+                t.latency * 1e6,
+                t.busy * 1e6
+            )?;
+        }
         Ok(())
     }
 }

@@ -1,0 +1,417 @@
+//! Fault handling with real processes: real-time mode with a controller that is killed,
+//! restarted, or misbehaves; signals to the launcher; a launcher that dies; many runs at once.
+
+mod common;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::*;
+use cosim_common::msg::{Header, JointCommand, MsgKind, PROTOCOL_VERSION};
+use cosim_common::transport::iox2::Iox2ControllerLink;
+use cosim_common::transport::ControllerLink;
+use iceoryx2::prelude::ipc;
+
+/// The paper arm holding its start point (so a resumed controller starts with no error),
+/// for `seconds` of simulated time.
+fn hold_config(dir: &Path, seconds: f64) -> std::path::PathBuf {
+    config_with(
+        dir,
+        &[
+            ("duration = 2.0      # s, a", &format!("duration = {seconds:?}      # s, a")),
+            (
+                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
+                "type = \"hold\"\npoint = [0.5, 0.0]",
+            ),
+        ],
+    )
+}
+
+fn events(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("events.log")).unwrap_or_default()
+}
+
+/// Steps named in events.log lines that contain `what`.
+fn event_steps(dir: &Path, what: &str) -> Vec<u64> {
+    events(dir)
+        .lines()
+        .filter(|l| l.contains(what))
+        .filter_map(|l| l.strip_prefix("step ")?.split(':').next()?.parse().ok())
+        .collect()
+}
+
+fn log_rows(dir: &Path) -> usize {
+    String::from_utf8(read(&dir.join("log.csv")))
+        .unwrap()
+        .lines()
+        .count()
+        - 1
+}
+
+#[test]
+fn realtime_run_records_timing_and_tracks_like_lockstep() {
+    let (dir, id) = scratch("rt");
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 0.5      # s, a")],
+    );
+    let out = dir.join("out");
+    let o = cosim(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--mode",
+        "realtime",
+        "--out",
+        out.to_str().unwrap(),
+        "--run-id",
+        &id,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = summary(&out);
+    let rt = &s["realtime"];
+    assert_eq!(
+        rt["latency"]["count"].as_u64().unwrap() + rt["missed_steps"].as_u64().unwrap(),
+        500
+    );
+    assert!(rt["latency"]["median"].as_f64().unwrap() > 0.0);
+    assert!(rt["lateness"]["max"].as_f64().unwrap() >= rt["lateness"]["median"].as_f64().unwrap());
+    assert_eq!(log_rows(&out), 500);
+    let timing = String::from_utf8(read(&out.join("timing.csv"))).unwrap();
+    assert_eq!(timing.lines().count(), 501);
+    assert!(out.join("latency.png").is_file());
+    // Real time on a quiet machine tracks as well as lockstep does.
+    let lock = dir.join("lock");
+    let o = cosim(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--transport",
+        "in-process",
+        "--out",
+        lock.to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    let v = |d: &Path| summary(d)["velocity_error"]["rms"].as_f64().unwrap();
+    if rt["missed_steps"] == 0 {
+        assert!(
+            (v(&out) - v(&lock)).abs() <= 1e-9 * v(&lock).max(1.0),
+            "{} vs {}",
+            v(&out),
+            v(&lock)
+        );
+    }
+}
+
+/// SIGKILL of the controller in real-time mode: the plant keeps stepping and logging, applies
+/// the fallback torque from the first step without a command, declares the controller lost
+/// within `lost_after` steps (20) of it, applies the safe "damp" torque from then on, and exits
+/// non-zero at the end of the run with every step recorded.
+#[test]
+fn realtime_plant_survives_a_killed_controller() {
+    let (dir, id) = scratch("rtkill");
+    let cfg = hold_config(&dir, 2.0);
+    let cfgs = cfg.to_str().unwrap();
+    let out = dir.join("out");
+    let mut pargs = plant_args(&id, cfgs, out.to_str().unwrap());
+    pargs.extend(["--mode", "realtime"]);
+    let plant = spawn(&pargs);
+    let mut ctrl = spawn(&ctrl_args(&id, cfgs, "reconstruct"));
+    std::thread::sleep(Duration::from_millis(700));
+    ctrl.kill().unwrap();
+    let _ = ctrl.wait();
+    let (o, _) = wait_bounded(plant, Duration::from_secs(30));
+    assert!(!o.status.success(), "a run that lost its controller fails");
+    assert!(stderr(&o).contains("controller is lost"), "{}", stderr(&o));
+    assert_eq!(log_rows(&out), 2000, "the plant kept logging every step");
+    let s = summary(&out);
+    assert_eq!(s["status"], "failed");
+    let lost = event_steps(&out, "controller lost");
+    assert_eq!(lost.len(), 1, "{}", events(&out));
+    // The steps without a command that led to the loss are consecutive and fewer than
+    // lost_after = 20 (a busy machine may add isolated misses earlier; they do not count).
+    let fallbacks: std::collections::BTreeSet<u64> =
+        event_steps(&out, "fallback torque").into_iter().collect();
+    let mut run_start = lost[0];
+    while run_start > 0 && fallbacks.contains(&(run_start - 1)) {
+        run_start -= 1;
+    }
+    assert!(
+        lost[0] - run_start < 20,
+        "lost at {} after {} consecutive misses",
+        lost[0],
+        lost[0] - run_start
+    );
+    let damped = event_steps(&out, "fallback torque \"damp\"");
+    assert_eq!(damped.first(), Some(&lost[0]));
+    assert_eq!(
+        damped.len() as u64,
+        2000 - lost[0],
+        "safe torque on every step after the loss"
+    );
+}
+
+/// A controller restarted under the same run id reconnects to the real-time plant, which
+/// resumes applying its commands; the run then ends successfully.
+#[test]
+fn realtime_plant_takes_back_a_restarted_controller() {
+    let (dir, id) = scratch("rtback");
+    let cfg = hold_config(&dir, 3.0);
+    let cfgs = cfg.to_str().unwrap();
+    let out = dir.join("out");
+    let mut pargs = plant_args(&id, cfgs, out.to_str().unwrap());
+    pargs.extend(["--mode", "realtime"]);
+    let plant = spawn(&pargs);
+    let mut ctrl = spawn(&ctrl_args(&id, cfgs, "reconstruct"));
+    std::thread::sleep(Duration::from_millis(700));
+    ctrl.kill().unwrap();
+    let _ = ctrl.wait();
+    std::thread::sleep(Duration::from_millis(300));
+    let ctrl2 = spawn(&ctrl_args(&id, cfgs, "reconstruct"));
+    let (o, _) = wait_bounded(plant, Duration::from_secs(30));
+    let (oc, _) = wait_bounded(ctrl2, Duration::from_secs(30));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(oc.status.success(), "{}", stderr(&oc));
+    let s = summary(&out);
+    let lost = s["realtime"]["controller_lost_at"][0].as_u64().unwrap();
+    let back = s["realtime"]["controller_back_at"][0].as_u64().unwrap();
+    assert!(back > lost);
+    // After the reconnection the controller's torques are applied again: the tip stays put.
+    assert!(
+        s["position_error"]["max"].as_f64().unwrap() < 1e-2,
+        "{}",
+        s["position_error"]
+    );
+    assert_eq!(log_rows(&out), 3000);
+}
+
+/// Ctrl-C (SIGINT) to the launcher stops both children cleanly: the plant flushes its log and
+/// writes a failed summary, nothing is left running.
+#[test]
+fn interrupting_the_launcher_stops_both_processes_with_outputs_flushed() {
+    let (dir, id) = scratch("sigint");
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 600.0      # s, a")],
+    );
+    let out = dir.join("out");
+    let launcher = spawn(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--run-id",
+        &id,
+    ]);
+    std::thread::sleep(Duration::from_millis(1000));
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(launcher.id() as i32),
+        nix::sys::signal::Signal::SIGINT,
+    )
+    .unwrap();
+    let (o, took) = wait_bounded(launcher, Duration::from_secs(20));
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));
+    assert!(took < Duration::from_secs(8), "{took:?}");
+    let s = summary(&out);
+    assert_eq!(s["status"], "failed");
+    assert!(
+        s["error"].as_str().unwrap().contains("interrupted"),
+        "{}",
+        s["error"]
+    );
+    assert_eq!(log_rows(&out) as u64, s["steps"].as_u64().unwrap());
+    assert!(
+        wait_until_gone(&id, Duration::from_secs(5)),
+        "children left running"
+    );
+}
+
+/// Processes whose command line names `run_id` are gone within `limit`.
+fn wait_until_gone(run_id: &str, limit: Duration) -> bool {
+    let start = Instant::now();
+    loop {
+        let alive = std::fs::read_dir("/proc")
+            .unwrap()
+            .filter_map(|e| std::fs::read(e.ok()?.path().join("cmdline")).ok())
+            .any(|c| {
+                String::from_utf8_lossy(&c).contains(run_id)
+                    && String::from_utf8_lossy(&c).contains("--run")
+            });
+        if !alive {
+            return true;
+        }
+        if start.elapsed() > limit {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A launcher killed with SIGKILL cannot forward anything; its plant notices that its parent is
+/// gone and stops (outputs flushed), and the controller follows: no orphan stays behind.
+#[test]
+fn no_orphans_when_the_launcher_is_killed() {
+    let (dir, id) = scratch("orphan");
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 600.0      # s, a")],
+    );
+    let out = dir.join("out");
+    let mut launcher = spawn(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--run-id",
+        &id,
+    ]);
+    std::thread::sleep(Duration::from_millis(1000));
+    launcher.kill().unwrap();
+    let _ = launcher.wait();
+    assert!(
+        wait_until_gone(&id, Duration::from_secs(10)),
+        "plant or controller outlived the launcher"
+    );
+    let s = summary(&out);
+    assert!(
+        s["error"].as_str().unwrap().contains("parent"),
+        "{}",
+        s["error"]
+    );
+}
+
+/// Eight runs at once under different run ids: each log equals its solo in-process run.
+#[test]
+fn eight_concurrent_runs_do_not_cross_talk() {
+    let (dir, id) = scratch("eight");
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 0.3      # s, a")],
+    );
+    let cfgs = cfg.to_str().unwrap();
+    let names = ["nolimit", "clip", "reconstruct", "resolved-acceleration"];
+    let children: Vec<_> = (0..8)
+        .map(|i| {
+            let out = dir.join(format!("run{i}"));
+            let c = spawn(&[
+                "run",
+                "--config",
+                cfgs,
+                "--controller",
+                names[i % 4],
+                "--out",
+                out.to_str().unwrap(),
+                "--run-id",
+                &format!("{id}-{i}"),
+            ]);
+            (i, out, c)
+        })
+        .collect();
+    for (i, out, c) in children {
+        let (o, _) = wait_bounded(c, Duration::from_secs(120));
+        assert!(o.status.success(), "run {i}: {}", stderr(&o));
+        let solo = dir.join(format!("solo{i}"));
+        let os = cosim(&[
+            "run",
+            "--config",
+            cfgs,
+            "--controller",
+            names[i % 4],
+            "--out",
+            solo.to_str().unwrap(),
+            "--transport",
+            "in-process",
+        ]);
+        assert!(os.status.success());
+        assert_logs_equal(&out.join("log.csv"), &solo.join("log.csv"));
+    }
+}
+
+/// A controller that sends garbage: every kind of bad command is rejected with a counted,
+/// logged reason, the step gets the fallback torque, NaN never reaches the integrator, and the
+/// run goes on.
+#[test]
+fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
+    let (dir, id) = scratch("rogue");
+    let cfg = config_with(
+        &dir,
+        &[("duration = 2.0      # s, a", "duration = 0.05      # s, a")],
+    );
+    let out = dir.join("out");
+    let plant = spawn(&plant_args(
+        &id,
+        cfg.to_str().unwrap(),
+        out.to_str().unwrap(),
+    ));
+    let mut link = Iox2ControllerLink::<ipc::Service>::open(&id).unwrap();
+    // The controller's handshake values must match the plant's to get past the handshake.
+    let model = cosim_common::config::RunConfig::from_file(&cfg)
+        .unwrap()
+        .model()
+        .unwrap();
+    let hello = Header::for_run(&model, 1_000_000);
+    link.connect(&hello, Instant::now() + Duration::from_secs(10))
+        .unwrap();
+    let mut answered = 0;
+    loop {
+        let s = link
+            .recv_state(Instant::now() + Duration::from_secs(10))
+            .unwrap();
+        let k = s.header.step;
+        match s.header.msg_kind() {
+            Some(MsgKind::Step) => {}
+            Some(MsgKind::End) => {
+                let _ =
+                    link.send_command(&JointCommand::zeroed(Header::with(&hello, MsgKind::End, k)));
+                break;
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        let mut cmd = JointCommand::zeroed(Header::with(&hello, MsgKind::Step, k));
+        match k % 10 {
+            0 => cmd.tau[0] = f64::NAN,
+            1 => cmd.tau[2] = f64::INFINITY,
+            2 => cmd.header.dof = 4,
+            3 => cmd.header.protocol = PROTOCOL_VERSION + 1,
+            4 => cmd.header.step = k + 5,
+            5 => cmd.header.kind = 77,
+            6 => cmd.header.model_hash ^= 1,
+            7 => {
+                // A duplicate of an older answer first, then the real one.
+                let mut old = cmd;
+                old.header.step = k.saturating_sub(1);
+                if k > 0 {
+                    link.send_command(&old).unwrap();
+                }
+            }
+            8 => cmd.tau[1] = f64::NEG_INFINITY,
+            _ => cmd.header.dt_ns = 2_000_000,
+        }
+        link.send_command(&cmd).unwrap();
+        answered += 1;
+    }
+    let (o, _) = wait_bounded(plant, Duration::from_secs(20));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(answered, 50);
+    let s = summary(&out);
+    let r = &s["rejected"];
+    assert_eq!(r["non_finite_torque"], 15, "{r}");
+    assert_eq!(r["wrong_dof"], 5, "{r}");
+    assert_eq!(r["wrong_header"], 15, "{r}");
+    assert_eq!(r["future_step"], 5, "{r}");
+    assert_eq!(r["unknown_kind"], 5, "{r}");
+    assert_eq!(s["stale_commands"], 5);
+    assert_eq!(s["fallback_steps"], 45);
+    let log = String::from_utf8(read(&out.join("log.csv"))).unwrap();
+    for line in log.lines().skip(1) {
+        let cols: Vec<&str> = line.split(',').collect();
+        // Applied torque columns (tau1..3) are finite on every step.
+        for c in &cols[14..17] {
+            assert!(c.parse::<f64>().unwrap().is_finite(), "{line}");
+        }
+    }
+    assert!(events(&out).contains("rejected command (non_finite_torque): torque NaN on joint 1"));
+}

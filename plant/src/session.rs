@@ -1,0 +1,382 @@
+//! The plant side of a run in lockstep: handshake, the step loop, command validation and the
+//! fallback policies, and the end of the run.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use cosim_common::config::{MissPolicy, RunConfig};
+use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState, MAX_DOF, PROTOCOL_VERSION};
+use cosim_common::transport::PlantLink;
+
+use crate::output::{Event, Recorder, StepRecord};
+use crate::{Plant, PlantError};
+
+/// Set by a SIGINT/SIGTERM handler (see `cli`): the plant stops at the next step, keeping its
+/// outputs.
+pub static STOP: AtomicBool = AtomicBool::new(false);
+
+/// Everything a plant run needs besides the link and the recorder.
+#[derive(Debug, Clone)]
+pub struct PlantSpec {
+    /// Run id (for messages).
+    pub run_id: String,
+    /// Configuration (limits already removed if asked).
+    pub cfg: RunConfig,
+    /// Wait for the controller to appear.
+    pub connect_timeout: Duration,
+    /// Wait for each command (lockstep).
+    pub step_timeout: Duration,
+    /// Stop when this process is no longer our parent (set by the launcher).
+    pub parent: Option<u32>,
+}
+
+impl PlantSpec {
+    /// A spec with the timeouts of the configuration.
+    pub fn new(run_id: impl Into<String>, cfg: RunConfig) -> Self {
+        Self {
+            run_id: run_id.into(),
+            connect_timeout: Duration::from_secs_f64(cfg.transport.connect_timeout),
+            step_timeout: Duration::from_secs_f64(cfg.transport.step_timeout),
+            parent: None,
+            cfg,
+        }
+    }
+}
+
+/// Counts of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RunStats {
+    /// Control steps integrated.
+    pub steps: u64,
+    /// Commands for an earlier step (duplicates, late answers) that were skipped.
+    pub stale_commands: u64,
+    /// Steps integrated with a fallback torque.
+    pub fallback_steps: u64,
+}
+
+/// Why a command was rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    /// A NaN or infinite torque.
+    NonFinite,
+    /// `dof` differs from the model's.
+    WrongDof,
+    /// Protocol version, task dimension, period or model hash differ from the handshake.
+    WrongHeader,
+    /// It answers a step that has not been published yet.
+    FutureStep,
+    /// The `kind` field holds no known value.
+    UnknownKind,
+    /// `End` is the plant's to send.
+    UnexpectedEnd,
+}
+
+impl Rejection {
+    /// All reasons, in the order of the summary.
+    pub const ALL: [Rejection; 6] = [
+        Self::NonFinite,
+        Self::WrongDof,
+        Self::WrongHeader,
+        Self::FutureStep,
+        Self::UnknownKind,
+        Self::UnexpectedEnd,
+    ];
+
+    /// Short name used in the summary and events.log.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::NonFinite => "non_finite_torque",
+            Self::WrongDof => "wrong_dof",
+            Self::WrongHeader => "wrong_header",
+            Self::FutureStep => "future_step",
+            Self::UnknownKind => "unknown_kind",
+            Self::UnexpectedEnd => "unexpected_end",
+        }
+    }
+}
+
+/// What to do with a received command while step `k` is pending.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    /// Apply it.
+    Apply,
+    /// A repeated handshake reply: ignore.
+    Skip,
+    /// It answers an earlier step: ignore and count.
+    Stale,
+    /// It cannot be applied: count, log, and use the fallback policy for this step.
+    Reject(Rejection, String),
+    /// The controller gave up.
+    Abort(u64),
+}
+
+/// Decides what a command received while step `k` is pending means, against the run's
+/// handshake header `hello`. Never panics, whatever the bytes.
+pub fn classify(cmd: &JointCommand, k: u64, hello: &Header) -> Verdict {
+    let h = &cmd.header;
+    match h.msg_kind() {
+        Some(MsgKind::Step) => {}
+        Some(MsgKind::Hello) => return Verdict::Skip,
+        Some(MsgKind::Abort) => return Verdict::Abort(h.step),
+        Some(MsgKind::End) => {
+            return Verdict::Reject(Rejection::UnexpectedEnd, "End from the controller".into())
+        }
+        None => return Verdict::Reject(Rejection::UnknownKind, format!("kind {}", h.kind)),
+    }
+    if h.protocol != PROTOCOL_VERSION {
+        return Verdict::Reject(
+            Rejection::WrongHeader,
+            format!("protocol {} (expected {PROTOCOL_VERSION})", h.protocol),
+        );
+    }
+    if h.dof != hello.dof {
+        return Verdict::Reject(
+            Rejection::WrongDof,
+            format!("dof {} (model has {})", h.dof, hello.dof),
+        );
+    }
+    if (h.task_dim, h.dt_ns, h.model_hash) != (hello.task_dim, hello.dt_ns, hello.model_hash) {
+        return Verdict::Reject(
+            Rejection::WrongHeader,
+            format!(
+                "task_dim {}, dt_ns {}, model hash {:#x} differ from the handshake",
+                h.task_dim, h.dt_ns, h.model_hash
+            ),
+        );
+    }
+    if h.step < k {
+        return Verdict::Stale;
+    }
+    if h.step > k {
+        return Verdict::Reject(
+            Rejection::FutureStep,
+            format!("answers step {} while {k} is pending", h.step),
+        );
+    }
+    let n = (hello.dof as usize).min(MAX_DOF);
+    if let Some(i) = (0..n).find(|&i| !cmd.tau[i].is_finite()) {
+        return Verdict::Reject(
+            Rejection::NonFinite,
+            format!("torque {} on joint {}", cmd.tau[i], i + 1),
+        );
+    }
+    Verdict::Apply
+}
+
+/// State of one run shared by the lockstep and real-time loops: the plant, the record being
+/// built and the fallback bookkeeping.
+pub(crate) struct Session {
+    pub plant: Plant,
+    pub hello: Header,
+    pub record: StepRecord,
+    pub stats: RunStats,
+    pub fallback: [f64; MAX_DOF],
+    pub damping: f64,
+    pub n: usize,
+    pub log_every: u64,
+    parent: Option<u32>,
+}
+
+impl Session {
+    pub fn new(spec: &PlantSpec) -> Result<Self, PlantError> {
+        let plant = Plant::from_config(&spec.cfg).map_err(|e| PlantError::BadCommand {
+            step: 0,
+            reason: e.to_string(),
+        })?;
+        let model = plant.model();
+        let (n, r) = (model.dof(), model.redundancy());
+        Ok(Self {
+            hello: Header::for_run(model, spec.cfg.dt_ns()),
+            record: StepRecord::new(n, r),
+            stats: RunStats::default(),
+            fallback: [0.0; MAX_DOF],
+            damping: spec.cfg.plant.damping,
+            n,
+            log_every: spec.cfg.output.log_every,
+            parent: spec.parent,
+            plant,
+        })
+    }
+
+    /// Handshake: connects, checks the peer, and refuses a mismatch (after telling the peer).
+    pub fn handshake(&self, link: &mut dyn PlantLink, deadline: Instant) -> Result<(), PlantError> {
+        let peer = link
+            .connect(&self.hello, deadline)
+            .map_err(|source| PlantError::Transport {
+                step: self.plant.step(),
+                source,
+            })?;
+        if peer.msg_kind() == Some(MsgKind::Abort) {
+            return Err(PlantError::ControllerAborted { step: peer.step });
+        }
+        if let Err(e) = self.hello.check_peer(&peer, "plant", "controller") {
+            let _ = link.send_state(&PlantState::zeroed(Header::with(
+                &self.hello,
+                MsgKind::Abort,
+                0,
+            )));
+            linger(link, Instant::now() + LINGER);
+            return Err(e.into());
+        }
+        Ok(())
+    }
+
+    /// Stops on SIGINT/SIGTERM or when the launcher is gone (checked every 256 steps).
+    pub fn check_stop(&self) -> Result<(), PlantError> {
+        let step = self.plant.step();
+        if STOP.load(Ordering::Relaxed) {
+            return Err(PlantError::Interrupted { step });
+        }
+        if let Some(parent) = self.parent {
+            if step.is_multiple_of(256) && std::os::unix::process::parent_id() != parent {
+                return Err(PlantError::Orphaned { step, parent });
+            }
+        }
+        Ok(())
+    }
+
+    /// Records and integrates step k with the command `cmd` (already classified `Apply`).
+    pub fn apply(
+        &mut self,
+        state: &PlantState,
+        cmd: &JointCommand,
+        rec: &mut dyn Recorder,
+    ) -> Result<(), PlantError> {
+        let (p, v, vnull) = self.plant.task_state();
+        let k = self.plant.step();
+        self.record
+            .fill(k, self.plant.time(), state, cmd, p, v, &vnull);
+        let at_limit = self.plant.advance(&cmd.tau[..self.n])?;
+        self.finish_step(at_limit, rec)
+    }
+
+    /// Records and integrates step k with the torque of `policy` (no valid command).
+    pub fn apply_fallback(
+        &mut self,
+        state: &PlantState,
+        policy: MissPolicy,
+        reason: &str,
+        rec: &mut dyn Recorder,
+    ) -> Result<(), PlantError> {
+        let k = self.plant.step();
+        if policy == MissPolicy::Stop {
+            return Err(PlantError::Missed {
+                step: k,
+                reason: reason.into(),
+            });
+        }
+        let n = self.n;
+        self.plant
+            .fallback_torque(policy, self.damping, &mut self.fallback[..n]);
+        let mut cmd = JointCommand::zeroed(Header::with(&self.hello, MsgKind::Step, k));
+        cmd.tau[..n].copy_from_slice(&self.fallback[..n]);
+        // Nothing valid was commanded: the log shows NaN for the controller's columns.
+        cmd.tau_raw = [f64::NAN; MAX_DOF];
+        cmd.p_d = [f64::NAN; cosim_common::msg::MAX_TASK];
+        cmd.v_d = [f64::NAN; cosim_common::msg::MAX_TASK];
+        cmd.vnull_d = [f64::NAN; MAX_DOF];
+        let (p, v, vnull) = self.plant.task_state();
+        self.record
+            .fill(k, self.plant.time(), state, &cmd, p, v, &vnull);
+        self.record.tau_cmd[..n].fill(f64::NAN);
+        let at_limit = self.plant.advance(&self.fallback[..n])?;
+        self.stats.fallback_steps += 1;
+        rec.event(&Event::Fallback { step: k, policy })?;
+        self.finish_step(at_limit, rec)
+    }
+
+    fn finish_step(&mut self, at_limit: u32, rec: &mut dyn Recorder) -> Result<(), PlantError> {
+        self.record
+            .set_applied(self.plant.applied_torque(), at_limit);
+        let k = self.record.step;
+        rec.record(&self.record, k.is_multiple_of(self.log_every))?;
+        self.stats.steps = k + 1;
+        Ok(())
+    }
+
+    /// Tells the controller the run is over (`End`, or `Abort` on failure) and waits for its
+    /// acknowledgement.
+    pub fn close(&self, link: &mut dyn PlantLink, ok: bool) {
+        let kind = if ok { MsgKind::End } else { MsgKind::Abort };
+        if link
+            .send_state(&PlantState::zeroed(Header::with(
+                &self.hello,
+                kind,
+                self.plant.step(),
+            )))
+            .is_ok()
+        {
+            linger(link, Instant::now() + LINGER);
+        }
+    }
+}
+
+/// Longest wait for the controller to acknowledge `End` or `Abort`.
+const LINGER: Duration = Duration::from_secs(2);
+
+/// Waits until the controller answers with `End`/`Abort` or disappears, or until `deadline`:
+/// samples of a publisher that has gone can no longer be read, so the plant stays until its
+/// last message has been seen.
+fn linger(link: &mut dyn PlantLink, deadline: Instant) {
+    while let Ok(c) = link.recv_command(deadline) {
+        if matches!(c.header.msg_kind(), Some(MsgKind::Abort | MsgKind::End)) {
+            return;
+        }
+    }
+}
+
+/// Runs the plant side of a lockstep run: handshake, then for every step publish the state,
+/// wait for the command answering it, record, integrate; finally tell the controller the run
+/// ended. A rejected command (see [`classify`]) is counted, logged as an event and replaced by
+/// the `plant.on_miss` policy for that step; silence beyond the step timeout is an error.
+/// Every recorded step stays recorded when the run fails.
+pub fn run(
+    spec: &PlantSpec,
+    link: &mut dyn PlantLink,
+    rec: &mut dyn Recorder,
+) -> Result<RunStats, PlantError> {
+    let mut s = Session::new(spec)?;
+    s.handshake(link, Instant::now() + spec.connect_timeout)?;
+    let steps = spec.cfg.steps();
+    let on_miss = spec.cfg.plant.on_miss;
+    let result = (|| {
+        for k in 0..steps {
+            s.check_stop()?;
+            let state = s.plant.observe(&s.hello);
+            link.send_state(&state)
+                .map_err(|source| PlantError::Transport { step: k, source })?;
+            loop {
+                let cmd = link
+                    .recv_command(Instant::now() + spec.step_timeout)
+                    .map_err(|source| PlantError::Transport { step: k, source })?;
+                match classify(&cmd, k, &s.hello) {
+                    Verdict::Apply => {
+                        s.apply(&state, &cmd, rec)?;
+                        break;
+                    }
+                    Verdict::Skip => {}
+                    Verdict::Stale => {
+                        s.stats.stale_commands += 1;
+                        rec.event(&Event::Stale {
+                            step: k,
+                            answered: cmd.header.step,
+                        })?;
+                    }
+                    Verdict::Reject(reason, detail) => {
+                        rec.event(&Event::Rejected {
+                            step: k,
+                            reason,
+                            detail: &detail,
+                        })?;
+                        s.apply_fallback(&state, on_miss, &detail, rec)?;
+                        break;
+                    }
+                    Verdict::Abort(step) => return Err(PlantError::ControllerAborted { step }),
+                }
+            }
+        }
+        Ok::<(), PlantError>(())
+    })();
+    s.close(link, result.is_ok());
+    result.map(|()| s.stats)
+}
