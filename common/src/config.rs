@@ -513,6 +513,12 @@ impl RunConfig {
         let p = *crate::dynamics::forward_kinematics(&model, &mut data, &q0);
         let pd = self.task.sample(0.0).p;
         let err = ((p.x - pd[0]).powi(2) + (p.y - pd[1]).powi(2)).sqrt();
+        if err > START_TOLERANCE {
+            return Err(self.invalid(
+                "initial.q",
+                format!("puts the tip at ({:.6}, {:.6}), {err:.3e} m from the path start ({}, {}) (tolerance {START_TOLERANCE} m)", p.x, p.y, pd[0], pd[1]),
+            ));
+        }
         let qd0 = nalgebra::DVector::zeros(n);
         crate::dynamics::task_kinematics(&model, &mut data, &q0, &qd0);
         let w = crate::dynamics::manipulability(&model, &mut data, &qd0).unwrap_or(0.0);
@@ -520,12 +526,6 @@ impl RunConfig {
             return Err(self.invalid(
                 "initial.q",
                 format!("the start configuration is singular (manipulability {w:.3e} < {MIN_START_MANIPULABILITY:e})"),
-            ));
-        }
-        if err > START_TOLERANCE {
-            return Err(self.invalid(
-                "initial.q",
-                format!("puts the tip at ({:.6}, {:.6}), {err:.3e} m from the path start ({}, {}) (tolerance {START_TOLERANCE} m)", p.x, p.y, pd[0], pd[1]),
             ));
         }
         Ok(())

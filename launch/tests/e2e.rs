@@ -361,6 +361,20 @@ fn help_documents_every_command_and_bad_arguments_are_refused() {
         "{}",
         stderr(&o)
     );
+    let o = cosim(&[
+        "run",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--mode",
+        "realtime",
+        "--transport",
+        "in-process",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("drop --transport in-process"),
+        "{}",
+        stderr(&o)
+    );
     let o = cosim(&["run", "--config", "/nonexistent.toml"]);
     assert!(
         !o.status.success() && stderr(&o).contains("/nonexistent.toml"),

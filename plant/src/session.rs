@@ -380,3 +380,127 @@ pub fn run(
     s.close(link, result.is_ok());
     result.map(|()| s.stats)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cosim_common::model::RobotModel;
+    use proptest::prelude::*;
+
+    fn hello() -> Header {
+        Header::for_run(&RobotModel::paper_3r(), 1_000_000)
+    }
+
+    fn good(k: u64) -> JointCommand {
+        let mut c = JointCommand::zeroed(Header::with(&hello(), MsgKind::Step, k));
+        c.tau[..3].copy_from_slice(&[1.0, -2.0, 3.0]);
+        c
+    }
+
+    fn rejected(c: &JointCommand, k: u64) -> Rejection {
+        match classify(c, k, &hello()) {
+            Verdict::Reject(r, _) => r,
+            v => panic!("expected a rejection, got {v:?}"),
+        }
+    }
+
+    #[test]
+    fn a_valid_command_is_applied() {
+        assert_eq!(classify(&good(7), 7, &hello()), Verdict::Apply);
+    }
+
+    #[test]
+    fn non_finite_torques_are_rejected_on_every_joint() {
+        for j in 0..3 {
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                let mut c = good(3);
+                c.tau[j] = bad;
+                assert_eq!(rejected(&c, 3), Rejection::NonFinite);
+            }
+        }
+        // Entries beyond dof are not the plant's business.
+        let mut c = good(3);
+        c.tau[5] = f64::NAN;
+        assert_eq!(classify(&c, 3, &hello()), Verdict::Apply);
+    }
+
+    #[test]
+    fn header_mismatches_are_rejected() {
+        let mut c = good(1);
+        c.header.dof = 4;
+        assert_eq!(rejected(&c, 1), Rejection::WrongDof);
+        c.header.dof = 0;
+        assert_eq!(rejected(&c, 1), Rejection::WrongDof);
+        c.header.dof = u32::MAX;
+        assert_eq!(rejected(&c, 1), Rejection::WrongDof);
+        let mut c = good(1);
+        c.header.protocol = PROTOCOL_VERSION + 1;
+        assert_eq!(rejected(&c, 1), Rejection::WrongHeader);
+        let mut c = good(1);
+        c.header.dt_ns = 999;
+        assert_eq!(rejected(&c, 1), Rejection::WrongHeader);
+        let mut c = good(1);
+        c.header.model_hash ^= 1;
+        assert_eq!(rejected(&c, 1), Rejection::WrongHeader);
+        let mut c = good(1);
+        c.header.task_dim = 3;
+        assert_eq!(rejected(&c, 1), Rejection::WrongHeader);
+    }
+
+    #[test]
+    fn steps_kinds_and_control_messages() {
+        assert_eq!(classify(&good(4), 5, &hello()), Verdict::Stale);
+        assert_eq!(rejected(&good(6), 5), Rejection::FutureStep);
+        assert_eq!(rejected(&good(u64::MAX), 5), Rejection::FutureStep);
+        let mut c = good(5);
+        c.header.kind = 0;
+        assert_eq!(rejected(&c, 5), Rejection::UnknownKind);
+        c.header.kind = 99;
+        assert_eq!(rejected(&c, 5), Rejection::UnknownKind);
+        c.header.kind = MsgKind::End as u32;
+        assert_eq!(rejected(&c, 5), Rejection::UnexpectedEnd);
+        c.header.kind = MsgKind::Hello as u32;
+        assert_eq!(classify(&c, 5, &hello()), Verdict::Skip);
+        c.header.kind = MsgKind::Abort as u32;
+        assert_eq!(classify(&c, 5, &hello()), Verdict::Abort(5));
+    }
+
+    fn arb_command() -> impl Strategy<Value = JointCommand> {
+        (
+            any::<u32>(),
+            prop_oneof![Just(2u32), any::<u32>()],
+            0u64..20,
+            prop_oneof![Just(3u32), any::<u32>()],
+            prop::array::uniform16(any::<f64>()),
+            any::<bool>(),
+        )
+            .prop_map(|(protocol, kind, step, dof, tau, keep_header)| {
+                let h = hello();
+                let mut c = JointCommand::zeroed(Header {
+                    protocol: if keep_header { h.protocol } else { protocol },
+                    kind,
+                    step,
+                    dof,
+                    ..h
+                });
+                c.tau = tau;
+                c
+            })
+    }
+
+    proptest! {
+        /// Whatever the bytes, classification never panics, and `Apply` is only ever given to
+        /// a Step command of the pending step, with the run's header and finite torques.
+        #[test]
+        fn classification_accepts_only_valid_commands(c in arb_command(), k in 0u64..20) {
+            let h = hello();
+            if classify(&c, k, &h) == Verdict::Apply {
+                prop_assert_eq!(c.header.kind, MsgKind::Step as u32);
+                prop_assert_eq!(c.header.step, k);
+                prop_assert_eq!(c.header.protocol, PROTOCOL_VERSION);
+                prop_assert_eq!(c.header.dof, 3);
+                prop_assert!(c.tau[..3].iter().all(|x| x.is_finite()));
+            }
+        }
+    }
+}
