@@ -256,3 +256,107 @@ pub fn run(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::VecDeque;
+
+    use super::*;
+    use cosim_common::transport::Role;
+
+    /// A scripted plant: hands out queued states and keeps what the controller sends.
+    struct Script {
+        hello: Header,
+        states: VecDeque<PlantState>,
+        sent: Vec<JointCommand>,
+    }
+
+    impl ControllerLink for Script {
+        fn connect(
+            &mut self,
+            _hello: &Header,
+            _deadline: Instant,
+        ) -> Result<Header, TransportError> {
+            Ok(self.hello)
+        }
+        fn recv_state(&mut self, _deadline: Instant) -> Result<PlantState, TransportError> {
+            self.states.pop_front().ok_or(TransportError::Timeout {
+                run: "script".into(),
+                peer: Role::Plant,
+                waited_ms: 0,
+            })
+        }
+        fn send_command(&mut self, cmd: &JointCommand) -> Result<(), TransportError> {
+            self.sent.push(*cmd);
+            Ok(())
+        }
+    }
+
+    fn setup() -> (ControllerRuntime, Header) {
+        let text = include_str!("../../configs/paper.toml");
+        let cfg = RunConfig::from_toml_str(text, std::path::Path::new("paper.toml")).unwrap();
+        let model = cfg.model().unwrap();
+        let rt = ControllerRuntime::new(&cfg, &model, ControllerKind::Clip).unwrap();
+        let h = rt.hello();
+        (rt, h)
+    }
+
+    fn timeouts() -> Timeouts {
+        Timeouts {
+            connect: Duration::from_millis(10),
+            step: Duration::from_millis(10),
+        }
+    }
+
+    #[test]
+    fn unknown_message_kind_is_an_error_and_the_plant_is_told() {
+        let (mut rt, h) = setup();
+        let mut bad = PlantState::zeroed(Header::with(&h, MsgKind::Step, 0));
+        bad.header.kind = 99;
+        let mut link = Script {
+            hello: h,
+            states: VecDeque::from([bad]),
+            sent: vec![],
+        };
+        let e = run(&mut rt, &mut link, timeouts()).unwrap_err();
+        assert!(e.to_string().contains("unknown message kind 99"), "{e}");
+    }
+
+    #[test]
+    fn end_is_acknowledged_and_abort_is_an_error() {
+        let (mut rt, h) = setup();
+        let end = PlantState::zeroed(Header::with(&h, MsgKind::End, 0));
+        let mut link = Script {
+            hello: h,
+            states: VecDeque::from([end]),
+            sent: vec![],
+        };
+        assert_eq!(run(&mut rt, &mut link, timeouts()).unwrap(), 0);
+        assert_eq!(link.sent.last().unwrap().header.kind, MsgKind::End as u32);
+        let abort = PlantState::zeroed(Header::with(&h, MsgKind::Abort, 7));
+        let mut link = Script {
+            hello: h,
+            states: VecDeque::from([abort]),
+            sent: vec![],
+        };
+        let e = run(&mut rt, &mut link, timeouts()).unwrap_err();
+        assert!(
+            matches!(e, ControllerError::PlantAborted { step: 7 }),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_mismatched_plant_is_refused_and_told() {
+        let (mut rt, h) = setup();
+        let other = Header { dof: 4, ..h };
+        let mut link = Script {
+            hello: other,
+            states: VecDeque::new(),
+            sent: vec![],
+        };
+        let e = run(&mut rt, &mut link, timeouts()).unwrap_err();
+        assert!(e.to_string().contains("dof"), "{e}");
+        assert_eq!(link.sent[0].header.kind, MsgKind::Abort as u32);
+    }
+}

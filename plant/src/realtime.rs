@@ -242,3 +242,30 @@ pub fn run_realtime(
         (r, _) => r.map(|()| s.stats),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A knob the OS cannot honour (a CPU that does not exist) is a warning, not a failure.
+    #[test]
+    fn impossible_os_knobs_are_warnings() {
+        let rt = RealtimeConfig {
+            cpu: Some(100_000),
+            ..RealtimeConfig::default()
+        };
+        let w = apply_os_knobs(&rt);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("CPU 100000"), "{w:?}");
+        assert!(apply_os_knobs(&RealtimeConfig::default()).is_empty());
+    }
+
+    #[test]
+    fn waiting_reaches_the_deadline() {
+        for wait in [RtWait::Sleep, RtWait::Spin, RtWait::Hybrid] {
+            let deadline = Instant::now() + Duration::from_millis(3);
+            wait_until(deadline, wait, Duration::from_micros(500));
+            assert!(Instant::now() >= deadline, "{wait:?}");
+        }
+    }
+}
