@@ -415,3 +415,51 @@ fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
     }
     assert!(events(&out).contains("rejected command (non_finite_torque): torque NaN on joint 1"));
 }
+
+/// Soak: a long two-process lockstep run keeps a flat memory footprint. 10⁷ steps by default
+/// (`COSIM_SOAK_STEPS` to change); run it with
+/// `cargo test --release -p cosim-launch --test faults soak -- --ignored --nocapture`.
+#[test]
+#[ignore = "long: about 80 s in a release build"]
+fn soak_long_lockstep_run_has_flat_memory() {
+    let steps: u64 = std::env::var("COSIM_SOAK_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10_000_000);
+    let (dir, id) = scratch("soak");
+    let cfg = config_with(
+        &dir,
+        &[
+            (
+                "duration = 2.0      # s, a",
+                &format!("duration = {:?}      # s, a", steps as f64 * 1e-3),
+            ),
+            ("log_every = 1 ", "log_every = 100000 "),
+        ],
+    );
+    let out = dir.join("out");
+    let o = cosim(&[
+        "run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--run-id",
+        &id,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = summary(&out);
+    assert_eq!(s["steps"].as_u64().unwrap(), steps);
+    let (start, end) = (
+        s["rss_kib"][0].as_u64().unwrap(),
+        s["rss_kib"][1].as_u64().unwrap(),
+    );
+    println!(
+        "{steps} steps in {:.1} s; plant RSS {start} KiB at the first step, {end} KiB at the last",
+        s["wall_time_s"].as_f64().unwrap()
+    );
+    assert!(
+        end < start + 1024,
+        "plant memory grew from {start} to {end} KiB"
+    );
+}

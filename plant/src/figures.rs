@@ -868,7 +868,7 @@ fn draw_legend(area: &Area, legend: &Legend, top: i32) -> DrawResult {
     Ok(())
 }
 
-/// Histograms of real-time timing figures on logarithmic axes (time 0.1 µs … 1 s, count),
+/// Histograms of real-time timing figures on logarithmic axes (time 1 µs … 1 s, count),
 /// one outlined series per entry, median and p99 marked in the legend. PNG at `path`,
 /// 900×500 px.
 pub fn plot_latency(
@@ -884,8 +884,9 @@ pub fn plot_latency(
         return Err(FigureError::Empty);
     }
     font()?;
-    // Rebin onto 20 logarithmic bins per decade.
-    let (lo, hi, per_decade) = (1e-7f64, 1.0f64, 20.0f64);
+    // Rebin onto 10 logarithmic bins per decade from 1 µs (coarser than the 0.1 µs source
+    // bins, so no empty gaps); anything faster counts in the first bin.
+    let (lo, hi, per_decade) = (1e-6f64, 1.0f64, 10.0f64);
     let nbins = ((hi / lo).log10() * per_decade) as usize;
     let edge = |i: usize| lo * 10f64.powf(i as f64 / per_decade);
     let rebinned: Vec<Vec<u64>> = series
