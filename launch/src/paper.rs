@@ -1,6 +1,6 @@
 //! `cosim paper`: the paper's three scenarios, their figures and a comparison table.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -162,9 +162,4 @@ pub fn table(summaries: &[(Scenario, Summary)], transport: Transport, wall: f64)
         summaries.first().map_or(0.0, |(_, m)| m.dt)
     ));
     s
-}
-
-/// Path of a scenario's output directory.
-pub fn scenario_dir(out: &Path, name: &str) -> PathBuf {
-    out.join(name)
 }
