@@ -209,6 +209,18 @@ pub fn rnea<'d>(
     qdd: &DVector<f64>,
 ) -> &'d DVector<f64> {
     forward_kinematics(model, data, q);
+    rnea_passes(model, data, qd, Some(qdd));
+    &data.tau
+}
+
+/// The two passes of [`rnea`] on the positions already in `data`; `qdd = None` is q̈ = 0 (the
+/// same arithmetic as a zero vector, so results are bit-identical). Writes `data.tau`.
+fn rnea_passes(
+    model: &RobotModel,
+    data: &mut RobotData,
+    qd: &DVector<f64>,
+    qdd: Option<&DVector<f64>>,
+) {
     let n = model.dof();
     let g = model.gravity();
     // Gravity enters as an upward acceleration of the base.
@@ -216,7 +228,7 @@ pub fn rnea<'d>(
     let (mut w, mut a) = (0.0, 0.0);
     for (i, link) in model.links().iter().enumerate() {
         w += qd[i];
-        a += qdd[i];
+        a += qdd.map_or(0.0, |v| v[i]);
         data.alpha[i] = a;
         let u = data.axis[i];
         let radial = |r: f64| perp(&u) * (a * r) - u * (w * w * r);
@@ -238,7 +250,6 @@ pub fn rnea<'d>(
         data.tau[i] = moment;
         moment_next = moment;
     }
-    &data.tau
 }
 
 /// Nonlinear effects h(q, q̇) (Coriolis, centrifugal and gravity torque), stored in `data.h`.
@@ -248,11 +259,20 @@ pub fn nonlinear_effects<'d>(
     q: &DVector<f64>,
     qd: &DVector<f64>,
 ) -> &'d DVector<f64> {
-    // rnea with q̈ = 0; the zero vector is borrowed from qdd's buffer.
-    let mut zero = std::mem::take(&mut data.qdd);
-    zero.fill(0.0);
-    rnea(model, data, q, qd, &zero);
-    data.qdd = zero;
+    forward_kinematics(model, data, q);
+    nonlinear_effects_from_kinematics(model, data, qd)
+}
+
+/// [`nonlinear_effects`] at the configuration whose positions are already in `data`: call it
+/// after [`forward_kinematics`] (or [`task_kinematics`]) at the same q, to skip recomputing them
+/// (as Pinocchio's algorithms that take the kinematics from a previous pass). Stored in
+/// `data.h` (and `data.tau`).
+pub fn nonlinear_effects_from_kinematics<'d>(
+    model: &RobotModel,
+    data: &'d mut RobotData,
+    qd: &DVector<f64>,
+) -> &'d DVector<f64> {
+    rnea_passes(model, data, qd, None);
     data.h.copy_from(&data.tau);
     &data.h
 }
@@ -264,6 +284,12 @@ pub fn nonlinear_effects<'d>(
 /// D_i = Σ_{k≥i} m_k (c_k − o_i), both accumulated from the tip.
 pub fn crba<'d>(model: &RobotModel, data: &'d mut RobotData, q: &DVector<f64>) -> &'d DMatrix<f64> {
     forward_kinematics(model, data, q);
+    crba_from_kinematics(model, data)
+}
+
+/// [`crba`] at the configuration whose positions are already in `data`: call it after
+/// [`forward_kinematics`] (or [`task_kinematics`]) at the same q. Stored in `data.m`. O(n²).
+pub fn crba_from_kinematics<'d>(model: &RobotModel, data: &'d mut RobotData) -> &'d DMatrix<f64> {
     let n = model.dof();
     let (mut jc, mut dc, mut mc) = (0.0, Vector2::zeros(), 0.0);
     for i in (0..n).rev() {
@@ -289,7 +315,8 @@ pub fn crba<'d>(model: &RobotModel, data: &'d mut RobotData, q: &DVector<f64>) -
 }
 
 /// Forward dynamics q̈ = M(q)⁻¹ (τ − h(q, q̇)), stored in `data.qdd` (also leaves M, its
-/// Cholesky factor and h in `data`).
+/// Cholesky factor and h in `data`). The same as [`forward_dynamics_prepare`] followed by
+/// [`forward_dynamics_solve`]. O(n³) (the factorisation), O(n²) without it.
 pub fn forward_dynamics<'d>(
     model: &RobotModel,
     data: &'d mut RobotData,
@@ -297,16 +324,37 @@ pub fn forward_dynamics<'d>(
     qd: &DVector<f64>,
     tau: &DVector<f64>,
 ) -> Result<&'d DVector<f64>, DynamicsError> {
-    crba(model, data, q);
-    nonlinear_effects(model, data, q, qd);
+    forward_dynamics_prepare(model, data, q, qd)?;
+    Ok(forward_dynamics_solve(data, tau))
+}
+
+/// The part of [`forward_dynamics`] that does not depend on τ: positions (once), M, h and the
+/// Cholesky factor of M at (q, q̇), stored in `data`. A caller that knows the state before the
+/// torque (the plant, while the controller computes) can do this early and finish with
+/// [`forward_dynamics_solve`].
+pub fn forward_dynamics_prepare(
+    model: &RobotModel,
+    data: &mut RobotData,
+    q: &DVector<f64>,
+    qd: &DVector<f64>,
+) -> Result<(), DynamicsError> {
+    forward_kinematics(model, data, q);
+    crba_from_kinematics(model, data);
+    nonlinear_effects_from_kinematics(model, data, qd);
     data.m_chol.copy_from(&data.m);
     if !linalg::cholesky_mut(&mut data.m_chol) {
         return Err(DynamicsError::InertiaNotPositiveDefinite);
     }
+    Ok(())
+}
+
+/// q̈ = M⁻¹ (τ − h) with M's factor and h from [`forward_dynamics_prepare`] (at the state it
+/// was called with), stored in `data.qdd`. O(n²).
+pub fn forward_dynamics_solve<'d>(data: &'d mut RobotData, tau: &DVector<f64>) -> &'d DVector<f64> {
     data.qdd.copy_from(tau);
     data.qdd -= &data.h;
     linalg::cholesky_solve_mut(&data.m_chol, &mut data.qdd);
-    Ok(&data.qdd)
+    &data.qdd
 }
 
 /// Kinetic energy ½ q̇ᵀ M q̇ plus potential energy −Σ m_k g·c_k, J. Allocates nothing.
@@ -425,5 +473,47 @@ pub fn null_basis(model: &RobotModel, data: &mut RobotData) -> Result<(), Dynami
             Ok(())
         }
         (_, r) => Err(DynamicsError::RedundancyUnsupported { r }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Link;
+
+    /// The `_from_kinematics` variants and the prepare/solve split give exactly what the
+    /// one-call functions give.
+    #[test]
+    fn split_entry_points_match_the_one_call_functions() {
+        let link = Link {
+            length: 0.1,
+            com: 0.05,
+            mass: 1.0,
+            inertia: 0.001,
+        };
+        for model in [
+            RobotModel::paper_3r(),
+            RobotModel::new("c9", vec![link; 9], [0.0, -9.81], vec![None; 9]).unwrap(),
+        ] {
+            let n = model.dof();
+            let q = DVector::from_fn(n, |i, _| 0.2 + 0.3 * i as f64);
+            let qd = DVector::from_fn(n, |i, _| 0.5 - 0.1 * i as f64);
+            let tau = DVector::from_fn(n, |i, _| 1.0 + i as f64);
+            let mut a = RobotData::new(&model);
+            let mut b = RobotData::new(&model);
+            let m = crba(&model, &mut a, &q).clone();
+            let h = nonlinear_effects(&model, &mut a, &q, &qd).clone();
+            task_kinematics(&model, &mut b, &q, &qd);
+            assert_eq!(crba_from_kinematics(&model, &mut b), &m);
+            assert_eq!(nonlinear_effects_from_kinematics(&model, &mut b, &qd), &h);
+            let qdd = forward_dynamics(&model, &mut a, &q, &qd, &tau)
+                .unwrap()
+                .clone();
+            forward_dynamics_prepare(&model, &mut b, &q, &qd).unwrap();
+            assert_eq!(forward_dynamics_solve(&mut b, &tau), &qdd);
+            // h is rnea with q̈ = 0.
+            let zero = DVector::zeros(n);
+            assert_eq!(rnea(&model, &mut a, &q, &qd, &zero), &h);
+        }
     }
 }

@@ -11,49 +11,144 @@ use nalgebra::{DMatrix, DVector};
 /// In-place Cholesky factorisation A = L Lᵀ of a symmetric positive definite matrix: on
 /// success the lower triangle holds L and the strict upper triangle is zeroed. Returns `false`
 /// (leaving garbage) when A is not positive definite or not finite. Allocates nothing.
+///
+/// Left-looking by columns on the column-major storage: column j of L is A's column j less
+/// Σ_{k<j} L_jk · (column k of L), subtracted in increasing k, then scaled by 1/L_jj. Every
+/// entry sees the same operations in the same order as the textbook
+/// L_ij = (A_ij − Σ_{k<j} L_ik L_jk) / L_jj, so the result is bit-identical to it. Sizes up to
+/// [`FIXED_MAX`] run a copy of the loops compiled for that size (unrolled, no bounds checks).
 pub fn cholesky_mut(a: &mut DMatrix<f64>) -> bool {
     let n = a.nrows();
     debug_assert_eq!(n, a.ncols());
-    for j in 0..n {
-        let mut d = a[(j, j)];
-        for k in 0..j {
-            d -= a[(j, k)] * a[(j, k)];
+    let s = a.as_mut_slice();
+    match n {
+        2 => cholesky_cols::<2>(s.as_chunks_mut().0),
+        3 => cholesky_cols::<3>(s.as_chunks_mut().0),
+        4 => cholesky_cols::<4>(s.as_chunks_mut().0),
+        5 => cholesky_cols::<5>(s.as_chunks_mut().0),
+        6 => cholesky_cols::<6>(s.as_chunks_mut().0),
+        7 => cholesky_cols::<7>(s.as_chunks_mut().0),
+        _ => cholesky_dyn(s, n),
+    }
+}
+
+/// Largest n for which [`cholesky_mut`] and [`cholesky_solve_mut`] use size-specialised loops.
+pub const FIXED_MAX: usize = 7;
+
+/// [`cholesky_mut`] for n = N, on the N columns of the storage.
+#[inline(always)]
+fn cholesky_cols<const N: usize>(cols: &mut [[f64; N]]) -> bool {
+    for j in 0..N {
+        let (done, rest) = cols.split_at_mut(j);
+        let col = &mut rest[0];
+        for ck in done.iter() {
+            let ljk = ck[j];
+            for i in j..N {
+                col[i] -= ck[i] * ljk;
+            }
         }
+        let d = col[j];
         if !(d > 0.0 && d.is_finite()) {
             return false;
         }
         let d = d.sqrt();
-        a[(j, j)] = d;
-        for i in (j + 1)..n {
-            let mut s = a[(i, j)];
-            for k in 0..j {
-                s -= a[(i, k)] * a[(j, k)];
+        col[j] = d;
+        for x in &mut col[j + 1..] {
+            *x /= d;
+        }
+        col[..j].fill(0.0);
+    }
+    true
+}
+
+/// [`cholesky_mut`] for any n, on the column-major storage `s`.
+fn cholesky_dyn(s: &mut [f64], n: usize) -> bool {
+    for j in 0..n {
+        let (done, rest) = s.split_at_mut(j * n);
+        let col = &mut rest[..n];
+        for k in 0..j {
+            let ck = &done[k * n..(k + 1) * n];
+            let ljk = ck[j];
+            for (x, l) in col[j..].iter_mut().zip(&ck[j..]) {
+                *x -= *l * ljk;
             }
-            a[(i, j)] = s / d;
         }
-        for i in 0..j {
-            a[(i, j)] = 0.0;
+        let d = col[j];
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
         }
+        let d = d.sqrt();
+        col[j] = d;
+        for x in &mut col[j + 1..] {
+            *x /= d;
+        }
+        col[..j].fill(0.0);
     }
     true
 }
 
 /// Solves L Lᵀ x = b in place (`b` becomes x) with L from [`cholesky_mut`]. Allocates nothing.
+///
+/// Both substitutions walk columns of L (contiguous); each x_i sees the same operations in the
+/// same order as the row-wise textbook form, so the result is bit-identical to it. Sizes up to
+/// [`FIXED_MAX`] use size-specialised loops.
 pub fn cholesky_solve_mut(l: &DMatrix<f64>, b: &mut DVector<f64>) {
     let n = l.nrows();
-    for i in 0..n {
-        let mut s = b[i];
-        for k in 0..i {
-            s -= l[(i, k)] * b[k];
-        }
-        b[i] = s / l[(i, i)];
+    let ls = l.as_slice();
+    let x = b.as_mut_slice();
+    match n {
+        2 => solve_cols::<2>(ls.as_chunks().0, x.as_chunks_mut().0),
+        3 => solve_cols::<3>(ls.as_chunks().0, x.as_chunks_mut().0),
+        4 => solve_cols::<4>(ls.as_chunks().0, x.as_chunks_mut().0),
+        5 => solve_cols::<5>(ls.as_chunks().0, x.as_chunks_mut().0),
+        6 => solve_cols::<6>(ls.as_chunks().0, x.as_chunks_mut().0),
+        7 => solve_cols::<7>(ls.as_chunks().0, x.as_chunks_mut().0),
+        _ => solve_dyn(ls, x, n),
     }
-    for i in (0..n).rev() {
-        let mut s = b[i];
-        for k in (i + 1)..n {
-            s -= l[(k, i)] * b[k];
+}
+
+/// [`cholesky_solve_mut`] for n = N.
+#[inline(always)]
+fn solve_cols<const N: usize>(cols: &[[f64; N]], x: &mut [[f64; N]]) {
+    let x = &mut x[0];
+    for k in 0..N {
+        let col = &cols[k];
+        let yk = x[k] / col[k];
+        x[k] = yk;
+        for i in k + 1..N {
+            x[i] -= col[i] * yk;
         }
-        b[i] = s / l[(i, i)];
+    }
+    for i in (0..N).rev() {
+        let col = &cols[i];
+        let mut s = x[i];
+        for k in i + 1..N {
+            s -= col[k] * x[k];
+        }
+        x[i] = s / col[i];
+    }
+}
+
+/// [`cholesky_solve_mut`] for any n.
+fn solve_dyn(ls: &[f64], x: &mut [f64], n: usize) {
+    // L y = b: y_k is final once every earlier column has been subtracted; then it is removed
+    // from the entries below.
+    for k in 0..n {
+        let col = &ls[k * n..(k + 1) * n];
+        let yk = x[k] / col[k];
+        x[k] = yk;
+        for (xi, l) in x[k + 1..].iter_mut().zip(&col[k + 1..]) {
+            *xi -= *l * yk;
+        }
+    }
+    // Lᵀ x = y: row i of Lᵀ is column i of L.
+    for i in (0..n).rev() {
+        let col = &ls[i * n..(i + 1) * n];
+        let mut s = x[i];
+        for (l, xk) in col[i + 1..].iter().zip(&x[i + 1..]) {
+            s -= *l * *xk;
+        }
+        x[i] = s / col[i];
     }
 }
 
@@ -339,8 +434,14 @@ pub fn solve_lse(
             ws.z[(i, j)] = if rank_c == nx { 0.0 } else { id - ws.z[(i, j)] };
         }
     }
-    ws.ez.set_product(e, &ws.z);
-    let rank_ez = pinv_mut(&ws.ez, tol, &mut ws.svd, &mut ws.ez_pinv);
+    let rank_ez = if rank_c == nx {
+        // Z = 0, so E Z = 0 and (E Z)⁺ = 0 exactly: no second SVD is needed.
+        ws.ez_pinv.reshape_zeroed(nx, e.rows());
+        0
+    } else {
+        ws.ez.set_product(e, &ws.z);
+        pinv_mut(&ws.ez, tol, &mut ws.svd, &mut ws.ez_pinv)
+    };
     e.mul_vec(&ws.x0, &mut ws.tmp);
     for i in 0..e.rows() {
         ws.rhs[i] = f[i] - ws.tmp[i];
@@ -363,5 +464,94 @@ pub fn solve_lse(
         constraint_residual: res2.sqrt(),
         // rank [C; E] = rank C + rank(E Z).
         unique: rank_c + rank_ez == nx,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The row-wise textbook Cholesky and substitutions the column-oriented code replaced.
+    fn cholesky_textbook(a: &mut DMatrix<f64>) -> bool {
+        let n = a.nrows();
+        for j in 0..n {
+            let mut d = a[(j, j)];
+            for k in 0..j {
+                d -= a[(j, k)] * a[(j, k)];
+            }
+            if !(d > 0.0 && d.is_finite()) {
+                return false;
+            }
+            let d = d.sqrt();
+            a[(j, j)] = d;
+            for i in (j + 1)..n {
+                let mut s = a[(i, j)];
+                for k in 0..j {
+                    s -= a[(i, k)] * a[(j, k)];
+                }
+                a[(i, j)] = s / d;
+            }
+            for i in 0..j {
+                a[(i, j)] = 0.0;
+            }
+        }
+        true
+    }
+
+    fn solve_textbook(l: &DMatrix<f64>, b: &mut DVector<f64>) {
+        let n = l.nrows();
+        for i in 0..n {
+            let mut s = b[i];
+            for k in 0..i {
+                s -= l[(i, k)] * b[k];
+            }
+            b[i] = s / l[(i, i)];
+        }
+        for i in (0..n).rev() {
+            let mut s = b[i];
+            for k in (i + 1)..n {
+                s -= l[(k, i)] * b[k];
+            }
+            b[i] = s / l[(i, i)];
+        }
+    }
+
+    /// A deterministic symmetric positive definite matrix and right-hand side.
+    fn spd(n: usize, seed: u64) -> (DMatrix<f64>, DVector<f64>) {
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let g = DMatrix::from_fn(n, n, |_, _| next());
+        let a = &g * g.transpose() + DMatrix::identity(n, n) * 0.1;
+        let b = DVector::from_fn(n, |_, _| next());
+        (a, b)
+    }
+
+    /// The specialised (n ≤ FIXED_MAX) and general paths give bit for bit what the textbook
+    /// form gives, and refuse the same matrices.
+    #[test]
+    fn cholesky_is_bit_identical_to_the_textbook_form() {
+        for n in 1..=20 {
+            for seed in 0..5 {
+                let (a, b) = spd(n, seed + 100 * n as u64);
+                let (mut l1, mut l2) = (a.clone(), a.clone());
+                assert!(
+                    cholesky_mut(&mut l1) && cholesky_textbook(&mut l2),
+                    "n = {n}"
+                );
+                assert_eq!(l1, l2, "factor, n = {n}");
+                let (mut x1, mut x2) = (b.clone(), b.clone());
+                cholesky_solve_mut(&l1, &mut x1);
+                solve_textbook(&l2, &mut x2);
+                assert_eq!(x1, x2, "solution, n = {n}");
+                assert!((&a * &x1 - &b).amax() < 1e-9, "residual, n = {n}");
+            }
+            let mut bad = -DMatrix::<f64>::identity(n, n);
+            assert!(!cholesky_mut(&mut bad), "n = {n}");
+        }
     }
 }

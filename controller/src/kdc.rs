@@ -2,7 +2,8 @@
 
 use cosim_common::config::RunConfig;
 use cosim_common::dynamics::{
-    crba, manipulability, nonlinear_effects, null_basis, task_kinematics, RobotData,
+    crba_from_kinematics, manipulability, nonlinear_effects_from_kinematics, null_basis,
+    task_kinematics, RobotData,
 };
 use cosim_common::model::RobotModel;
 use cosim_common::trajectory::Trajectory;
@@ -130,8 +131,9 @@ impl Kdc {
         task_kinematics(&self.model, d, q, qd);
         manipulability(&self.model, d, qd).map_err(err)?;
         null_basis(&self.model, d).map_err(err)?;
-        crba(&self.model, d, q);
-        nonlinear_effects(&self.model, d, q, qd);
+        // M and h at the positions task_kinematics just computed (no second pass over q).
+        crba_from_kinematics(&self.model, d);
+        nonlinear_effects_from_kinematics(&self.model, d, qd);
 
         // Eq. 22.
         let des = self.trajectory.sample(input.t);

@@ -1,7 +1,9 @@
 //! A conventional resolved-acceleration controller, as a baseline.
 
 use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{crba, nonlinear_effects, task_kinematics, RobotData};
+use cosim_common::dynamics::{
+    crba_from_kinematics, nonlinear_effects_from_kinematics, task_kinematics, RobotData,
+};
 use cosim_common::model::RobotModel;
 use cosim_common::trajectory::Trajectory;
 use nalgebra::{DMatrix, DVector};
@@ -62,8 +64,9 @@ impl Controller for ResolvedAcceleration {
         let n = self.model.dof();
         let d = &mut self.data;
         task_kinematics(&self.model, d, input.q, input.qd);
-        crba(&self.model, d, input.q);
-        nonlinear_effects(&self.model, d, input.q, input.qd);
+        // M and h at the positions task_kinematics just computed.
+        crba_from_kinematics(&self.model, d);
+        nonlinear_effects_from_kinematics(&self.model, d, input.qd);
         let des = self.trajectory.sample(input.t);
         let mut rhs = [0.0; 2];
         for i in 0..2 {
