@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use cosim_common::config::RunConfig;
-use cosim_common::transport::iox2::Iox2ControllerLink;
+use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, WaitStrategy};
 
 use crate::runtime::{run, ControllerRuntime, Timeouts};
 use crate::ControllerKind;
@@ -24,9 +24,16 @@ pub struct ControllerArgs {
     /// Remove every actuator torque limit from the configuration (must match the plant).
     #[arg(long)]
     pub no_torque_limits: bool,
+    /// How the controller waits for each state: spin, hybrid (spin, then block) or block.
+    #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = parse_wait)]
+    pub wait: WaitStrategy,
     /// List the built-in controllers and exit.
     #[arg(long)]
     pub list: bool,
+}
+
+fn parse_wait(s: &str) -> Result<WaitStrategy, String> {
+    s.parse::<WaitStrategy>().map_err(|e| e.to_string())
 }
 
 /// The built-in controllers, one per line: name and description.
@@ -70,8 +77,11 @@ pub fn main_with(args: &ControllerArgs) -> anyhow::Result<u64> {
     }
     let model = cfg.model()?;
     let mut runtime = ControllerRuntime::new(&cfg, &model, kind)?;
-    let mut link = Iox2ControllerLink::<iceoryx2::prelude::ipc::Service>::open(run_id)
-        .with_context(|| format!("controller of run {run_id}"))?;
+    let mut link = Iox2ControllerLink::<iceoryx2::prelude::ipc::Service>::open_with(
+        run_id,
+        &Iox2Options::with_wait(args.wait),
+    )
+    .with_context(|| format!("controller of run {run_id}"))?;
     // The error's Display already tells the whole story; keep anyhow from repeating its sources.
     let steps = run(&mut runtime, &mut link, Timeouts::from_config(&cfg))
         .map_err(|e| anyhow::anyhow!("controller of run {run_id}: {e}"))?;

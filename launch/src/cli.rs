@@ -82,4 +82,7 @@ pub struct RunArgs {
     /// Lockstep (deterministic) or real time against the wall clock (two processes only).
     #[arg(long, value_enum, default_value = "lockstep")]
     pub mode: cosim_plant::cli::Mode,
+    /// How both processes wait for each other: spin, hybrid (spin, then block) or block.
+    #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = cosim_plant::cli::parse_wait)]
+    pub wait: cosim_common::transport::iox2::WaitStrategy,
 }

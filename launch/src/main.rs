@@ -49,6 +49,7 @@ fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
         no_torque_limits: a.no_torque_limits,
         transport: a.transport,
         mode: a.mode,
+        wait: a.wait,
     };
     let s = supervisor::run(&spec).with_context(|| format!("run {run_id}"))?;
     println!(

@@ -92,6 +92,7 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
             no_torque_limits: sc.no_torque_limits,
             transport: args.transport,
             mode: cosim_plant::cli::Mode::Lockstep,
+            wait: Default::default(),
         };
         let summary = supervisor::run(&spec).with_context(|| format!("scenario {}", sc.name))?;
         summaries.push((sc, summary));

@@ -34,6 +34,8 @@ pub struct RunSpec {
     pub transport: Transport,
     /// Lockstep or real time.
     pub mode: Mode,
+    /// How the two processes wait for each other.
+    pub wait: cosim_common::transport::iox2::WaitStrategy,
 }
 
 /// A run id unique to this invocation: process id and wall-clock nanoseconds.
@@ -107,6 +109,9 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
         plant_args.extend(["--mode".into(), "realtime".into()]);
     }
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
+    for args in [&mut plant_args, &mut ctrl_args] {
+        args.extend(["--wait".into(), spec.wait.as_str().into()]);
+    }
     let mut children = [
         ("plant", child(&exe, &plant_args)?),
         ("controller", child(&exe, &ctrl_args)?),

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use cosim_common::config::RunConfig;
-use cosim_common::transport::iox2::Iox2PlantLink;
+use cosim_common::transport::iox2::{Iox2Options, Iox2PlantLink, WaitStrategy};
 use cosim_common::transport::PlantLink;
 use iceoryx2::prelude::ipc;
 
@@ -45,6 +45,9 @@ pub struct PlantArgs {
     /// Lockstep (deterministic) or real time against the wall clock.
     #[arg(long, value_enum, default_value = "lockstep")]
     pub mode: Mode,
+    /// How the plant waits for each command: spin, hybrid (spin, then block) or block.
+    #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = parse_wait)]
+    pub wait: WaitStrategy,
     /// Stop when the process with this pid is no longer the parent (set by the launcher, so
     /// that no plant outlives it).
     #[arg(long, value_name = "PID", hide = true)]
@@ -58,6 +61,11 @@ impl PlantArgs {
             .clone()
             .unwrap_or_else(|| PathBuf::from("out").join(&self.run))
     }
+}
+
+/// Parses a waiting strategy (`spin`, `hybrid`, `block`).
+pub fn parse_wait(s: &str) -> Result<WaitStrategy, String> {
+    s.parse::<WaitStrategy>().map_err(|e| e.to_string())
 }
 
 /// Loads the configuration named by the arguments, with limits removed if asked.
@@ -130,8 +138,11 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
     let mut spec = PlantSpec::new(&args.run, cfg);
     spec.parent = args.exit_with_parent;
     let run_id = args.run.clone();
-    let open =
-        || Iox2PlantLink::<ipc::Service>::open(&run_id).map(|l| Box::new(l) as Box<dyn PlantLink>);
+    let options = Iox2Options::with_wait(args.wait);
+    let open = || {
+        Iox2PlantLink::<ipc::Service>::open_with(&run_id, &options)
+            .map(|l| Box::new(l) as Box<dyn PlantLink>)
+    };
     match args.mode {
         Mode::Lockstep => {
             let mut link = open().with_context(|| format!("plant of run {}", args.run))?;

@@ -68,22 +68,99 @@ pub const MAX_NODES: usize = 8;
 /// `error` or `fatal`, case-insensitive). Unset or unknown: `error`.
 pub const LOG_ENV_VAR: &str = "COSIM_IOX2_LOG";
 
+/// How a receiver waits for the peer's next message.
+///
+/// Measured on a 2-core machine (docs/performance.md): a busy-polling round trip between two
+/// processes on two cores costs about 1–2 µs, a wake-up from a blocking wait on the iceoryx2
+/// listener costs tens of µs when the sleeping process sits on another core. A lockstep peer
+/// usually answers within microseconds, so spinning first and blocking only when the answer is
+/// late keeps the fast path without burning a core through long pauses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WaitStrategy {
+    /// Busy-poll the subscriber until a message arrives or the deadline passes; never sleeps
+    /// (the CPU stays busy while waiting). Yields the CPU every [`SPIN_YIELD_EVERY`] attempts so
+    /// that a peer sharing the core still runs, and checks the peer's liveness every
+    /// `wait_slice`. Lowest latency when each process has a core of its own.
+    Spin,
+    /// Poll `spin_tries` times (yielding every 32 attempts), then block on the listener. Costs
+    /// what `Spin` costs while the peer answers quickly and sleeps through long pauses.
+    #[default]
+    Hybrid,
+    /// Block on the listener at once (the same as `Hybrid` with `spin_tries = 0`). Leaves the
+    /// CPU idle while waiting; every message pays a wake-up.
+    Block,
+}
+
+/// Attempts between two `yield_now` calls (and deadline/liveness checks) of
+/// [`WaitStrategy::Spin`].
+pub const SPIN_YIELD_EVERY: u32 = 256;
+
+/// Attempts between two `yield_now` calls in the spinning phase of [`WaitStrategy::Hybrid`].
+pub const HYBRID_YIELD_EVERY: u32 = 256;
+
+impl WaitStrategy {
+    /// Every strategy, in the order of the benchmark tables.
+    pub const ALL: [WaitStrategy; 3] = [Self::Spin, Self::Hybrid, Self::Block];
+
+    /// Lower-case name (`spin`, `hybrid`, `block`), as a command-line value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Spin => "spin",
+            Self::Hybrid => "hybrid",
+            Self::Block => "block",
+        }
+    }
+}
+
+impl std::fmt::Display for WaitStrategy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for WaitStrategy {
+    type Err = String;
+
+    /// Parses `spin`, `hybrid` or `block` (case-insensitive).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|w| w.as_str().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| format!("unknown wait strategy {s:?}; use spin, hybrid or block"))
+    }
+}
+
 /// Tuning of a link's waiting behaviour.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Iox2Options {
-    /// Non-blocking receive attempts (with `spin_loop`, and `yield_now` every 32 attempts)
-    /// before the receiver blocks on its listener. 0 blocks at once.
+    /// How a receiver waits (default [`WaitStrategy::Hybrid`]).
+    pub wait: WaitStrategy,
+    /// With [`WaitStrategy::Hybrid`]: non-blocking receive attempts (with `spin_loop`, and
+    /// `yield_now` every 32 attempts) before the receiver blocks on its listener. 0 blocks at
+    /// once.
     pub spin_tries: u32,
     /// Longest single blocking wait; clamped to `1 ms ..= MAX_WAIT_SLICE`. When a wait of this
-    /// length passes without a message, the peer's node is looked up in the node list.
+    /// length passes without a message, the peer's node is looked up in the node list
+    /// ([`WaitStrategy::Spin`] looks it up every `wait_slice` of spinning).
     pub wait_slice: Duration,
     /// Period with which the plant re-publishes its `Hello` during `connect`.
     pub hello_period: Duration,
 }
 
+impl Iox2Options {
+    /// The default options with another waiting strategy.
+    pub fn with_wait(wait: WaitStrategy) -> Self {
+        Self {
+            wait,
+            ..Self::default()
+        }
+    }
+}
+
 impl Default for Iox2Options {
     fn default() -> Self {
         Self {
+            wait: WaitStrategy::Hybrid,
             spin_tries: 2000,
             wait_slice: MAX_WAIT_SLICE,
             hello_period: Duration::from_millis(10),
@@ -419,20 +496,65 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         )
     }
 
-    /// Returns the next message, or `None` once `until` has passed. Spins first, then blocks
-    /// on the listener in slices; a slice that ends without a message may trigger a liveness
-    /// check of the peer.
+    /// Returns the next message, or `None` once `until` has passed, waiting as
+    /// `opts.wait` says: spinning, spinning then blocking on the listener in slices, or
+    /// blocking at once. A slice that ends without a message (or, when spinning, every
+    /// `wait_slice`) may trigger a liveness check of the peer.
     fn wait_for(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
-        for i in 0..self.opts.spin_tries {
+        let spin_tries = match self.opts.wait {
+            WaitStrategy::Spin => return self.spin_until(until),
+            WaitStrategy::Hybrid => self.opts.spin_tries,
+            WaitStrategy::Block => 0,
+        };
+        for i in 0..spin_tries {
             if let Some(m) = self.try_recv()? {
                 return Ok(Some(m));
             }
-            if i % 32 == 31 {
+            if i % HYBRID_YIELD_EVERY == HYBRID_YIELD_EVERY - 1 {
                 std::thread::yield_now();
             } else {
                 std::hint::spin_loop();
             }
         }
+        self.block_until(until)
+    }
+
+    /// [`WaitStrategy::Spin`]: polls until a message arrives or `until` passes, never
+    /// sleeping; every [`SPIN_YIELD_EVERY`] attempts it yields, looks at the clock and, once
+    /// per `wait_slice`, checks that the peer is alive.
+    fn spin_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        loop {
+            for _ in 0..SPIN_YIELD_EVERY {
+                if let Some(m) = self.try_recv()? {
+                    return Ok(Some(m));
+                }
+                std::hint::spin_loop();
+            }
+            std::thread::yield_now();
+            if let Some(detail) = &self.peer_gone {
+                // A message sent just before the peer left is still delivered first.
+                if let Some(m) = self.try_recv()? {
+                    return Ok(Some(m));
+                }
+                return Err(TransportError::PeerGone {
+                    run: self.run(),
+                    peer: self.role.peer(),
+                    detail: detail.clone(),
+                });
+            }
+            let now = Instant::now();
+            if now >= until {
+                return self.try_recv();
+            }
+            if now.duration_since(self.last_liveness_check) >= self.opts.wait_slice {
+                self.check_peer();
+            }
+        }
+    }
+
+    /// Blocks on the listener in slices of at most `wait_slice` until a message arrives or
+    /// `until` passes.
+    fn block_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
         loop {
             // Forget wake-ups of messages already taken while spinning, then look once more:
             // anything published after this look notifies the wait below.
@@ -524,8 +646,13 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
     }
 
     /// Waits for a message until `deadline`; `Timeout` names the peer and the time waited
-    /// since `start`.
-    fn recv(&mut self, deadline: Instant, start: Instant) -> Result<Rx, TransportError> {
+    /// since `start` (`None`: since this call found nothing waiting). A message that is
+    /// already there is returned without reading the clock.
+    fn recv(&mut self, deadline: Instant, start: Option<Instant>) -> Result<Rx, TransportError> {
+        if let Some(m) = self.try_recv()? {
+            return Ok(m);
+        }
+        let start = start.unwrap_or_else(Instant::now);
         match self.wait_for(deadline)? {
             Some(m) => Ok(m),
             None => Err(self.timeout(start)),
@@ -615,7 +742,7 @@ impl<S: Service> PlantLink for Iox2PlantLink<S> {
     }
 
     fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError> {
-        self.ep.recv(deadline, Instant::now())
+        self.ep.recv(deadline, None)
     }
 }
 
@@ -666,7 +793,7 @@ impl<S: Service> ControllerLink for Iox2ControllerLink<S> {
         let start = Instant::now();
         let reply = JointCommand::zeroed(hello_header(hello));
         loop {
-            let state = self.ep.recv(deadline, start)?;
+            let state = self.ep.recv(deadline, Some(start))?;
             if is_kind(&state.header, MsgKind::Hello) {
                 // Look the plant's node up before replying: until it has the reply, the plant
                 // is still in its `connect`, so it is certainly listed now. (After the reply it
@@ -683,11 +810,14 @@ impl<S: Service> ControllerLink for Iox2ControllerLink<S> {
     }
 
     fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError> {
-        let start = Instant::now();
+        let mut start = None;
         loop {
             let state = self.ep.recv(deadline, start)?;
             match &self.hello_reply {
-                Some(reply) if is_kind(&state.header, MsgKind::Hello) => self.ep.send(reply)?,
+                Some(reply) if is_kind(&state.header, MsgKind::Hello) => {
+                    self.ep.send(reply)?;
+                    start.get_or_insert_with(Instant::now);
+                }
                 _ => return Ok(state),
             }
         }
@@ -724,6 +854,151 @@ mod tests {
         assert_eq!(n.command_event, "cosim/r1/command/event");
         assert_eq!(n.node(Role::Plant), "cosim/r1/plant");
         assert_eq!(n.node(Role::Controller), "cosim/r1/controller");
+    }
+
+    #[test]
+    fn wait_strategies_parse_and_print() {
+        for w in WaitStrategy::ALL {
+            assert_eq!(w.as_str().parse::<WaitStrategy>(), Ok(w));
+            assert_eq!(w.to_string(), w.as_str());
+        }
+        assert_eq!(" SPIN ".parse::<WaitStrategy>(), Ok(WaitStrategy::Spin));
+        assert!("poll".parse::<WaitStrategy>().is_err());
+        assert_eq!(Iox2Options::default().wait, WaitStrategy::Hybrid);
+        assert_eq!(
+            Iox2Options::with_wait(WaitStrategy::Block).spin_tries,
+            Iox2Options::default().spin_tries
+        );
+    }
+
+    fn unit_run(tag: &str) -> String {
+        use std::sync::atomic::{AtomicU32, Ordering};
+        static COUNTER: AtomicU32 = AtomicU32::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        format!("u{}-{tag}-{n}", std::process::id())
+    }
+
+    fn unit_hello() -> Header {
+        Header {
+            protocol: crate::msg::PROTOCOL_VERSION,
+            kind: MsgKind::Hello as u32,
+            step: 0,
+            dof: 3,
+            task_dim: 2,
+            dt_ns: 1_000_000,
+            model_hash: 7,
+        }
+    }
+
+    /// Plant and controller threads over `local::Service`, each side waiting with `plant_wait`
+    /// / `controller_wait`: every step is answered with τ₀ = 2 q₀, in order.
+    fn lockstep_with(plant_wait: WaitStrategy, controller_wait: WaitStrategy, steps: u64) {
+        use iceoryx2::prelude::local;
+        let run = unit_run(plant_wait.as_str());
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let controller = {
+            let run = run.clone();
+            std::thread::spawn(move || -> Result<u64, TransportError> {
+                let opts = Iox2Options::with_wait(controller_wait);
+                let mut link = Iox2ControllerLink::<local::Service>::open_with(&run, &opts)?;
+                let hello = unit_hello();
+                link.connect(&hello, deadline)?;
+                let mut answered = 0;
+                loop {
+                    let state = link.recv_state(deadline)?;
+                    match state.header.msg_kind() {
+                        Some(MsgKind::Step) => {
+                            let mut cmd = JointCommand::zeroed(Header::with(
+                                &hello,
+                                MsgKind::Step,
+                                state.header.step,
+                            ));
+                            cmd.tau[0] = 2.0 * state.q[0];
+                            link.send_command(&cmd)?;
+                            answered += 1;
+                        }
+                        Some(MsgKind::End) => return Ok(answered),
+                        other => panic!("unexpected state kind {other:?}"),
+                    }
+                }
+            })
+        };
+        let opts = Iox2Options::with_wait(plant_wait);
+        let mut link = Iox2PlantLink::<local::Service>::open_with(&run, &opts).unwrap();
+        let hello = unit_hello();
+        link.connect(&hello, deadline).unwrap();
+        for k in 0..steps {
+            let mut state = PlantState::zeroed(Header::with(&hello, MsgKind::Step, k));
+            state.q[0] = k as f64;
+            link.send_state(&state).unwrap();
+            let cmd = loop {
+                let cmd = link.recv_command(deadline).unwrap();
+                if cmd.header.msg_kind() == Some(MsgKind::Step) {
+                    break cmd;
+                }
+            };
+            assert_eq!(cmd.header.step, k);
+            assert_eq!(cmd.tau[0], 2.0 * k as f64);
+        }
+        link.send_state(&PlantState::zeroed(Header::with(
+            &hello,
+            MsgKind::End,
+            steps,
+        )))
+        .unwrap();
+        assert_eq!(controller.join().unwrap().unwrap(), steps);
+    }
+
+    #[test]
+    fn every_wait_strategy_keeps_lockstep() {
+        for w in WaitStrategy::ALL {
+            lockstep_with(w, w, 300);
+        }
+        // Mixed strategies on the two sides work together.
+        lockstep_with(WaitStrategy::Spin, WaitStrategy::Block, 100);
+        lockstep_with(WaitStrategy::Block, WaitStrategy::Spin, 100);
+    }
+
+    /// A spinning receiver still notices a peer that left, and still honours its deadline.
+    #[test]
+    fn spinning_receiver_detects_a_gone_peer_and_times_out() {
+        use iceoryx2::prelude::local;
+        let opts = Iox2Options {
+            wait_slice: Duration::from_millis(5),
+            ..Iox2Options::with_wait(WaitStrategy::Spin)
+        };
+        // Timeout with no peer at all.
+        let run = unit_run("spin-timeout");
+        let mut plant = Iox2PlantLink::<local::Service>::open_with(&run, &opts).unwrap();
+        let t0 = Instant::now();
+        let e = plant
+            .recv_command(t0 + Duration::from_millis(30))
+            .unwrap_err();
+        assert!(matches!(e, TransportError::Timeout { .. }), "{e}");
+        assert!(t0.elapsed() >= Duration::from_millis(30));
+
+        // A controller that connects, then closes its link.
+        let run = unit_run("spin-gone");
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let (connected, plant_connected) = std::sync::mpsc::channel::<()>();
+        let controller = {
+            let run = run.clone();
+            std::thread::spawn(move || {
+                let mut link = Iox2ControllerLink::<local::Service>::open(&run).unwrap();
+                link.connect(&unit_hello(), deadline).unwrap();
+                // Leave only once the plant has seen this node alive (a node never seen cannot
+                // be missed).
+                plant_connected.recv().unwrap();
+            })
+        };
+        let mut plant = Iox2PlantLink::<local::Service>::open_with(&run, &opts).unwrap();
+        plant.connect(&unit_hello(), deadline).unwrap();
+        connected.send(()).unwrap();
+        controller.join().unwrap();
+        let t0 = Instant::now();
+        let e = plant.recv_command(deadline).unwrap_err();
+        assert!(matches!(e, TransportError::PeerGone { .. }), "{e}");
+        assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
     }
 
     #[test]
