@@ -1,0 +1,120 @@
+//! Per-call cost of the rigid-body algorithms: M(q) (CRBA), h(q, q̇) (RNEA with q̈ = 0), inverse
+//! dynamics (RNEA), forward dynamics (CRBA + RNEA + Cholesky), the task kinematics and the
+//! manipulability gradient, for the paper's arm and for planar chains of n = 3, 7, 14, 28 and 64
+//! links (the scaling study of issue 5; docs/performance.md quotes the medians).
+//!
+//! `cargo bench -p cosim-common --bench dynamics` (add `-- --quick` for a faster, rougher run).
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use cosim_common::dynamics::{
+    crba, forward_dynamics, manipulability, nonlinear_effects, rnea, task_kinematics, RobotData,
+};
+use cosim_common::model::{Link, RobotModel};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use nalgebra::DVector;
+
+/// Chain lengths of the scaling study.
+const CHAIN_DOFS: [usize; 5] = [3, 7, 14, 28, 64];
+
+/// A planar chain of `n` equal links whose total reach is 0.75 m (the paper arm's reach).
+fn chain(n: usize) -> RobotModel {
+    let length = 0.75 / n as f64;
+    let mass = 40.0 / n as f64;
+    let link = Link {
+        length,
+        com: 0.5 * length,
+        mass,
+        inertia: mass * length * length / 12.0,
+    };
+    RobotModel::new(
+        format!("chain-{n}"),
+        vec![link; n],
+        [0.0, -9.81],
+        vec![None; n],
+    )
+    .expect("valid chain")
+}
+
+/// A deterministic, non-singular state for `n` joints.
+fn state(n: usize) -> (DVector<f64>, DVector<f64>, DVector<f64>) {
+    let q = DVector::from_fn(n, |i, _| 0.3 + 0.7 * ((i as f64) * 1.3).sin());
+    let qd = DVector::from_fn(n, |i, _| 0.5 * ((i as f64) * 0.7 + 0.2).cos());
+    let x = DVector::from_fn(n, |i, _| 2.0 * ((i as f64) * 0.9 + 0.4).sin());
+    (q, qd, x)
+}
+
+fn models() -> Vec<(String, RobotModel)> {
+    let mut v = vec![("paper-3r".to_string(), RobotModel::paper_3r())];
+    v.extend(CHAIN_DOFS.iter().map(|&n| (format!("chain/{n}"), chain(n))));
+    v
+}
+
+fn bench_dynamics(c: &mut Criterion) {
+    let mut g = c.benchmark_group("dynamics");
+    for (name, model) in models() {
+        let n = model.dof();
+        let (q, qd, x) = state(n);
+        let mut data = RobotData::new(&model);
+        g.bench_function(BenchmarkId::new("M_crba", &name), |b| {
+            b.iter(|| {
+                crba(&model, &mut data, black_box(&q));
+            })
+        });
+        g.bench_function(BenchmarkId::new("h_nonlinear_effects", &name), |b| {
+            b.iter(|| {
+                nonlinear_effects(&model, &mut data, black_box(&q), black_box(&qd));
+            })
+        });
+        g.bench_function(BenchmarkId::new("rnea", &name), |b| {
+            b.iter(|| {
+                rnea(
+                    &model,
+                    &mut data,
+                    black_box(&q),
+                    black_box(&qd),
+                    black_box(&x),
+                );
+            })
+        });
+        g.bench_function(BenchmarkId::new("forward_dynamics", &name), |b| {
+            b.iter(|| {
+                forward_dynamics(
+                    &model,
+                    &mut data,
+                    black_box(&q),
+                    black_box(&qd),
+                    black_box(&x),
+                )
+                .expect("positive definite");
+            })
+        });
+        g.bench_function(BenchmarkId::new("task_kinematics", &name), |b| {
+            b.iter(|| {
+                task_kinematics(&model, &mut data, black_box(&q), black_box(&qd));
+            })
+        });
+        task_kinematics(&model, &mut data, &q, &qd);
+        g.bench_function(BenchmarkId::new("manipulability", &name), |b| {
+            b.iter(|| {
+                manipulability(&model, &mut data, black_box(&qd)).expect("regular");
+            })
+        });
+    }
+    g.finish();
+}
+
+fn config() -> Criterion {
+    Criterion::default()
+        .warm_up_time(Duration::from_millis(300))
+        .measurement_time(Duration::from_millis(800))
+        .sample_size(40)
+}
+
+criterion_group! {
+    name = benches;
+    config = config();
+    targets = bench_dynamics
+}
+criterion_main!(benches);

@@ -1,0 +1,65 @@
+//! `cosim bench` runs end to end with real child processes and writes a well-formed report.
+//! Only the shape of the report is checked: figures are measurements, never asserted here
+//! (performance targets live in docs/performance.md, measured by the benchmarks themselves).
+
+use std::process::Command;
+
+#[test]
+fn bench_runs_and_writes_json_and_markdown() {
+    let dir = std::env::temp_dir().join(format!("cosim-bench-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("bench.json");
+    let md = dir.join("bench.md");
+    let o = Command::new(env!("CARGO_BIN_EXE_cosim"))
+        .args([
+            "bench",
+            "--only",
+            "lockstep,breakdown,pingpong,steps",
+            "--reps",
+            "1",
+            "--wait",
+            "spin,block",
+            "--pin",
+            "off",
+            "--pingpong-trips",
+            "300",
+            "--fn-time",
+            "0.01",
+            "--work-dir",
+        ])
+        .arg(dir.join("work"))
+        .arg("--json")
+        .arg(&json)
+        .arg("--markdown")
+        .arg(&md)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("### Whole lockstep runs"), "{stdout}");
+    assert_eq!(std::fs::read_to_string(&md).unwrap(), stdout);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = v["lockstep"].as_array().unwrap();
+    // In process, then one row per strategy.
+    assert_eq!(rows.len(), 3, "{rows:?}");
+    assert_eq!(rows[0]["transport"], "in-process");
+    assert_eq!(rows[1]["wait"], "spin");
+    assert_eq!(rows[2]["wait"], "block");
+    for r in rows {
+        // 2000 steps per run, the first of each run has no predecessor to be timed from.
+        assert_eq!(r["stats"]["count"], 1999, "{r}");
+        assert!(r["stats"]["median_ns"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(r["per_second"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    assert_eq!(v["breakdown"].as_array().unwrap().len(), 3);
+    assert_eq!(v["pingpong"].as_array().unwrap().len(), 3);
+    assert_eq!(v["pingpong"][1]["stats"]["count"], 300);
+    assert!(v["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|r| r["name"] == "controller reconstruct, saturated"));
+    assert!(v["machine"]["cpus"].as_u64().unwrap() >= 1);
+    let _ = std::fs::remove_dir_all(&dir);
+}
