@@ -16,7 +16,7 @@ use cosim_common::msg::{Header, MsgKind, PlantState};
 use cosim_common::transport::{PlantLink, TransportError};
 
 use crate::output::{Event, Recorder, Timing};
-use crate::session::{classify, PlantSpec, RunStats, Session, Verdict};
+use crate::session::{PlantSpec, Received, RunStats, Session};
 use crate::PlantError;
 
 /// Opens a (new) link to the controller; called at start and after a dead peer.
@@ -130,43 +130,22 @@ pub fn run_realtime(
                     reason = e.to_string();
                     peer_gone = true;
                 }
-                while !peer_gone {
-                    match link.recv_command(until) {
-                        Ok(cmd) => match classify(&cmd, k, &s.hello) {
-                            Verdict::Apply => {
-                                latency = sent.elapsed().as_secs_f64();
-                                s.apply(&state, &cmd, rec)?;
-                                applied = true;
-                                break;
-                            }
-                            Verdict::Skip => {}
-                            Verdict::Stale => {
-                                s.stats.stale_commands += 1;
-                                rec.event(&Event::Stale {
-                                    step: k,
-                                    answered: cmd.header.step,
-                                })?;
-                            }
-                            Verdict::Reject(why, detail) => {
-                                rec.event(&Event::Rejected {
-                                    step: k,
-                                    reason: why,
-                                    detail: &detail,
-                                })?;
-                                reason = detail;
-                                break;
-                            }
-                            Verdict::Abort(step) => {
-                                reason = format!("the controller aborted at step {step}");
-                                misses = rt.lost_after;
-                                break;
-                            }
-                        },
-                        Err(TransportError::Timeout { .. }) => {
-                            rec.event(&Event::Missed { step: k })?;
-                            break;
+                if !peer_gone {
+                    match s.receive(link.as_mut(), k, until, rec)? {
+                        Received::Command(cmd) => {
+                            latency = sent.elapsed().as_secs_f64();
+                            s.apply(&state, &cmd, rec)?;
+                            applied = true;
                         }
-                        Err(e) => {
+                        Received::Rejected(detail) => reason = detail,
+                        Received::Aborted(step) => {
+                            reason = format!("the controller aborted at step {step}");
+                            misses = rt.lost_after;
+                        }
+                        Received::Link(TransportError::Timeout { .. }) => {
+                            rec.event(&Event::Missed { step: k })?;
+                        }
+                        Received::Link(e) => {
                             reason = e.to_string();
                             peer_gone = true;
                         }

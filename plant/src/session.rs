@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use cosim_common::config::{MissPolicy, RunConfig};
 use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState, MAX_DOF, PROTOCOL_VERSION};
-use cosim_common::transport::PlantLink;
+use cosim_common::transport::{PlantLink, TransportError};
 
 use crate::output::{Event, Recorder, StepRecord};
 use crate::{Plant, PlantError};
@@ -163,6 +163,20 @@ pub fn classify(cmd: &JointCommand, k: u64, hello: &Header) -> Verdict {
     Verdict::Apply
 }
 
+/// What arrived for the pending step, after skipping repeated Hellos and stale commands.
+// The command travels by value on the stack; boxing it would allocate at every step.
+#[allow(clippy::large_enum_variant)]
+pub(crate) enum Received {
+    /// A command to apply.
+    Command(JointCommand),
+    /// A rejected command (already counted and logged); the details.
+    Rejected(String),
+    /// The controller gave up at this step.
+    Aborted(u64),
+    /// The link failed or the deadline passed.
+    Link(TransportError),
+}
+
 /// State of one run shared by the lockstep and real-time loops: the plant, the record being
 /// built and the fallback bookkeeping.
 pub(crate) struct Session {
@@ -233,6 +247,43 @@ impl Session {
             }
         }
         Ok(())
+    }
+
+    /// Waits until `deadline` for what answers step `k`: repeated Hellos are skipped, stale
+    /// commands and rejections are counted and logged.
+    pub fn receive(
+        &mut self,
+        link: &mut dyn PlantLink,
+        k: u64,
+        deadline: Instant,
+        rec: &mut dyn Recorder,
+    ) -> Result<Received, PlantError> {
+        loop {
+            let cmd = match link.recv_command(deadline) {
+                Ok(cmd) => cmd,
+                Err(e) => return Ok(Received::Link(e)),
+            };
+            match classify(&cmd, k, &self.hello) {
+                Verdict::Apply => return Ok(Received::Command(cmd)),
+                Verdict::Skip => {}
+                Verdict::Stale => {
+                    self.stats.stale_commands += 1;
+                    rec.event(&Event::Stale {
+                        step: k,
+                        answered: cmd.header.step,
+                    })?;
+                }
+                Verdict::Reject(reason, detail) => {
+                    rec.event(&Event::Rejected {
+                        step: k,
+                        reason,
+                        detail: &detail,
+                    })?;
+                    return Ok(Received::Rejected(detail));
+                }
+                Verdict::Abort(step) => return Ok(Received::Aborted(step)),
+            }
+        }
     }
 
     /// Records and integrates step k with the command `cmd` (already classified `Apply`).
@@ -345,34 +396,11 @@ pub fn run(
             let state = s.plant.observe(&s.hello);
             link.send_state(&state)
                 .map_err(|source| PlantError::Transport { step: k, source })?;
-            loop {
-                let cmd = link
-                    .recv_command(Instant::now() + spec.step_timeout)
-                    .map_err(|source| PlantError::Transport { step: k, source })?;
-                match classify(&cmd, k, &s.hello) {
-                    Verdict::Apply => {
-                        s.apply(&state, &cmd, rec)?;
-                        break;
-                    }
-                    Verdict::Skip => {}
-                    Verdict::Stale => {
-                        s.stats.stale_commands += 1;
-                        rec.event(&Event::Stale {
-                            step: k,
-                            answered: cmd.header.step,
-                        })?;
-                    }
-                    Verdict::Reject(reason, detail) => {
-                        rec.event(&Event::Rejected {
-                            step: k,
-                            reason,
-                            detail: &detail,
-                        })?;
-                        s.apply_fallback(&state, on_miss, &detail, rec)?;
-                        break;
-                    }
-                    Verdict::Abort(step) => return Err(PlantError::ControllerAborted { step }),
-                }
+            match s.receive(link, k, Instant::now() + spec.step_timeout, rec)? {
+                Received::Command(cmd) => s.apply(&state, &cmd, rec)?,
+                Received::Rejected(detail) => s.apply_fallback(&state, on_miss, &detail, rec)?,
+                Received::Aborted(step) => return Err(PlantError::ControllerAborted { step }),
+                Received::Link(source) => return Err(PlantError::Transport { step: k, source }),
             }
         }
         Ok::<(), PlantError>(())
