@@ -11,7 +11,7 @@ use std::time::Duration;
 use cosim_common::dynamics::{
     crba, forward_dynamics, manipulability, nonlinear_effects, rnea, task_kinematics, RobotData,
 };
-use cosim_common::model::{Link, RobotModel};
+use cosim_common::model::RobotModel;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::DVector;
 
@@ -20,21 +20,7 @@ const CHAIN_DOFS: [usize; 5] = [3, 7, 14, 28, 64];
 
 /// A planar chain of `n` equal links whose total reach is 0.75 m (the paper arm's reach).
 fn chain(n: usize) -> RobotModel {
-    let length = 0.75 / n as f64;
-    let mass = 40.0 / n as f64;
-    let link = Link {
-        length,
-        com: 0.5 * length,
-        mass,
-        inertia: mass * length * length / 12.0,
-    };
-    RobotModel::new(
-        format!("chain-{n}"),
-        vec![link; n],
-        [0.0, -9.81],
-        vec![None; n],
-    )
-    .expect("valid chain")
+    RobotModel::uniform_chain(n).expect("valid chain")
 }
 
 /// A deterministic, non-singular state for `n` joints.

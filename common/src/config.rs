@@ -597,6 +597,27 @@ impl RunConfig {
         }
     }
 
+    /// Replaces the robot by `model` (links, gravity, limits, name) and sizes `knull` for its
+    /// redundancy with `knull_each`. Does not validate: callers that bypass the wire (benchmarks
+    /// on chains longer than 16 joints) use it on purpose.
+    pub fn set_robot(&mut self, model: &RobotModel, knull_each: f64) {
+        self.robot.name = model.name().to_string();
+        self.robot.gravity = model.gravity();
+        self.robot.link = model
+            .links()
+            .iter()
+            .zip(model.torque_limits())
+            .map(|(l, lim)| LinkConfig {
+                length: l.length,
+                com: l.com,
+                mass: l.mass,
+                inertia: l.inertia,
+                torque_limit: lim.map(|t| [t.lower, t.upper]),
+            })
+            .collect();
+        self.controller.knull = vec![knull_each; model.redundancy()];
+    }
+
     /// Removes every actuator limit (the paper's Fig. 1 setting).
     pub fn remove_torque_limits(&mut self) {
         for l in &mut self.robot.link {

@@ -202,6 +202,26 @@ impl RobotModel {
         .expect("Table 1 parameters are valid")
     }
 
+    /// A benchmark arm: `n` equal slender links (inertia m l²/12, centre of mass at mid-length)
+    /// of total reach 0.75 m and total mass 40 kg, gravity (0, −9.81) m/s², no torque limits.
+    /// Fails like [`RobotModel::new`] for n outside 2..=[`MAX_LINKS`].
+    pub fn uniform_chain(n: usize) -> Result<Self, ModelError> {
+        let length = 0.75 / n as f64;
+        let mass = 40.0 / n as f64;
+        let link = Link {
+            length,
+            com: 0.5 * length,
+            mass,
+            inertia: mass * length * length / 12.0,
+        };
+        Self::new(
+            format!("chain-{n}"),
+            vec![link; n],
+            [0.0, -9.81],
+            vec![None; n],
+        )
+    }
+
     /// Model name (free text from the configuration).
     pub fn name(&self) -> &str {
         &self.name
@@ -380,6 +400,16 @@ mod tests {
         assert!(matches!(e, ModelError::BadLimit { joint: 1, .. }));
         assert!(RobotModel::new("x", a.links()[..1].to_vec(), [0.0; 2], vec![None]).is_err());
         assert!(RobotModel::new("x", a.links().to_vec(), [f64::NAN, 0.0], vec![None; 3]).is_err());
+    }
+
+    #[test]
+    fn uniform_chain_has_the_stated_reach_and_mass() {
+        let m = RobotModel::uniform_chain(7).unwrap();
+        let reach: f64 = m.links().iter().map(|l| l.length).sum();
+        let mass: f64 = m.links().iter().map(|l| l.mass).sum();
+        assert!((reach - 0.75).abs() < 1e-15 && (mass - 40.0).abs() < 1e-12);
+        assert!(!m.has_torque_limits());
+        assert!(RobotModel::uniform_chain(1).is_err());
     }
 
     #[test]

@@ -12,7 +12,8 @@ use std::hint::black_box;
 use std::path::Path;
 use std::time::Duration;
 
-use cosim_common::config::{LinkConfig, RunConfig};
+use cosim_common::config::RunConfig;
+use cosim_common::model::RobotModel;
 use cosim_common::msg::{Header, MsgKind, PlantState};
 use cosim_controller::kdc::Kdc;
 use cosim_controller::runtime::ControllerRuntime;
@@ -143,21 +144,7 @@ fn bench_paper(c: &mut Criterion) {
 /// the controller never sees the wire).
 fn chain_cfg(n: usize) -> RunConfig {
     let mut cfg = paper_cfg();
-    let length = 0.75 / n as f64;
-    let mass = 40.0 / n as f64;
-    cfg.robot.name = format!("chain-{n}");
-    cfg.robot.gravity = [0.0, -9.81];
-    cfg.robot.link = vec![
-        LinkConfig {
-            length,
-            com: 0.5 * length,
-            mass,
-            inertia: mass * length * length / 12.0,
-            torque_limit: None,
-        };
-        n
-    ];
-    cfg.controller.knull = vec![100.0; n - 2];
+    cfg.set_robot(&RobotModel::uniform_chain(n).expect("valid chain"), 100.0);
     cfg
 }
 

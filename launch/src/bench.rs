@@ -38,7 +38,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use clap::Parser;
-use cosim_common::config::{LinkConfig, RunConfig};
+use cosim_common::config::RunConfig;
 use cosim_common::dynamics::{crba, forward_dynamics, nonlinear_effects, RobotData};
 use cosim_common::model::RobotModel;
 use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState};
@@ -1188,21 +1188,7 @@ fn step_rows(cfg: &RunConfig, budget: Duration) -> anyhow::Result<Vec<FnRow>> {
 /// reach 0.75 m, unlimited, with gravity; not validated (chains beyond the wire's 16 joints).
 fn chain_cfg(base: &RunConfig, n: usize) -> RunConfig {
     let mut cfg = base.clone();
-    let length = 0.75 / n as f64;
-    let mass = 40.0 / n as f64;
-    cfg.robot.name = format!("chain-{n}");
-    cfg.robot.gravity = [0.0, -9.81];
-    cfg.robot.link = vec![
-        LinkConfig {
-            length,
-            com: 0.5 * length,
-            mass,
-            inertia: mass * length * length / 12.0,
-            torque_limit: None,
-        };
-        n
-    ];
-    cfg.controller.knull = vec![100.0; n.saturating_sub(2)];
+    cfg.set_robot(&RobotModel::uniform_chain(n).expect("valid chain"), 100.0);
     cfg
 }
 

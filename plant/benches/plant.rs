@@ -8,7 +8,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use cosim_common::dynamics::RobotData;
-use cosim_common::model::{Link, RobotModel};
+use cosim_common::model::RobotModel;
 use cosim_common::msg::Header;
 use cosim_plant::{Plant, Rk4};
 use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion};
@@ -16,21 +16,7 @@ use nalgebra::DVector;
 
 /// A planar chain of `n` equal links whose total reach is 0.75 m (as the paper arm's).
 fn chain(n: usize) -> RobotModel {
-    let length = 0.75 / n as f64;
-    let mass = 40.0 / n as f64;
-    let link = Link {
-        length,
-        com: 0.5 * length,
-        mass,
-        inertia: mass * length * length / 12.0,
-    };
-    RobotModel::new(
-        format!("chain-{n}"),
-        vec![link; n],
-        [0.0, -9.81],
-        vec![None; n],
-    )
-    .expect("valid chain")
+    RobotModel::uniform_chain(n).expect("valid chain")
 }
 
 fn state(n: usize) -> (DVector<f64>, DVector<f64>, DVector<f64>) {
