@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::ik::{max_manipulability_3r, Elbow};
-use crate::model::{Link, RobotModel, TorqueLimit};
+use crate::ik::{max_manipulability_3r, solve_from_seed, Elbow};
+use crate::model::{Link, RobotModel, TaskSpace, TorqueLimit};
 use crate::trajectory::Trajectory;
 
 /// A configuration that cannot be used.
@@ -74,18 +74,53 @@ pub struct RunConfig {
     pub source: PathBuf,
 }
 
-/// `[robot]`: a planar serial chain.
+/// `[robot]`: a planar chain given link by link (`[[robot.link]]`), or a serial chain read from
+/// a URDF file (`urdf`, `base`, `tip`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
     /// Free-text name.
     #[serde(default = "default_name")]
     pub name: String,
-    /// Gravity in the plane, m/s² (default 0: horizontal arm).
+    /// Gravity, m/s²: 2 entries (in the plane) or 3 (world frame). Default: zero for
+    /// `[[robot.link]]` arms (horizontal), (0, 0, −9.81) for URDF arms.
     #[serde(default)]
-    pub gravity: [f64; 2],
-    /// Links from the base outwards (`[[robot.link]]`).
+    pub gravity: Option<Vec<f64>>,
+    /// Links from the base outwards (`[[robot.link]]`), planar arms only.
+    #[serde(default)]
     pub link: Vec<LinkConfig>,
+    /// URDF file, relative to this configuration file's directory (or absolute).
+    #[serde(default)]
+    pub urdf: Option<PathBuf>,
+    /// URDF link fixed to the world.
+    #[serde(default)]
+    pub base: Option<String>,
+    /// URDF link whose frame is the task frame.
+    #[serde(default)]
+    pub tip: Option<String>,
+    /// Task space: "planar" (tip x, y; m = 2; the default for `[[robot.link]]`), "position"
+    /// (tip x, y, z; m = 3; the default for URDF arms) or "pose" (position and orientation;
+    /// m = 6).
+    #[serde(default)]
+    pub task: Option<TaskSpace>,
+    /// URDF arms: "urdf" (default) takes ±effort as each joint's torque limit (effort 0:
+    /// unlimited), "none" removes them all; `torque_limit` then overrides single joints.
+    #[serde(default)]
+    pub torque_limits: LimitSource,
+    /// URDF arms: per-joint torque limits `[lower, upper]` by joint name, over `torque_limits`.
+    #[serde(default)]
+    pub torque_limit: std::collections::BTreeMap<String, [f64; 2]>,
+}
+
+/// Where a URDF arm's torque limits come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum LimitSource {
+    /// ±effort of each joint's `<limit>` (effort 0: unlimited).
+    #[default]
+    Urdf,
+    /// No limits (before the per-joint overrides).
+    None,
 }
 
 fn default_name() -> String {
@@ -141,6 +176,24 @@ pub struct GainsConfig {
     /// Joint damping of the null motion used by the `resolved-acceleration` controller, 1/s.
     #[serde(default = "default_null_damping")]
     pub null_damping: f64,
+    /// What the null motion pursues (eq. 24): "manipulability" (default, q̇_null,d = κ Nᵀ∇m),
+    /// "joint-centre" (κ Nᵀ∇φ with φ = −½ Σ ((q_i − c_i)/(u_i − l_i))² over the joints with
+    /// position limits, c_i the centre of [l_i, u_i]) or "zero" (q̇_null,d = 0).
+    #[serde(default)]
+    pub null_goal: NullGoal,
+}
+
+/// The goal of the null motion; see [`GainsConfig::null_goal`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum NullGoal {
+    /// Climb the manipulability gradient (eq. 24).
+    #[default]
+    Manipulability,
+    /// Move the joints towards the centres of their position ranges.
+    JointCentre,
+    /// No null motion wanted.
+    Zero,
 }
 
 fn default_null_damping() -> f64 {
@@ -152,9 +205,13 @@ fn default_null_damping() -> f64 {
 #[serde(deny_unknown_fields)]
 pub struct InitialConfig {
     /// `"max-manipulability"` (elbow-down maximum of m(q) on the self-motion manifold of
-    /// p_d(0); 3-joint arms) or explicit joint angles, rad.
+    /// p_d(0); planar 3-joint arms), `"ik"` (Newton steps from `seed` to p_d(0); any arm) or
+    /// explicit joint positions, rad (m for prismatic joints).
     #[serde(default = "default_q")]
     pub q: InitialQ,
+    /// Starting guess for `q = "ik"`, one entry per joint.
+    #[serde(default)]
+    pub seed: Option<Vec<f64>>,
     /// Joint velocities, rad/s (default zero).
     #[serde(default)]
     pub qd: Option<Vec<f64>>,
@@ -164,6 +221,7 @@ impl Default for InitialConfig {
     fn default() -> Self {
         Self {
             q: default_q(),
+            seed: None,
             qd: None,
         }
     }
@@ -179,7 +237,7 @@ fn default_q() -> InitialQ {
 pub enum InitialQ {
     /// Explicit joint angles, rad.
     Explicit(Vec<f64>),
-    /// A rule; only `"max-manipulability"` exists.
+    /// A rule: `"max-manipulability"` or `"ik"`.
     Rule(String),
 }
 
@@ -354,6 +412,15 @@ impl RunConfig {
             message: e.to_string().trim_end().to_string(),
         })?;
         cfg.source = path.to_owned();
+        // A relative URDF path is relative to the configuration file; store it resolved, so
+        // that a copy of this configuration written elsewhere still finds the file.
+        if let Some(urdf) = &cfg.robot.urdf {
+            if urdf.is_relative() {
+                let dir = path.parent().unwrap_or(Path::new(""));
+                let joined = dir.join(urdf);
+                cfg.robot.urdf = Some(std::path::absolute(&joined).unwrap_or(joined));
+            }
+        }
         cfg.validate()?;
         Ok(cfg)
     }
@@ -372,10 +439,19 @@ impl RunConfig {
         let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
         if n > crate::msg::MAX_DOF {
             return Err(self.invalid(
-                "robot.link",
+                "robot",
                 format!(
-                    "{n} links; the wire protocol carries at most {} joints",
+                    "{n} joints; the wire protocol carries at most {} joints",
                     crate::msg::MAX_DOF
+                ),
+            ));
+        }
+        if m > n {
+            return Err(self.invalid(
+                "robot.task",
+                format!(
+                    "task space {:?} has m = {m} coordinates but the arm has only n = {n} joints",
+                    model.task_space().name()
                 ),
             ));
         }
@@ -415,7 +491,9 @@ impl RunConfig {
                 format!("{} must be in 1..=1000", s.substeps),
             ));
         }
-        self.task.validate().map_err(|e| self.invalid("task", e))?;
+        self.task
+            .validate(model.task_space() == TaskSpace::Planar)
+            .map_err(|e| self.invalid("task", e))?;
         let c = &self.controller;
         let gains = |name: &str, v: &[f64], len: usize| -> Result<(), ConfigError> {
             if v.len() != len {
@@ -456,6 +534,11 @@ impl RunConfig {
         ] {
             if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
                 return Err(self.invalid(name, format!("{v} s must be in (0, 86400]")));
+            }
+        }
+        if let Some(seed) = &self.initial.seed {
+            if seed.len() != n || seed.iter().any(|x| !x.is_finite()) {
+                return Err(self.invalid("initial.seed", format!("needs {n} finite entries")));
             }
         }
         if let Some(qd) = &self.initial.qd {
@@ -512,11 +595,19 @@ impl RunConfig {
         let mut data = crate::dynamics::RobotData::new(&model);
         let p = *crate::dynamics::forward_kinematics(&model, &mut data, &q0);
         let pd = self.task.sample(0.0).p;
-        let err = ((p.x - pd[0]).powi(2) + (p.y - pd[1]).powi(2)).sqrt();
+        let dims = if model.task_space() == TaskSpace::Planar {
+            2
+        } else {
+            3
+        };
+        let err = (0..dims)
+            .map(|k| (p[k] - pd[k]).powi(2))
+            .sum::<f64>()
+            .sqrt();
         if err > START_TOLERANCE {
             return Err(self.invalid(
                 "initial.q",
-                format!("puts the tip at ({:.6}, {:.6}), {err:.3e} m from the path start ({}, {}) (tolerance {START_TOLERANCE} m)", p.x, p.y, pd[0], pd[1]),
+                format!("puts the tip at ({:.6}, {:.6}, {:.6}), {err:.3e} m from the path start ({}, {}, {}) (tolerance {START_TOLERANCE} m)", p.x, p.y, p.z, pd[0], pd[1], pd[2]),
             ));
         }
         let qd0 = nalgebra::DVector::zeros(n);
@@ -531,30 +622,125 @@ impl RunConfig {
         Ok(())
     }
 
-    /// The robot model with its actuator limits.
+    /// The robot model with its actuator limits (reads the URDF file for URDF arms).
     pub fn model(&self) -> Result<RobotModel, ConfigError> {
-        let links = self
-            .robot
-            .link
-            .iter()
-            .map(|l| Link {
-                length: l.length,
-                com: l.com,
-                mass: l.mass,
-                inertia: l.inertia,
-            })
-            .collect();
-        let limits = self
-            .robot
-            .link
-            .iter()
-            .map(|l| {
-                l.torque_limit
-                    .map(|[lower, upper]| TorqueLimit { lower, upper })
-            })
-            .collect();
-        RobotModel::new(self.robot.name.clone(), links, self.robot.gravity, limits)
-            .map_err(|e| self.invalid("robot", e.to_string()))
+        let rc = &self.robot;
+        let gravity = match rc.gravity.as_deref() {
+            None => None,
+            Some([x, y]) => Some(nalgebra::Vector3::new(*x, *y, 0.0)),
+            Some([x, y, z]) => Some(nalgebra::Vector3::new(*x, *y, *z)),
+            Some(other) => {
+                return Err(self.invalid(
+                    "robot.gravity",
+                    format!("needs 2 or 3 entries, got {}", other.len()),
+                ))
+            }
+        };
+        match (&rc.urdf, rc.link.is_empty()) {
+            (Some(_), false) => Err(self.invalid(
+                "robot",
+                "give either [[robot.link]] entries or a urdf file, not both",
+            )),
+            (None, true) => Err(self.invalid(
+                "robot",
+                "needs [[robot.link]] entries (planar arm) or urdf = \"file\" with base and tip",
+            )),
+            (None, false) => {
+                for (field, set) in [
+                    ("robot.base", rc.base.is_some()),
+                    ("robot.tip", rc.tip.is_some()),
+                    ("robot.torque_limit", !rc.torque_limit.is_empty()),
+                    ("robot.torque_limits", rc.torque_limits != LimitSource::Urdf),
+                ] {
+                    if set {
+                        return Err(self.invalid(
+                            field,
+                            "applies to URDF arms only; [[robot.link]] entries carry their own torque_limit",
+                        ));
+                    }
+                }
+                let g = gravity.unwrap_or_else(nalgebra::Vector3::zeros);
+                let links = rc
+                    .link
+                    .iter()
+                    .map(|l| Link {
+                        length: l.length,
+                        com: l.com,
+                        mass: l.mass,
+                        inertia: l.inertia,
+                    })
+                    .collect();
+                let limits = rc
+                    .link
+                    .iter()
+                    .map(|l| {
+                        l.torque_limit
+                            .map(|[lower, upper]| TorqueLimit { lower, upper })
+                    })
+                    .collect();
+                if g.z != 0.0 {
+                    return Err(self.invalid(
+                        "robot.gravity",
+                        "a [[robot.link]] arm moves in the x-y plane: gravity needs z = 0",
+                    ));
+                }
+                let model = RobotModel::planar(rc.name.clone(), links, [g.x, g.y], limits)
+                    .map_err(|e| self.invalid("robot", e.to_string()))?;
+                match rc.task.unwrap_or(TaskSpace::Planar) {
+                    TaskSpace::Planar => Ok(model),
+                    other => model
+                        .with_task_space(other)
+                        .map_err(|e| self.invalid("robot.task", e.to_string())),
+                }
+            }
+            (Some(path), true) => {
+                let (Some(base), Some(tip)) = (&rc.base, &rc.tip) else {
+                    return Err(self.invalid(
+                        "robot",
+                        "a URDF arm needs base = \"<link>\" and tip = \"<link>\"",
+                    ));
+                };
+                let chain = crate::urdf::UrdfChain {
+                    base,
+                    tip,
+                    task: rc.task.unwrap_or(TaskSpace::Position),
+                    gravity: gravity.unwrap_or(nalgebra::Vector3::new(0.0, 0.0, -9.81)),
+                };
+                let model = crate::urdf::load(path, &chain)
+                    .map_err(|e| self.invalid("robot.urdf", e.to_string()))?;
+                let mut limits = match rc.torque_limits {
+                    LimitSource::Urdf => model.torque_limits().to_vec(),
+                    LimitSource::None => vec![None; model.dof()],
+                };
+                for (name, [lower, upper]) in &rc.torque_limit {
+                    let Some(i) = model.joints().iter().position(|j| &j.name == name) else {
+                        return Err(self.invalid(
+                            format!("robot.torque_limit.{name}"),
+                            format!(
+                                "no joint of that name in the chain (joints: {})",
+                                model
+                                    .joints()
+                                    .iter()
+                                    .map(|j| j.name.as_str())
+                                    .collect::<Vec<_>>()
+                                    .join(", ")
+                            ),
+                        ));
+                    };
+                    limits[i] = Some(TorqueLimit {
+                        lower: *lower,
+                        upper: *upper,
+                    });
+                }
+                let mut model = model
+                    .with_torque_limits(limits)
+                    .map_err(|e| self.invalid("robot.torque_limit", e.to_string()))?;
+                if rc.name != default_name() {
+                    model = model.renamed(rc.name.clone());
+                }
+                Ok(model)
+            }
+        }
     }
 
     /// Control period in integer nanoseconds.
@@ -579,12 +765,33 @@ impl RunConfig {
                 Ok(nalgebra::DVector::from_column_slice(q))
             }
             InitialQ::Rule(rule) if rule == "max-manipulability" => {
-                max_manipulability_3r(model, self.task.sample(0.0).p, Elbow::Down)
+                let p = self.task.sample(0.0).p;
+                max_manipulability_3r(model, [p[0], p[1]], Elbow::Down)
                     .map_err(|e| self.invalid("initial.q", e.to_string()))
+            }
+            InitialQ::Rule(rule) if rule == "ik" => {
+                let Some(seed) = &self.initial.seed else {
+                    return Err(self.invalid(
+                        "initial.seed",
+                        "initial.q = \"ik\" needs a seed: one joint position per joint",
+                    ));
+                };
+                if seed.len() != model.dof() {
+                    return Err(self.invalid(
+                        "initial.seed",
+                        format!("needs {} entries", model.dof()),
+                    ));
+                }
+                solve_from_seed(
+                    model,
+                    self.task.sample(0.0).p,
+                    &nalgebra::DVector::from_column_slice(seed),
+                )
+                .map_err(|e| self.invalid("initial.q", e.to_string()))
             }
             InitialQ::Rule(other) => Err(self.invalid(
                 "initial.q",
-                format!("unknown rule {other:?}: use \"max-manipulability\" or a list of angles"),
+                format!("unknown rule {other:?}: use \"max-manipulability\", \"ik\" or a list of joint positions"),
             )),
         }
     }
@@ -597,14 +804,29 @@ impl RunConfig {
         }
     }
 
-    /// Replaces the robot by `model` (links, gravity, limits, name) and sizes `knull` for its
-    /// redundancy with `knull_each`. Does not validate: callers that bypass the wire (benchmarks
-    /// on chains longer than 16 joints) use it on purpose.
+    /// Replaces the robot by the planar `model` (links, gravity, limits, name) and sizes
+    /// `knull` for its redundancy with `knull_each`. Does not validate: callers that bypass the
+    /// wire (benchmarks on chains longer than 16 joints) use it on purpose.
+    ///
+    /// # Panics
+    /// When `model` was not built by [`RobotModel::planar`] (it has no link list to write).
     pub fn set_robot(&mut self, model: &RobotModel, knull_each: f64) {
-        self.robot.name = model.name().to_string();
-        self.robot.gravity = model.gravity();
-        self.robot.link = model
-            .links()
+        let links = model
+            .planar_links()
+            .expect("set_robot takes models built from planar links");
+        let g = model.gravity();
+        self.robot = RobotConfig {
+            name: model.name().to_string(),
+            gravity: Some(vec![g.x, g.y]),
+            link: Vec::new(),
+            urdf: None,
+            base: None,
+            tip: None,
+            task: None,
+            torque_limits: LimitSource::Urdf,
+            torque_limit: Default::default(),
+        };
+        self.robot.link = links
             .iter()
             .zip(model.torque_limits())
             .map(|(l, lim)| LinkConfig {
@@ -623,5 +845,9 @@ impl RunConfig {
         for l in &mut self.robot.link {
             l.torque_limit = None;
         }
+        if self.robot.urdf.is_some() {
+            self.robot.torque_limits = LimitSource::None;
+        }
+        self.robot.torque_limit.clear();
     }
 }

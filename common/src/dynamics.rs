@@ -5,65 +5,100 @@
 //! a reference to it (as Pinocchio's "stored in data.tau"). None of them allocates: every buffer
 //! is sized once by [`RobotData::new`].
 //!
-//! Conventions: world frame, z out of the plane; θ_i = q_1 + … + q_i is the absolute angle of
-//! link i; `origin[i]` is the position of joint i+1 (`origin[0]` = 0, `origin[n]` = the tip);
-//! `S = [[0, −1], [1, 0]]` rotates a plane vector by +90° (S v = ẑ × v).
+//! Conventions: every vector is in the world frame. `origin[i]` is the origin of body i's frame
+//! (for a revolute joint a point on its axis; `origin[n]` is the tip p), `axis[i]` the world
+//! joint axis z_i. The geometric Jacobian `jac6` has rows (linear x, y, z, angular x, y, z) of
+//! the tip: column j is (z_j × (p − o_j); z_j) for a revolute joint and (z_j; 0) for a
+//! prismatic one. The task Jacobian `jac` is the rows of `jac6` the task space selects
+//! ([`crate::model::TaskSpace::rows`]).
+//!
+//! Algorithms: forward kinematics by composing joint placements; inverse dynamics by the
+//! recursive Newton–Euler algorithm with world-frame velocities and accelerations (O(n)); the
+//! joint-space inertia by the composite-rigid-body algorithm with composite inertias summed
+//! about the world origin (O(n²)); forward dynamics by a Cholesky factorisation of M.
 
-use nalgebra::{DMatrix, DVector, Matrix2, Vector2};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::linalg;
-use crate::model::RobotModel;
+use crate::model::{JointKind, RobotModel};
 
 /// Per-step buffers for the algorithms of this module, sized for one model.
 #[derive(Debug, Clone)]
 pub struct RobotData {
     dof: usize,
-    /// Absolute link angles θ_i, rad, (n).
-    pub theta: Vec<f64>,
-    /// Unit vector along link i, world frame, (n).
-    pub axis: Vec<Vector2<f64>>,
-    /// Joint positions o_1 … o_n and the tip o_{n+1}, world frame, m, (n+1).
-    pub origin: Vec<Vector2<f64>>,
+    task_dim: usize,
+    /// World rotation of each body frame, (n).
+    pub rot: Vec<Matrix3<f64>>,
+    /// Body frame origins o_1 … o_n and the tip p, world frame, m, (n+1).
+    pub origin: Vec<Vector3<f64>>,
+    /// World joint axes z_i, (n).
+    pub axis: Vec<Vector3<f64>>,
     /// Centre-of-mass positions c_i, world frame, m, (n).
-    pub com: Vec<Vector2<f64>>,
-    /// Absolute link angular velocities ω_i, rad/s, (n).
-    pub omega: Vec<f64>,
-    /// Velocities of the joint positions ȯ_i and of the tip, world frame, m/s, (n+1).
-    pub origin_vel: Vec<Vector2<f64>>,
-    /// Scratch of the recursive Newton–Euler passes, (n+1) each.
-    acc_origin: Vec<Vector2<f64>>,
-    acc_com: Vec<Vector2<f64>>,
-    alpha: Vec<f64>,
-    force: Vec<Vector2<f64>>,
+    pub com: Vec<Vector3<f64>>,
+    /// Rotational inertia of each body about its centre of mass, world frame, (n).
+    pub inertia: Vec<Matrix3<f64>>,
+    /// Body angular velocities ω_i, rad/s, (n).
+    pub omega: Vec<Vector3<f64>>,
+    /// Velocities of the body origins and of the tip, m/s, (n+1).
+    pub origin_vel: Vec<Vector3<f64>>,
+    // Scratch of the recursive Newton–Euler passes.
+    rn_omega: Vec<Vector3<f64>>,
+    alpha: Vec<Vector3<f64>>,
+    acc_com: Vec<Vector3<f64>>,
+    // Spatial joint axes at the world origin: angular part z_j (or 0), linear part o_j × z_j
+    // (or z_j), (n) each.
+    s_ang: Vec<Vector3<f64>>,
+    s_lin: Vec<Vector3<f64>>,
     /// Scratch vector, (n).
     scratch: DVector<f64>,
     /// Torque from [`rnea`], N·m, (n).
     pub tau: DVector<f64>,
-    /// Joint-space inertia M(q), kg·m², (n × n), symmetric positive definite.
+    /// Joint-space inertia M(q), (n × n), symmetric positive definite.
     pub m: DMatrix<f64>,
     /// Cholesky factor L of M (lower triangle, M = L Lᵀ), (n × n).
     pub m_chol: DMatrix<f64>,
     /// Nonlinear effects h(q, q̇) = Coriolis/centrifugal + gravity torque, N·m, (n).
     pub h: DVector<f64>,
-    /// Joint accelerations from [`forward_dynamics`], rad/s², (n).
+    /// Joint accelerations from [`forward_dynamics`], (n).
     pub qdd: DVector<f64>,
-    /// Task position p (tip), m, (2).
-    pub p: Vector2<f64>,
-    /// Task velocity ṗ = J q̇, m/s, (2).
-    pub pdot: Vector2<f64>,
-    /// Task Jacobian J = ∂p/∂q, (2 × n).
+    /// Tip position p, m.
+    pub p: Vector3<f64>,
+    /// Tip orientation (world rotation of the tip frame).
+    pub tip_rot: Matrix3<f64>,
+    /// Tip linear velocity ṗ, m/s.
+    pub pdot: Vector3<f64>,
+    /// Tip angular velocity, rad/s.
+    pub tip_omega: Vector3<f64>,
+    /// Geometric Jacobian of the tip, (6 × n).
+    pub jac6: DMatrix<f64>,
+    /// Its time derivative along the current motion, (6 × n).
+    pub jac6_dot: DMatrix<f64>,
+    /// Task Jacobian J (rows of `jac6`), (m × n).
     pub jac: DMatrix<f64>,
-    /// Its time derivative J̇ along the current motion, (2 × n).
+    /// Its time derivative J̇, (m × n).
     pub jac_dot: DMatrix<f64>,
-    /// J̇ q̇, m/s², (2).
-    pub jdot_qdot: Vector2<f64>,
-    /// Manipulability m(q) = sqrt(det(J Jᵀ)), m².
+    /// Task velocity J q̇, (m).
+    pub xdot: DVector<f64>,
+    /// J̇ q̇, (m).
+    pub jdot_qdot: DVector<f64>,
+    /// Cholesky factor of J Jᵀ from [`task_pinv`], (m × m).
+    pub jjt_chol: DMatrix<f64>,
+    /// J⁺ = Jᵀ (J Jᵀ)⁻¹ from [`task_pinv`], (n × m).
+    pub jac_pinv: DMatrix<f64>,
+    /// Manipulability m(q) = sqrt(det(J Jᵀ)).
     pub manipulability: f64,
     /// Its gradient ∇m = ∂m/∂q, (n).
     pub manip_grad: DVector<f64>,
     /// d/dt ∇m along the current motion, (n).
     pub manip_grad_dot: DVector<f64>,
-    /// Null-space basis N (unit, J N = 0, det[J; Nᵀ] > 0), (n × r), only for r ≤ 1.
+    // (J Jᵀ)⁻¹ and its time derivative, (m × m); J⁺ time derivative helper, (n × m).
+    k: DMatrix<f64>,
+    k_dot: DMatrix<f64>,
+    a_dot: DMatrix<f64>,
+    jk_dot: DMatrix<f64>,
+    kcol: DVector<f64>,
+    /// Null-space basis N (orthonormal columns, J N = 0), (n × r); see
+    /// [`crate::null_space::NullSpace`].
     pub null: DMatrix<f64>,
     /// Ṅ along the current motion, (n × r).
     pub null_dot: DMatrix<f64>,
@@ -81,32 +116,31 @@ pub enum DynamicsError {
         /// m(q) at the state.
         manipulability: f64,
     },
-    /// The null-space basis is only built for r ≤ 1 so far.
-    #[error("null-space basis for redundancy r = {r} is not supported (r must be 0 or 1)")]
-    RedundancyUnsupported {
-        /// r = n − m.
-        r: usize,
-    },
 }
 
 impl RobotData {
     /// Allocates every buffer for `model`.
     pub fn new(model: &RobotModel) -> Self {
         let n = model.dof();
-        let r = model.redundancy().min(1);
-        let v0 = Vector2::zeros();
+        let m = model.task_dim();
+        let r = model.redundancy();
+        let v0 = Vector3::zeros();
+        let m0 = Matrix3::zeros();
         Self {
             dof: n,
-            theta: vec![0.0; n],
-            axis: vec![v0; n],
+            task_dim: m,
+            rot: vec![m0; n],
             origin: vec![v0; n + 1],
+            axis: vec![v0; n],
             com: vec![v0; n],
-            omega: vec![0.0; n],
+            inertia: vec![m0; n],
+            omega: vec![v0; n],
             origin_vel: vec![v0; n + 1],
-            acc_origin: vec![v0; n + 1],
+            rn_omega: vec![v0; n],
+            alpha: vec![v0; n],
             acc_com: vec![v0; n],
-            alpha: vec![0.0; n],
-            force: vec![v0; n + 1],
+            s_ang: vec![v0; n],
+            s_lin: vec![v0; n],
             scratch: DVector::zeros(n),
             tau: DVector::zeros(n),
             m: DMatrix::zeros(n, n),
@@ -114,13 +148,25 @@ impl RobotData {
             h: DVector::zeros(n),
             qdd: DVector::zeros(n),
             p: v0,
+            tip_rot: m0,
             pdot: v0,
-            jac: DMatrix::zeros(2, n),
-            jac_dot: DMatrix::zeros(2, n),
-            jdot_qdot: v0,
+            tip_omega: v0,
+            jac6: DMatrix::zeros(6, n),
+            jac6_dot: DMatrix::zeros(6, n),
+            jac: DMatrix::zeros(m, n),
+            jac_dot: DMatrix::zeros(m, n),
+            xdot: DVector::zeros(m),
+            jdot_qdot: DVector::zeros(m),
+            jjt_chol: DMatrix::zeros(m, m),
+            jac_pinv: DMatrix::zeros(n, m),
             manipulability: 0.0,
             manip_grad: DVector::zeros(n),
             manip_grad_dot: DVector::zeros(n),
+            k: DMatrix::zeros(m, m),
+            k_dot: DMatrix::zeros(m, m),
+            a_dot: DMatrix::zeros(m, m),
+            kcol: DVector::zeros(m),
+            jk_dot: DMatrix::zeros(n, m),
             null: DMatrix::zeros(n, r),
             null_dot: DMatrix::zeros(n, r),
         }
@@ -128,46 +174,93 @@ impl RobotData {
 
     /// True when the buffers were sized for `model` (mirrors Pinocchio's `model.check(data)`).
     pub fn is_compatible(&self, model: &RobotModel) -> bool {
-        self.dof == model.dof()
+        self.dof == model.dof() && self.task_dim == model.task_dim()
     }
 }
 
-/// S v: rotates a plane vector by +90° (ẑ × v).
+/// Rotation by `q` about the unit `axis` (exact for axes along ±x, ±y, ±z, Rodrigues otherwise).
 #[inline]
-fn perp(v: &Vector2<f64>) -> Vector2<f64> {
-    Vector2::new(-v.y, v.x)
+pub fn axis_rotation(axis: &Vector3<f64>, q: f64) -> Matrix3<f64> {
+    let (s, c) = q.sin_cos();
+    let (x, y, z) = (axis.x, axis.y, axis.z);
+    if x == 0.0 && y == 0.0 {
+        let s = s * z;
+        Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+    } else if x == 0.0 && z == 0.0 {
+        let s = s * y;
+        Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
+    } else if y == 0.0 && z == 0.0 {
+        let s = s * x;
+        Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
+    } else {
+        let t = 1.0 - c;
+        Matrix3::new(
+            t * x * x + c,
+            t * x * y - s * z,
+            t * x * z + s * y,
+            t * x * y + s * z,
+            t * y * y + c,
+            t * y * z - s * x,
+            t * x * z - s * y,
+            t * y * z + s * x,
+            t * z * z + c,
+        )
+    }
 }
 
-/// z component of the planar cross product a × b.
+/// `a * b`, skipping the product when `b` is exactly the identity (joint placements usually are).
 #[inline]
-fn cross(a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
-    a.x * b.y - a.y * b.x
+fn mul_rot(a: &Matrix3<f64>, b: &Matrix3<f64>) -> Matrix3<f64> {
+    if *b == Matrix3::identity() {
+        *a
+    } else {
+        a * b
+    }
 }
 
-/// Positions: θ, link axes, joint positions, centres of mass and the tip p(q).
+/// Positions: body frames, joint axes, centres of mass, world inertias and the tip p(q) with
+/// its orientation.
 pub fn forward_kinematics<'d>(
     model: &RobotModel,
     data: &'d mut RobotData,
     q: &DVector<f64>,
-) -> &'d Vector2<f64> {
+) -> &'d Vector3<f64> {
     debug_assert!(data.is_compatible(model) && q.len() == model.dof());
-    let mut th = 0.0;
-    data.origin[0] = Vector2::zeros();
-    for (i, link) in model.links().iter().enumerate() {
-        th += q[i];
-        data.theta[i] = th;
-        let u = Vector2::new(th.cos(), th.sin());
-        data.axis[i] = u;
-        data.com[i] = data.origin[i] + u * link.com;
-        data.origin[i + 1] = data.origin[i] + u * link.length;
+    let mut rot = Matrix3::identity();
+    let mut o = Vector3::zeros();
+    for (i, (joint, body)) in model.joints().iter().zip(model.bodies()).enumerate() {
+        let rj = mul_rot(&rot, &joint.rotation);
+        let oj = o + rot * joint.translation;
+        let z = rj * joint.axis;
+        match joint.kind {
+            JointKind::Revolute => {
+                rot = rj * axis_rotation(&joint.axis, q[i]);
+                o = oj;
+                data.s_ang[i] = z;
+                data.s_lin[i] = o.cross(&z);
+            }
+            JointKind::Prismatic => {
+                rot = rj;
+                o = oj + z * q[i];
+                data.s_ang[i] = Vector3::zeros();
+                data.s_lin[i] = z;
+            }
+        }
+        data.rot[i] = rot;
+        data.origin[i] = o;
+        data.axis[i] = z;
+        data.com[i] = o + rot * body.com;
+        data.inertia[i] = rot * body.inertia * rot.transpose();
     }
-    data.p = data.origin[model.dof()];
+    let n = model.dof();
+    data.p = o + rot * model.tip_translation();
+    data.tip_rot = mul_rot(&rot, model.tip_rotation());
+    data.origin[n] = data.p;
     &data.p
 }
 
-/// Task kinematics at (q, q̇): p, ṗ, J, J̇ and J̇q̇ (all stored in `data`).
-///
-/// Column a of J is S (p − o_a); column a of J̇ is S (ṗ − ȯ_a).
+/// Task kinematics at (q, q̇): p, ṗ, the tip's angular velocity, the geometric Jacobian and
+/// its derivative, the task rows J, J̇, J q̇ and J̇ q̇ (all stored in `data`).
 pub fn task_kinematics(
     model: &RobotModel,
     data: &mut RobotData,
@@ -176,27 +269,57 @@ pub fn task_kinematics(
 ) {
     forward_kinematics(model, data, q);
     let n = model.dof();
-    let mut w = 0.0;
-    data.origin_vel[0] = Vector2::zeros();
-    for (i, link) in model.links().iter().enumerate() {
-        w += qd[i];
+    let (mut w, mut v, mut o_prev) = (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
+    for (i, joint) in model.joints().iter().enumerate() {
+        let o = data.origin[i];
+        let z = data.axis[i];
+        v += w.cross(&(o - o_prev));
+        match joint.kind {
+            JointKind::Revolute => w += z * qd[i],
+            JointKind::Prismatic => v += z * qd[i],
+        }
         data.omega[i] = w;
-        data.origin_vel[i + 1] = data.origin_vel[i] + perp(&data.axis[i]) * (w * link.length);
+        data.origin_vel[i] = v;
+        o_prev = o;
     }
-    let p = data.origin[n];
-    let pd = data.origin_vel[n];
+    let p = data.p;
+    let pd = v + w.cross(&(p - o_prev));
+    data.origin_vel[n] = pd;
     data.pdot = pd;
-    let mut jdq = Vector2::zeros();
-    for a in 0..n {
-        let c = perp(&(p - data.origin[a]));
-        let cd = perp(&(pd - data.origin_vel[a]));
-        data.jac[(0, a)] = c.x;
-        data.jac[(1, a)] = c.y;
-        data.jac_dot[(0, a)] = cd.x;
-        data.jac_dot[(1, a)] = cd.y;
-        jdq += cd * qd[a];
+    data.tip_omega = w;
+    let mut w_parent = Vector3::zeros();
+    for (j, joint) in model.joints().iter().enumerate() {
+        let z = data.axis[j];
+        let zd = w_parent.cross(&z);
+        let (lin, ang, lin_d, ang_d) = match joint.kind {
+            JointKind::Revolute => {
+                let r = p - data.origin[j];
+                let rd = pd - data.origin_vel[j];
+                (z.cross(&r), z, zd.cross(&r) + z.cross(&rd), zd)
+            }
+            JointKind::Prismatic => (z, Vector3::zeros(), zd, Vector3::zeros()),
+        };
+        for k in 0..3 {
+            data.jac6[(k, j)] = lin[k];
+            data.jac6[(3 + k, j)] = ang[k];
+            data.jac6_dot[(k, j)] = lin_d[k];
+            data.jac6_dot[(3 + k, j)] = ang_d[k];
+        }
+        w_parent = data.omega[j];
     }
-    data.jdot_qdot = jdq;
+    let rows = model.task_space().rows();
+    for (r, &row) in rows.iter().enumerate() {
+        let (mut x, mut xd) = (0.0, 0.0);
+        for j in 0..n {
+            let (a, b) = (data.jac6[(row, j)], data.jac6_dot[(row, j)]);
+            data.jac[(r, j)] = a;
+            data.jac_dot[(r, j)] = b;
+            x += a * qd[j];
+            xd += b * qd[j];
+        }
+        data.xdot[r] = x;
+        data.jdot_qdot[r] = xd;
+    }
 }
 
 /// Recursive Newton–Euler inverse dynamics: τ = M(q) q̈ + h(q, q̇), gravity included, stored
@@ -215,6 +338,11 @@ pub fn rnea<'d>(
 
 /// The two passes of [`rnea`] on the positions already in `data`; `qdd = None` is q̈ = 0 (the
 /// same arithmetic as a zero vector, so results are bit-identical). Writes `data.tau`.
+///
+/// Forward: angular velocity ω_i and acceleration α_i of each body and the linear acceleration
+/// of its origin, with gravity entering as an upward acceleration of the base. Backward: the
+/// force f_i and moment n_i (about o_i) that body i−1 exerts on body i; τ_i = z_i·n_i
+/// (revolute) or z_i·f_i (prismatic).
 fn rnea_passes(
     model: &RobotModel,
     data: &mut RobotData,
@@ -222,33 +350,47 @@ fn rnea_passes(
     qdd: Option<&DVector<f64>>,
 ) {
     let n = model.dof();
-    let g = model.gravity();
-    // Gravity enters as an upward acceleration of the base.
-    data.acc_origin[0] = Vector2::new(-g[0], -g[1]);
-    let (mut w, mut a) = (0.0, 0.0);
-    for (i, link) in model.links().iter().enumerate() {
-        w += qd[i];
-        a += qdd.map_or(0.0, |v| v[i]);
-        data.alpha[i] = a;
-        let u = data.axis[i];
-        let radial = |r: f64| perp(&u) * (a * r) - u * (w * w * r);
-        data.acc_com[i] = data.acc_origin[i] + radial(link.com);
-        data.acc_origin[i + 1] = data.acc_origin[i] + radial(link.length);
+    let (mut w, mut al, mut a) = (Vector3::zeros(), Vector3::zeros(), -model.gravity());
+    let mut o_prev = Vector3::zeros();
+    for (i, joint) in model.joints().iter().enumerate() {
+        let o = data.origin[i];
+        let z = data.axis[i];
+        let r = o - o_prev;
+        a += al.cross(&r) + w.cross(&w.cross(&r));
+        let qdd_i = qdd.map_or(0.0, |v| v[i]);
+        let zqd = z * qd[i];
+        match joint.kind {
+            JointKind::Revolute => {
+                al += z * qdd_i + w.cross(&zqd);
+                w += zqd;
+            }
+            JointKind::Prismatic => {
+                a += z * qdd_i + w.cross(&zqd) * 2.0;
+            }
+        }
+        let rc = data.com[i] - o;
+        data.rn_omega[i] = w;
+        data.alpha[i] = al;
+        data.acc_com[i] = a + al.cross(&rc) + w.cross(&w.cross(&rc));
+        o_prev = o;
     }
-    // Backward pass: force[i] is exerted on link i by link i-1 at joint i; the moment about
-    // joint i is the joint torque.
-    data.force[n] = Vector2::zeros();
-    let mut moment_next = 0.0;
+    let (mut f, mut nm) = (Vector3::zeros(), Vector3::zeros());
     for i in (0..n).rev() {
-        let link = &model.links()[i];
-        let f_inert = data.acc_com[i] * link.mass;
-        data.force[i] = f_inert + data.force[i + 1];
-        let moment = link.inertia * data.alpha[i]
-            + cross(&(data.com[i] - data.origin[i]), &f_inert)
-            + cross(&(data.origin[i + 1] - data.origin[i]), &data.force[i + 1])
-            + moment_next;
-        data.tau[i] = moment;
-        moment_next = moment;
+        let body = &model.bodies()[i];
+        let o = data.origin[i];
+        let f_in = data.acc_com[i] * body.mass;
+        let iw = &data.inertia[i];
+        let w = data.rn_omega[i];
+        // Moment of the outboard force about o_i, then this body's own terms.
+        if i + 1 < n {
+            nm += (data.origin[i + 1] - o).cross(&f);
+        }
+        nm += iw * data.alpha[i] + w.cross(&(iw * w)) + (data.com[i] - o).cross(&f_in);
+        f += f_in;
+        data.tau[i] = match model.joints()[i].kind {
+            JointKind::Revolute => data.axis[i].dot(&nm),
+            JointKind::Prismatic => data.axis[i].dot(&f),
+        };
     }
 }
 
@@ -278,10 +420,6 @@ pub fn nonlinear_effects_from_kinematics<'d>(
 }
 
 /// Composite-rigid-body inertia matrix M(q), stored in `data.m`. O(n²).
-///
-/// For j ≤ i, M_ij = Σ_{k≥i} [I_k + m_k (c_k − o_i)·(c_k − o_j)]
-///              = J_i + D_i·(o_i − o_j), with the subtree inertia J_i about joint i and
-/// D_i = Σ_{k≥i} m_k (c_k − o_i), both accumulated from the tip.
 pub fn crba<'d>(model: &RobotModel, data: &'d mut RobotData, q: &DVector<f64>) -> &'d DMatrix<f64> {
     forward_kinematics(model, data, q);
     crba_from_kinematics(model, data)
@@ -289,26 +427,29 @@ pub fn crba<'d>(model: &RobotModel, data: &'d mut RobotData, q: &DVector<f64>) -
 
 /// [`crba`] at the configuration whose positions are already in `data`: call it after
 /// [`forward_kinematics`] (or [`task_kinematics`]) at the same q. Stored in `data.m`. O(n²).
+///
+/// The composite inertia of bodies i … n about the world origin is kept as (Ī, h, m): Ī the
+/// rotational inertia about the origin, h = Σ m_k c_k, m = Σ m_k. Applied to joint i's spatial
+/// axis S_i = (ω; v) it gives the force (Ī ω + h × v; m v − h × ω), and
+/// M_ji = S_j · (that force) for j ≤ i.
 pub fn crba_from_kinematics<'d>(model: &RobotModel, data: &'d mut RobotData) -> &'d DMatrix<f64> {
     let n = model.dof();
-    let (mut jc, mut dc, mut mc) = (0.0, Vector2::zeros(), 0.0);
+    let (mut ic, mut hc, mut mc) = (Matrix3::zeros(), Vector3::zeros(), 0.0);
     for i in (0..n).rev() {
-        let link = &model.links()[i];
-        let rc = data.com[i] - data.origin[i];
-        if i + 1 < n {
-            // Shift the subtree of joint i+1 to joint i.
-            let s = data.origin[i + 1] - data.origin[i];
-            jc += 2.0 * s.dot(&dc) + mc * s.norm_squared();
-            dc += s * mc;
-        }
-        jc += link.inertia + link.mass * rc.norm_squared();
-        dc += rc * link.mass;
-        mc += link.mass;
-        // Row i, columns j ≤ i.
+        let body = &model.bodies()[i];
+        let c = data.com[i];
+        let mass = body.mass;
+        ic += data.inertia[i]
+            + (Matrix3::from_diagonal_element(c.norm_squared()) - c * c.transpose()) * mass;
+        hc += c * mass;
+        mc += mass;
+        let (w, v) = (data.s_ang[i], data.s_lin[i]);
+        let fn_ = ic * w + hc.cross(&v);
+        let ff = v * mc - hc.cross(&w);
         for j in 0..=i {
-            let v = jc + dc.dot(&(data.origin[i] - data.origin[j]));
-            data.m[(i, j)] = v;
-            data.m[(j, i)] = v;
+            let x = data.s_ang[j].dot(&fn_) + data.s_lin[j].dot(&ff);
+            data.m[(i, j)] = x;
+            data.m[(j, i)] = x;
         }
     }
     &data.m
@@ -357,7 +498,8 @@ pub fn forward_dynamics_solve<'d>(data: &'d mut RobotData, tau: &DVector<f64>) -
     &data.qdd
 }
 
-/// Kinetic energy ½ q̇ᵀ M q̇ plus potential energy −Σ m_k g·c_k, J. Allocates nothing.
+/// Kinetic energy ½ q̇ᵀ M q̇ plus potential energy −Σ m_k g·c_k (zero at the world origin), J.
+/// Allocates nothing.
 pub fn energy(
     model: &RobotModel,
     data: &mut RobotData,
@@ -372,108 +514,231 @@ pub fn energy(
             kinetic += 0.5 * qd[i] * data.m[(i, j)] * qd[j];
         }
     }
-    let g = Vector2::from(model.gravity());
+    let g = model.gravity();
     let potential: f64 = model
-        .links()
+        .bodies()
         .iter()
         .zip(&data.com)
-        .map(|(l, c)| -l.mass * g.dot(c))
+        .map(|(b, c)| -b.mass * g.dot(c))
         .sum();
     kinetic + potential
 }
 
-/// Manipulability m(q) = sqrt(det(J Jᵀ)), its gradient ∇m and d/dt ∇m along q̇, stored in
-/// `data` (needs [`task_kinematics`] at the same state first). O(n²).
+/// J⁺ = Jᵀ (J Jᵀ)⁻¹ and the Cholesky factor of J Jᵀ, stored in `data` (needs
+/// [`task_kinematics`] at the same state first). Fails when J J ᵀ is not positive definite.
+pub fn task_pinv(model: &RobotModel, data: &mut RobotData) -> Result<(), DynamicsError> {
+    let (n, m) = (model.dof(), model.task_dim());
+    if m > n {
+        // J Jᵀ has rank ≤ n < m.
+        return Err(DynamicsError::Singular {
+            manipulability: 0.0,
+        });
+    }
+    for a in 0..m {
+        for b in 0..=a {
+            let mut s = 0.0;
+            for j in 0..n {
+                s += data.jac[(a, j)] * data.jac[(b, j)];
+            }
+            data.jjt_chol[(a, b)] = s;
+            data.jjt_chol[(b, a)] = s;
+        }
+    }
+    if m > 1 && !linalg::cholesky_mut(&mut data.jjt_chol) {
+        return Err(DynamicsError::Singular {
+            manipulability: 0.0,
+        });
+    }
+    if m == 1 {
+        let x = data.jjt_chol[(0, 0)];
+        if !(x > 0.0 && x.is_finite()) {
+            return Err(DynamicsError::Singular {
+                manipulability: 0.0,
+            });
+        }
+        data.jjt_chol[(0, 0)] = x.sqrt();
+    }
+    // K = (J Jᵀ)⁻¹ column by column, then J⁺ = Jᵀ K.
+    for c in 0..m {
+        data.kcol.fill(0.0);
+        data.kcol[c] = 1.0;
+        solve_lower_upper(&data.jjt_chol, &mut data.kcol, m);
+        for a in 0..m {
+            data.k[(a, c)] = data.kcol[a];
+        }
+    }
+    data.jac_pinv.gemm_tr(1.0, &data.jac, &data.k, 0.0);
+    let mut det = 1.0;
+    for a in 0..m {
+        det *= data.jjt_chol[(a, a)];
+    }
+    data.manipulability = det;
+    Ok(())
+}
+
+/// Solves L Lᵀ x = b for the leading `m` entries of `b` with the m × m factor `l`.
+fn solve_lower_upper(l: &DMatrix<f64>, b: &mut DVector<f64>, m: usize) {
+    for k in 0..m {
+        let yk = b[k] / l[(k, k)];
+        b[k] = yk;
+        for i in k + 1..m {
+            b[i] -= l[(i, k)] * yk;
+        }
+    }
+    for i in (0..m).rev() {
+        let mut s = b[i];
+        for k in i + 1..m {
+            s -= l[(k, i)] * b[k];
+        }
+        b[i] = s / l[(i, i)];
+    }
+}
+
+/// Column j of ∂J₆/∂q_i and of its time derivative, as 6-vectors (linear; angular).
 ///
-/// With K = (J Jᵀ)⁻¹ and ∂J_j/∂q_i = S J_max(i,j):
-/// ∂m/∂q_i = m Σ_j J_jᵀ K S J_max(i,j); its time derivative follows from K̇ = −K (J̇Jᵀ + JJ̇ᵀ) K
-/// and d/dt (S J_a) = S J̇_a.
+/// For i ≤ j and joint i revolute both z_j and p − o_j turn with joint i: the column turns,
+/// ∂J_j/∂q_i = z_i × J_j (each half). For i > j only p moves, by J_i's linear part:
+/// ∂J_j/∂q_i = (J_j,ang × J_i,lin; 0). A prismatic joint i ≤ j changes nothing.
+#[inline]
+fn jacobian_derivative(
+    model: &RobotModel,
+    data: &RobotData,
+    i: usize,
+    j: usize,
+) -> ([f64; 6], [f64; 6]) {
+    let c = |m: &DMatrix<f64>, col: usize, off: usize| {
+        Vector3::new(m[(off, col)], m[(off + 1, col)], m[(off + 2, col)])
+    };
+    let (j6, j6d) = (&data.jac6, &data.jac6_dot);
+    let (mut h, mut hd) = ([0.0; 6], [0.0; 6]);
+    let mut put = |a: Vector3<f64>, b: Vector3<f64>, ad: Vector3<f64>, bd: Vector3<f64>| {
+        for k in 0..3 {
+            h[k] = a[k];
+            h[3 + k] = b[k];
+            hd[k] = ad[k];
+            hd[3 + k] = bd[k];
+        }
+    };
+    if i <= j {
+        if model.joints()[i].kind == JointKind::Revolute {
+            let (zi, zdi) = (c(j6, i, 3), c(j6d, i, 3));
+            let (jl, ja, jld, jad) = (c(j6, j, 0), c(j6, j, 3), c(j6d, j, 0), c(j6d, j, 3));
+            put(
+                zi.cross(&jl),
+                zi.cross(&ja),
+                zdi.cross(&jl) + zi.cross(&jld),
+                zdi.cross(&ja) + zi.cross(&jad),
+            );
+        }
+    } else {
+        let (ja, jad) = (c(j6, j, 3), c(j6d, j, 3));
+        let (il, ild) = (c(j6, i, 0), c(j6d, i, 0));
+        put(
+            ja.cross(&il),
+            Vector3::zeros(),
+            jad.cross(&il) + ja.cross(&ild),
+            Vector3::zeros(),
+        );
+    }
+    (h, hd)
+}
+
+/// Manipulability m(q) = sqrt(det(J Jᵀ)), its gradient ∇m and d/dt ∇m along q̇, stored in
+/// `data` (needs [`task_kinematics`] at the same state first; computes [`task_pinv`]). O(m n²).
+///
+/// With K = (J Jᵀ)⁻¹ and H_i = ∂J/∂q_i: ∂m/∂q_i = m tr(Jᵀ K H_i) = m Σ_j H_i,j · (J⁺)_j
+/// (J⁺ = Jᵀ K, rows j); its time derivative uses K̇ = −K (J̇Jᵀ + JJ̇ᵀ) K and Ḣ_i.
 pub fn manipulability(
     model: &RobotModel,
     data: &mut RobotData,
     qd: &DVector<f64>,
 ) -> Result<f64, DynamicsError> {
-    let n = model.dof();
-    let jac = &data.jac;
-    let jd = &data.jac_dot;
-    let (mut a, mut adot) = (Matrix2::zeros(), Matrix2::zeros());
-    for j in 0..n {
-        let (c, cd) = (
-            Vector2::new(jac[(0, j)], jac[(1, j)]),
-            Vector2::new(jd[(0, j)], jd[(1, j)]),
-        );
-        a += c * c.transpose();
-        adot += cd * c.transpose() + c * cd.transpose();
+    let (n, m) = (model.dof(), model.task_dim());
+    if let Err(e) = task_pinv(model, data) {
+        data.manipulability = 0.0;
+        return Err(e);
     }
-    let det = a.determinant();
-    if det <= 0.0 || !det.is_finite() {
+    let w = data.manipulability;
+    if !(w > 0.0 && w.is_finite()) {
         data.manipulability = 0.0;
         return Err(DynamicsError::Singular {
             manipulability: 0.0,
         });
     }
-    let w = det.sqrt();
-    let k = Matrix2::new(a[(1, 1)], -a[(0, 1)], -a[(1, 0)], a[(0, 0)]) / det;
-    let kdot = -(k * adot * k);
-    let col = |m: &DMatrix<f64>, j: usize| Vector2::new(m[(0, j)], m[(1, j)]);
-    // t[i] = Σ_j J_jᵀ K S J_max(i,j) and its pieces for the derivative.
-    for i in 0..n {
-        let (mut t, mut t_kdot, mut t_jd_left, mut t_jd_right) = (0.0, 0.0, 0.0, 0.0);
-        for j in 0..n {
-            let a_idx = i.max(j);
-            let jj = col(jac, j);
-            let sja = perp(&col(jac, a_idx));
-            let sjda = perp(&col(jd, a_idx));
-            t += jj.dot(&(k * sja));
-            t_kdot += jj.dot(&(kdot * sja));
-            t_jd_left += col(jd, j).dot(&(k * sja));
-            t_jd_right += jj.dot(&(k * sjda));
+    // K̇ = −K (J̇Jᵀ + JJ̇ᵀ) K; (J⁺)˙ helper: J̇ᵀK + JᵀK̇.
+    for a in 0..m {
+        for b in 0..m {
+            let mut s = 0.0;
+            for j in 0..n {
+                s += data.jac_dot[(a, j)] * data.jac[(b, j)]
+                    + data.jac[(a, j)] * data.jac_dot[(b, j)];
+            }
+            data.a_dot[(a, b)] = s;
         }
-        data.manip_grad[i] = w * t;
-        // Stash the bracket; ẇ is known only after the full gradient.
-        data.manip_grad_dot[i] = t;
-        data.scratch[i] = w * (t_kdot + t_jd_left + t_jd_right);
+    }
+    for a in 0..m {
+        for b in 0..m {
+            let mut s = 0.0;
+            for c in 0..m {
+                for d in 0..m {
+                    s += data.k[(a, c)] * data.a_dot[(c, d)] * data.k[(d, b)];
+                }
+            }
+            data.k_dot[(a, b)] = -s;
+        }
+    }
+    data.jk_dot.gemm_tr(1.0, &data.jac_dot, &data.k, 0.0);
+    data.jk_dot.gemm_tr(1.0, &data.jac, &data.k_dot, 1.0);
+    let rows = model.task_space().rows();
+    for i in 0..n {
+        let (mut g, mut gd) = (0.0, 0.0);
+        for j in 0..n {
+            let (h, hd) = jacobian_derivative(model, data, i, j);
+            for (r, &row) in rows.iter().enumerate() {
+                g += h[row] * data.jac_pinv[(j, r)];
+                gd += hd[row] * data.jac_pinv[(j, r)] + h[row] * data.jk_dot[(j, r)];
+            }
+        }
+        data.manip_grad[i] = w * g;
+        // Stash g; ẇ is known only after the full gradient.
+        data.manip_grad_dot[i] = g;
+        data.scratch[i] = w * gd;
     }
     let wdot = data.manip_grad.dot(qd);
     for i in 0..n {
         data.manip_grad_dot[i] = wdot * data.manip_grad_dot[i] + data.scratch[i];
     }
-    data.manipulability = w;
     Ok(w)
 }
 
-/// Null-space basis N and Ṅ for r = n − m ≤ 1, stored in `data` (needs [`task_kinematics`]).
-///
-/// For r = 1 (n = 3) N = ν/|ν| with ν = J₁ × J₂ the cross product of the two rows of J, so
-/// det[J; Nᵀ] = |ν| > 0 and the sign never flips along a motion; Ṅ = (I − N Nᵀ) ν̇ / |ν|.
-/// For r = 0 the basis is empty.
-pub fn null_basis(model: &RobotModel, data: &mut RobotData) -> Result<(), DynamicsError> {
-    match (model.dof(), model.redundancy()) {
-        (_, 0) => Ok(()),
-        (3, 1) => {
-            let row = |m: &DMatrix<f64>, r: usize| {
-                nalgebra::Vector3::new(m[(r, 0)], m[(r, 1)], m[(r, 2)])
-            };
-            let (j1, j2) = (row(&data.jac, 0), row(&data.jac, 1));
-            let (jd1, jd2) = (row(&data.jac_dot, 0), row(&data.jac_dot, 1));
-            let nu = j1.cross(&j2);
-            let nu_dot = jd1.cross(&j2) + j1.cross(&jd2);
-            let len = nu.norm();
-            if !(len > 0.0 && len.is_finite()) {
-                return Err(DynamicsError::Singular {
-                    manipulability: len,
-                });
-            }
-            let nn = nu / len;
-            let nd = (nu_dot - nn * nn.dot(&nu_dot)) / len;
-            for i in 0..3 {
-                data.null[(i, 0)] = nn[i];
-                data.null_dot[(i, 0)] = nd[i];
-            }
-            Ok(())
-        }
-        (_, r) => Err(DynamicsError::RedundancyUnsupported { r }),
+/// The rotation vector θ·u of a rotation matrix (its matrix logarithm), |θ| ≤ π.
+pub fn rotation_log(r: &Matrix3<f64>) -> Vector3<f64> {
+    let v = Vector3::new(
+        r[(2, 1)] - r[(1, 2)],
+        r[(0, 2)] - r[(2, 0)],
+        r[(1, 0)] - r[(0, 1)],
+    );
+    let cos = ((r.trace() - 1.0) * 0.5).clamp(-1.0, 1.0);
+    let sin = 0.5 * v.norm();
+    let theta = sin.atan2(cos);
+    if theta < 1e-8 {
+        // θ/sin θ → 1.
+        return v * 0.5;
     }
+    if std::f64::consts::PI - theta > 1e-6 {
+        return v * (theta / (2.0 * sin));
+    }
+    // Near π: the axis from the diagonal of (R + I)/2 = u uᵀ (up to sin terms).
+    let b = (r + Matrix3::identity()) * 0.5;
+    let k = (0..3)
+        .max_by(|&a, &c| b[(a, a)].total_cmp(&b[(c, c)]))
+        .unwrap_or(0);
+    let mut u = b.column(k).into_owned() / b[(k, k)].max(f64::MIN_POSITIVE).sqrt();
+    u /= u.norm();
+    if u.dot(&v) < 0.0 {
+        u = -u;
+    }
+    u * theta
 }
 
 #[cfg(test)]
@@ -493,7 +758,7 @@ mod tests {
         };
         for model in [
             RobotModel::paper_3r(),
-            RobotModel::new("c9", vec![link; 9], [0.0, -9.81], vec![None; 9]).unwrap(),
+            RobotModel::planar("c9", vec![link; 9], [0.0, -9.81], vec![None; 9]).unwrap(),
         ] {
             let n = model.dof();
             let q = DVector::from_fn(n, |i, _| 0.2 + 0.3 * i as f64);
@@ -514,6 +779,40 @@ mod tests {
             // h is rnea with q̈ = 0.
             let zero = DVector::zeros(n);
             assert_eq!(rnea(&model, &mut a, &q, &qd, &zero), &h);
+        }
+    }
+
+    #[test]
+    fn axis_rotation_matches_rodrigues_for_principal_axes() {
+        for axis in [Vector3::x(), Vector3::y(), Vector3::z(), -Vector3::y()] {
+            let r = axis_rotation(&axis, 0.7);
+            let reference =
+                nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), 0.7);
+            assert!((r - reference.matrix()).abs().max() < 1e-15, "{axis:?}");
+        }
+        let axis = Vector3::new(1.0, 2.0, -0.5).normalize();
+        let reference =
+            nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), -1.3);
+        assert!(
+            (axis_rotation(&axis, -1.3) - reference.matrix())
+                .abs()
+                .max()
+                < 1e-15
+        );
+    }
+
+    #[test]
+    fn rotation_log_inverts_the_exponential() {
+        for (axis, angle) in [
+            (Vector3::new(1.0, 2.0, 3.0), 0.4),
+            (Vector3::new(0.0, 0.0, 1.0), 1e-10),
+            (Vector3::new(-1.0, 0.5, 0.2), 3.0),
+            (Vector3::new(0.3, -0.2, 0.9), std::f64::consts::PI - 1e-9),
+        ] {
+            let u = axis.normalize();
+            let r = axis_rotation(&u, angle);
+            let v = rotation_log(&r);
+            assert!((v - u * angle).norm() < 1e-7, "{axis:?} {angle}: {v:?}");
         }
     }
 }

@@ -2,15 +2,20 @@
 
 use nalgebra::DVector;
 
-use crate::dynamics::{manipulability, task_kinematics, RobotData};
-use crate::model::RobotModel;
+use crate::dynamics::{
+    forward_kinematics, manipulability, rotation_log, task_kinematics, task_pinv, RobotData,
+};
+use crate::model::{RobotModel, TaskSpace};
 
 /// Why no configuration was found.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum IkError {
     /// The rule is implemented for 3-joint planar arms only.
-    #[error("the maximum-manipulability start is available for 3-joint arms only (this one has {0}); give initial.q explicitly")]
+    #[error("the maximum-manipulability start is available for planar 3-joint arms only (this one has {0} joints); use initial.q = \"ik\" with initial.seed, or explicit angles")]
     Unsupported(usize),
+    /// The Newton iteration did not reach the point.
+    #[error("inverse kinematics from the seed did not converge to ({0}, {1}, {2}): {3}")]
+    NoConvergence(f64, f64, f64, String),
     /// No configuration of the chosen branch reaches the point.
     #[error("point ({0}, {1}) is out of reach of the arm")]
     Unreachable(f64, f64),
@@ -38,10 +43,9 @@ pub fn max_manipulability_3r(
     p: [f64; 2],
     elbow: Elbow,
 ) -> Result<DVector<f64>, IkError> {
-    if model.dof() != 3 {
+    let Some(l) = model.planar_links().filter(|l| l.len() == 3) else {
         return Err(IkError::Unsupported(model.dof()));
-    }
-    let l = model.links();
+    };
     let (l1, l2, l3) = (l[0].length, l[1].length, l[2].length);
     let mut data = RobotData::new(model);
     let zero = DVector::zeros(3);
@@ -108,4 +112,54 @@ pub fn max_manipulability_3r(
         *x = (*x + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
     }
     Ok(q)
+}
+
+/// The configuration nearest `seed` (in the sense of Newton steps with the pseudo-inverse, which
+/// move no joint in the null space) that puts the tip at `p`; a pose task also keeps the tip
+/// orientation the seed has. Converges to |error| < 1e-12 m (and rad) or fails after 100
+/// steps; a step is scaled down to at most 0.2 rad (or m) per joint.
+pub fn solve_from_seed(
+    model: &RobotModel,
+    p: [f64; 3],
+    seed: &DVector<f64>,
+) -> Result<DVector<f64>, IkError> {
+    let n = model.dof();
+    let m = model.task_dim();
+    let mut data = RobotData::new(model);
+    let zero = DVector::zeros(n);
+    let mut q = seed.clone();
+    forward_kinematics(model, &mut data, &q);
+    let r_target = data.tip_rot;
+    let fail = |why: String| IkError::NoConvergence(p[0], p[1], p[2], why);
+    let mut err = DVector::zeros(m);
+    for _ in 0..100 {
+        task_kinematics(model, &mut data, &q, &zero);
+        for k in 0..m.min(3) {
+            err[k] = p[k] - data.p[k];
+        }
+        if model.task_space() == TaskSpace::Pose {
+            let e = rotation_log(&(r_target * data.tip_rot.transpose()));
+            for k in 0..3 {
+                err[3 + k] = e[k];
+            }
+        }
+        if model.task_space() == TaskSpace::Planar && p[2] != 0.0 {
+            return Err(fail("a planar task needs z = 0".into()));
+        }
+        let e = err.norm();
+        if !e.is_finite() {
+            return Err(fail("the error is not finite".into()));
+        }
+        if e < 1e-12 {
+            return Ok(q);
+        }
+        task_pinv(model, &mut data).map_err(|e| fail(e.to_string()))?;
+        let mut step = &data.jac_pinv * &err;
+        let big = step.amax();
+        if big > 0.2 {
+            step *= 0.2 / big;
+        }
+        q += step;
+    }
+    Err(fail(format!("error {:.3e} after 100 steps", err.norm())))
 }

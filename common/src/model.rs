@@ -1,20 +1,27 @@
 //! The immutable robot description.
 //!
-//! A [`RobotModel`] is a serial chain of revolute joints moving in a plane: joint i sits at the
-//! tip of link i−1 (joint 1 at the world origin), turns about the plane normal z, and carries link
-//! i of length `length`, centre of mass at distance `com` along the link, mass `mass` and
-//! rotational inertia `inertia` about its centre of mass. The task point is the tip of the last
-//! link. Gravity is a world-frame vector in the plane (zero for a horizontal arm). Per-step
-//! buffers live in [`crate::dynamics::RobotData`], never here.
+//! A [`RobotModel`] is a fixed-base serial chain of revolute and prismatic joints in space. Joint
+//! i (1-based) has a frame placed in the frame of body i−1 (body 0 is the world) by a constant
+//! rotation and translation, and moves along or about a unit axis given in that joint frame;
+//! body i's frame is the joint frame moved by q_i. Each body has a mass, a centre of mass and a
+//! 3×3 rotational inertia about its centre of mass, both in its own frame. The task frame (the
+//! "tip") sits at a constant placement in the last body's frame. This is the URDF convention
+//! (joint origin xyz/rpy, axis, link inertial) after fixed joints have been merged.
+//!
+//! A planar arm ([`RobotModel::planar`], the paper's Table 1 and `[[robot.link]]` in a
+//! configuration) is the special case with every axis along z and every link along its frame's
+//! x axis: it runs through the same code as every other arm. Per-step buffers live in
+//! [`crate::dynamics::RobotData`], never here.
 
+use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-/// Largest number of links a model may have. Runs are further limited by the wire format to
+/// Largest number of joints a model may have. Runs are further limited by the wire format to
 /// [`crate::msg::MAX_DOF`] joints (checked by the configuration); longer chains serve the
 /// dynamics benchmarks.
 pub const MAX_LINKS: usize = 64;
 
-/// One link of a planar serial chain (SI units).
+/// One link of a planar serial chain (SI units); see [`RobotModel::planar`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Link {
     /// Distance from this link's joint to the next joint (or the tip), m.
@@ -27,12 +34,12 @@ pub struct Link {
     pub inertia: f64,
 }
 
-/// Feasible actuator torque interval of one joint, N·m.
+/// Feasible actuator torque (or force, for a prismatic joint) interval of one joint.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TorqueLimit {
-    /// Lowest torque the actuator can apply, N·m.
+    /// Lowest torque the actuator can apply, N·m (N).
     pub lower: f64,
-    /// Highest torque the actuator can apply, N·m.
+    /// Highest torque the actuator can apply, N·m (N).
     pub upper: f64,
 }
 
@@ -50,18 +57,105 @@ impl TorqueLimit {
     }
 }
 
+/// How a joint moves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum JointKind {
+    /// Rotation about the axis by q rad.
+    Revolute,
+    /// Translation along the axis by q m.
+    Prismatic,
+}
+
+/// One joint: its placement in the parent body, its axis and its limits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Joint {
+    /// Name (from the URDF, or `joint<i>`); not part of the model hash.
+    pub name: String,
+    /// Revolute or prismatic.
+    pub kind: JointKind,
+    /// Rotation of the joint frame relative to the parent body frame.
+    pub rotation: Matrix3<f64>,
+    /// Position of the joint frame origin in the parent body frame, m.
+    pub translation: Vector3<f64>,
+    /// Unit axis of motion in the joint frame.
+    pub axis: Vector3<f64>,
+    /// Position range `[lower, upper]`, rad or m (`None`: unbounded). The plant reports a
+    /// state outside it; it does not simulate an end stop.
+    pub position_limit: Option<[f64; 2]>,
+    /// Largest speed, rad/s or m/s (`None`: unbounded). Reported by the plant, not enforced.
+    pub velocity_limit: Option<f64>,
+}
+
+/// The rigid body moved by one joint.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Body {
+    /// Mass, kg (≥ 0).
+    pub mass: f64,
+    /// Centre of mass in the body frame, m.
+    pub com: Vector3<f64>,
+    /// Rotational inertia about the centre of mass, in the body frame, kg·m² (symmetric,
+    /// positive semi-definite).
+    pub inertia: Matrix3<f64>,
+}
+
+/// Which coordinates of the tip frame the task controls.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskSpace {
+    /// Tip position in the world x-y plane, m = 2 (planar arms moving in that plane).
+    #[default]
+    Planar,
+    /// Tip position in space, m = 3.
+    Position,
+    /// Tip position and orientation, m = 6 (rows: linear x, y, z, then angular x, y, z).
+    Pose,
+}
+
+impl TaskSpace {
+    /// Task dimension m.
+    #[inline]
+    pub fn dim(self) -> usize {
+        match self {
+            TaskSpace::Planar => 2,
+            TaskSpace::Position => 3,
+            TaskSpace::Pose => 6,
+        }
+    }
+
+    /// Name as written in a configuration.
+    pub fn name(self) -> &'static str {
+        match self {
+            TaskSpace::Planar => "planar",
+            TaskSpace::Position => "position",
+            TaskSpace::Pose => "pose",
+        }
+    }
+
+    /// Row indices of the 6-row geometric Jacobian (linear xyz, angular xyz) the task uses.
+    #[inline]
+    pub fn rows(self) -> &'static [usize] {
+        match self {
+            TaskSpace::Planar => &[0, 1],
+            TaskSpace::Position => &[0, 1, 2],
+            TaskSpace::Pose => &[0, 1, 2, 3, 4, 5],
+        }
+    }
+}
+
 /// A model that cannot be simulated.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ModelError {
-    /// No link, or more than the wire format carries.
-    #[error("a robot needs 2 to {max} links, got {got}")]
+    /// Too few or too many joints.
+    #[error("a robot needs {min} to {max} joints, got {got}")]
     DofOutOfRange {
-        /// Links given.
+        /// Joints given.
         got: usize,
+        /// Smallest supported count (2 for a planar link list).
+        min: usize,
         /// Largest supported count.
         max: usize,
     },
-    /// A link parameter breaks a physical rule.
+    /// A planar link parameter breaks a physical rule.
     #[error("link {link}: {field} = {value} is invalid: {rule}")]
     BadLink {
         /// 1-based link index.
@@ -72,6 +166,16 @@ pub enum ModelError {
         value: f64,
         /// The rule it breaks.
         rule: &'static str,
+    },
+    /// A joint or body parameter breaks a rule.
+    #[error("joint {joint} ({name}): {problem}")]
+    BadJoint {
+        /// 1-based joint index.
+        joint: usize,
+        /// Joint name.
+        name: String,
+        /// What is wrong.
+        problem: String,
     },
     /// A torque limit with lower > upper or a non-finite bound.
     #[error(
@@ -85,35 +189,240 @@ pub enum ModelError {
         /// Upper bound given.
         upper: f64,
     },
-    /// The limit list does not have one entry per joint.
-    #[error("{got} torque limits given for {dof} joints")]
-    LimitCount {
+    /// A list does not have one entry per joint.
+    #[error("{got} {what} given for {dof} joints")]
+    Count {
+        /// What was counted.
+        what: &'static str,
         /// Entries given.
         got: usize,
         /// Joints in the model.
         dof: usize,
     },
-    /// Gravity with a non-finite component.
-    #[error("gravity must be finite, got [{0}, {1}]")]
-    BadGravity(f64, f64),
+    /// Gravity or tip placement with a non-finite component.
+    #[error("{0} must be finite")]
+    NotFinite(&'static str),
+    /// The task space does not suit the chain.
+    #[error("task space {task:?}: {problem}")]
+    BadTask {
+        /// The task space asked for.
+        task: &'static str,
+        /// Why it does not suit.
+        problem: String,
+    },
 }
 
-/// Immutable description of a planar serial manipulator with revolute joints.
+/// Everything a spatial model is built from; see [`RobotModel::from_parts`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelParts {
+    /// Free-text name (not hashed).
+    pub name: String,
+    /// Joints from the base outwards.
+    pub joints: Vec<Joint>,
+    /// The body moved by each joint.
+    pub bodies: Vec<Body>,
+    /// Rotation of the tip frame in the last body's frame.
+    pub tip_rotation: Matrix3<f64>,
+    /// Position of the tip frame in the last body's frame, m.
+    pub tip_translation: Vector3<f64>,
+    /// Gravity acceleration in the world frame, m/s².
+    pub gravity: Vector3<f64>,
+    /// What the task controls.
+    pub task: TaskSpace,
+    /// Per-joint actuator limits (`None`: unlimited).
+    pub torque_limits: Vec<Option<TorqueLimit>>,
+}
+
+/// Immutable description of a fixed-base serial manipulator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotModel {
     name: String,
-    links: Vec<Link>,
-    gravity: [f64; 2],
+    joints: Vec<Joint>,
+    bodies: Vec<Body>,
+    tip_rotation: Matrix3<f64>,
+    tip_translation: Vector3<f64>,
+    gravity: Vector3<f64>,
+    task: TaskSpace,
     torque_limits: Vec<Option<TorqueLimit>>,
+    /// The planar links the model was built from, if it was (for reports and benchmarks).
+    planar_links: Option<Vec<Link>>,
+}
+
+fn finite3(v: &Vector3<f64>) -> bool {
+    v.iter().all(|x| x.is_finite())
 }
 
 impl RobotModel {
-    /// Builds and validates a model. `torque_limits` has one entry per joint (`None`: unlimited).
+    /// Builds and validates a spatial model.
     ///
-    /// Fails when there are fewer than 2 or more than [`MAX_LINKS`] links, when a length, mass or
-    /// inertia is not finite and positive (a centre of mass may sit anywhere on the link line,
-    /// but must be finite), or when a limit is inverted.
-    pub fn new(
+    /// Fails when there are no joints or more than [`MAX_LINKS`], when lists do not have one
+    /// entry per joint, when a joint rotation is not orthonormal (to 1e-9) or an axis not a unit
+    /// vector (to 1e-9), when a mass or inertia is negative or not finite, when an inertia
+    /// tensor is not symmetric or breaks the triangle inequality, when the whole chain has no
+    /// mass beyond a joint (M would be singular), when a limit is inverted, or when a planar
+    /// task is asked of a chain that does not move in the x-y plane.
+    pub fn from_parts(parts: ModelParts) -> Result<Self, ModelError> {
+        let n = parts.joints.len();
+        if n == 0 || n > MAX_LINKS {
+            return Err(ModelError::DofOutOfRange {
+                got: n,
+                min: 1,
+                max: MAX_LINKS,
+            });
+        }
+        let count = |what, got| {
+            if got == n {
+                Ok(())
+            } else {
+                Err(ModelError::Count { what, got, dof: n })
+            }
+        };
+        count("bodies", parts.bodies.len())?;
+        count("torque limits", parts.torque_limits.len())?;
+        for (i, (j, b)) in parts.joints.iter().zip(&parts.bodies).enumerate() {
+            let bad = |problem: String| ModelError::BadJoint {
+                joint: i + 1,
+                name: j.name.clone(),
+                problem,
+            };
+            if !(j.rotation.iter().all(|x| x.is_finite()) && finite3(&j.translation)) {
+                return Err(bad("origin must be finite".into()));
+            }
+            let ortho = (j.rotation.transpose() * j.rotation - Matrix3::identity())
+                .abs()
+                .max();
+            if ortho > 1e-9 || j.rotation.determinant() < 0.0 {
+                return Err(bad(format!(
+                    "origin rotation is not a rotation (|RᵀR − I| = {ortho:.1e})"
+                )));
+            }
+            if !(finite3(&j.axis) && (j.axis.norm() - 1.0).abs() <= 1e-9) {
+                return Err(bad(format!(
+                    "axis {:?} must be a unit vector",
+                    j.axis.as_slice()
+                )));
+            }
+            if let Some([lo, hi]) = j.position_limit {
+                if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                    return Err(bad(format!(
+                        "position limit [{lo}, {hi}] needs finite lower < upper"
+                    )));
+                }
+            }
+            if let Some(v) = j.velocity_limit {
+                if !(v.is_finite() && v > 0.0) {
+                    return Err(bad(format!("velocity limit {v} must be finite and > 0")));
+                }
+            }
+            if !(b.mass.is_finite() && b.mass >= 0.0) {
+                return Err(bad(format!("body mass {} must be finite and ≥ 0", b.mass)));
+            }
+            if !(finite3(&b.com) && b.inertia.iter().all(|x| x.is_finite())) {
+                return Err(bad("body centre of mass and inertia must be finite".into()));
+            }
+            let i3 = &b.inertia;
+            let asym = (i3 - i3.transpose()).abs().max();
+            let scale = i3.abs().max().max(f64::MIN_POSITIVE);
+            if asym > 1e-12 * scale {
+                return Err(bad("body inertia tensor must be symmetric".into()));
+            }
+            let eig = i3.symmetric_eigenvalues();
+            let (e0, e1, e2) = (eig[0], eig[1], eig[2]);
+            let tol = 1e-9 * scale;
+            if e0 < -tol
+                || e1 < -tol
+                || e2 < -tol
+                || e0 > e1 + e2 + tol
+                || e1 > e0 + e2 + tol
+                || e2 > e0 + e1 + tol
+            {
+                return Err(bad(format!(
+                    "body inertia tensor (principal moments {e0}, {e1}, {e2}) must be positive semi-definite and satisfy the triangle inequality"
+                )));
+            }
+        }
+        if parts.bodies.last().is_some_and(|b| b.mass == 0.0) {
+            let outboard: f64 = parts.bodies.iter().map(|b| b.mass).sum();
+            if outboard == 0.0 {
+                return Err(ModelError::BadJoint {
+                    joint: n,
+                    name: parts.joints[n - 1].name.clone(),
+                    problem: "the chain has no mass: the inertia matrix would be singular".into(),
+                });
+            }
+        }
+        for (j, lim) in parts.torque_limits.iter().enumerate() {
+            if let Some(lim) = lim {
+                if !(lim.lower.is_finite() && lim.upper.is_finite() && lim.lower < lim.upper) {
+                    return Err(ModelError::BadLimit {
+                        joint: j + 1,
+                        lower: lim.lower,
+                        upper: lim.upper,
+                    });
+                }
+            }
+        }
+        if !finite3(&parts.gravity) {
+            return Err(ModelError::NotFinite("gravity"));
+        }
+        if !(finite3(&parts.tip_translation) && parts.tip_rotation.iter().all(|x| x.is_finite())) {
+            return Err(ModelError::NotFinite("tip placement"));
+        }
+        if parts.task == TaskSpace::Planar {
+            // Every joint frame must keep z along ±z, revolute axes along z, prismatic axes
+            // in the plane, and all origins in z = 0: then the chain stays in the x-y plane.
+            let mut rot = Matrix3::identity();
+            let mut z0 = 0.0;
+            for (i, j) in parts.joints.iter().enumerate() {
+                z0 += (rot * j.translation).z;
+                rot *= j.rotation;
+                let zaxis = rot * Vector3::z();
+                let axis = rot * j.axis;
+                let ok_axis = match j.kind {
+                    JointKind::Revolute => (axis.z.abs() - 1.0).abs() < 1e-12,
+                    JointKind::Prismatic => axis.z.abs() < 1e-12,
+                };
+                if (zaxis.z.abs() - 1.0).abs() > 1e-12 || !ok_axis || z0.abs() > 1e-12 {
+                    return Err(ModelError::BadTask {
+                        task: "planar",
+                        problem: format!(
+                            "joint {} ({}) does not keep the chain in the x-y plane; use task space \"position\" or \"pose\"",
+                            i + 1,
+                            j.name
+                        ),
+                    });
+                }
+            }
+            if parts.gravity.z != 0.0 {
+                return Err(ModelError::BadTask {
+                    task: "planar",
+                    problem: "gravity must lie in the x-y plane".into(),
+                });
+            }
+        }
+        Ok(Self {
+            name: parts.name,
+            joints: parts.joints,
+            bodies: parts.bodies,
+            tip_rotation: parts.tip_rotation,
+            tip_translation: parts.tip_translation,
+            gravity: parts.gravity,
+            task: parts.task,
+            torque_limits: parts.torque_limits,
+            planar_links: None,
+        })
+    }
+
+    /// A planar chain of revolute joints about z: joint i sits at the tip of link i−1 (joint 1
+    /// at the world origin) and carries link i along its frame's x axis, with centre of mass at
+    /// distance `com` along the link and inertia `inertia` about it (the body tensor is
+    /// `inertia`·I₃, as in `models/paper_3r.urdf`; only the z moment acts in the plane). The
+    /// tip is the end of the last link; the task space is planar.
+    ///
+    /// Fails when there are fewer than 2 links or more than [`MAX_LINKS`], when a length, mass
+    /// or inertia is not finite and positive (a centre of mass may sit anywhere on the link
+    /// line, but must be finite), or when a limit is inverted.
+    pub fn planar(
         name: impl Into<String>,
         links: Vec<Link>,
         gravity: [f64; 2],
@@ -122,13 +431,8 @@ impl RobotModel {
         if links.len() < 2 || links.len() > MAX_LINKS {
             return Err(ModelError::DofOutOfRange {
                 got: links.len(),
+                min: 2,
                 max: MAX_LINKS,
-            });
-        }
-        if torque_limits.len() != links.len() {
-            return Err(ModelError::LimitCount {
-                got: torque_limits.len(),
-                dof: links.len(),
             });
         }
         for (i, l) in links.iter().enumerate() {
@@ -151,26 +455,38 @@ impl RobotModel {
                 return Err(bad("inertia", l.inertia, "must be finite and > 0"));
             }
         }
-        for (j, lim) in torque_limits.iter().enumerate() {
-            if let Some(lim) = lim {
-                if !(lim.lower.is_finite() && lim.upper.is_finite() && lim.lower < lim.upper) {
-                    return Err(ModelError::BadLimit {
-                        joint: j + 1,
-                        lower: lim.lower,
-                        upper: lim.upper,
-                    });
-                }
-            }
-        }
-        if !(gravity[0].is_finite() && gravity[1].is_finite()) {
-            return Err(ModelError::BadGravity(gravity[0], gravity[1]));
-        }
-        Ok(Self {
+        let joints = (0..links.len())
+            .map(|i| Joint {
+                name: format!("joint{}", i + 1),
+                kind: JointKind::Revolute,
+                rotation: Matrix3::identity(),
+                translation: Vector3::new(if i == 0 { 0.0 } else { links[i - 1].length }, 0.0, 0.0),
+                axis: Vector3::z(),
+                position_limit: None,
+                velocity_limit: None,
+            })
+            .collect();
+        let bodies = links
+            .iter()
+            .map(|l| Body {
+                mass: l.mass,
+                com: Vector3::new(l.com, 0.0, 0.0),
+                inertia: Matrix3::from_diagonal_element(l.inertia),
+            })
+            .collect();
+        let last = links[links.len() - 1].length;
+        let mut model = Self::from_parts(ModelParts {
             name: name.into(),
-            links,
-            gravity,
+            joints,
+            bodies,
+            tip_rotation: Matrix3::identity(),
+            tip_translation: Vector3::new(last, 0.0, 0.0),
+            gravity: Vector3::new(gravity[0], gravity[1], 0.0),
+            task: TaskSpace::Planar,
             torque_limits,
-        })
+        })?;
+        model.planar_links = Some(links);
+        Ok(model)
     }
 
     /// The planar 3-DOF arm of the paper's Table 1, horizontal (g = 0), joint 1 limited to
@@ -182,7 +498,7 @@ impl RobotModel {
             mass,
             inertia,
         };
-        Self::new(
+        Self::planar(
             "paper-3r",
             vec![
                 link(0.3, 0.15, 20.0, 0.15),
@@ -202,9 +518,9 @@ impl RobotModel {
         .expect("Table 1 parameters are valid")
     }
 
-    /// A benchmark arm: `n` equal slender links (inertia m l²/12, centre of mass at mid-length)
-    /// of total reach 0.75 m and total mass 40 kg, gravity (0, −9.81) m/s², no torque limits.
-    /// Fails like [`RobotModel::new`] for n outside 2..=[`MAX_LINKS`].
+    /// A benchmark arm: `n` equal slender planar links (inertia m l²/12, centre of mass at
+    /// mid-length) of total reach 0.75 m and total mass 40 kg, gravity (0, −9.81) m/s², no
+    /// torque limits. Fails like [`RobotModel::planar`] for n outside 2..=[`MAX_LINKS`].
     pub fn uniform_chain(n: usize) -> Result<Self, ModelError> {
         let length = 0.75 / n as f64;
         let mass = 40.0 / n as f64;
@@ -214,12 +530,21 @@ impl RobotModel {
             mass,
             inertia: mass * length * length / 12.0,
         };
-        Self::new(
+        Self::planar(
             format!("chain-{n}"),
             vec![link; n],
             [0.0, -9.81],
             vec![None; n],
         )
+    }
+
+    /// The same model under another name (the name is not hashed).
+    #[must_use]
+    pub fn renamed(&self, name: impl Into<String>) -> Self {
+        Self {
+            name: name.into(),
+            ..self.clone()
+        }
     }
 
     /// Model name (free text from the configuration).
@@ -230,13 +555,19 @@ impl RobotModel {
     /// Number of joints n.
     #[inline]
     pub fn dof(&self) -> usize {
-        self.links.len()
+        self.joints.len()
     }
 
-    /// Task-space dimension m: the planar tip position, 2.
+    /// What the task controls.
+    #[inline]
+    pub fn task_space(&self) -> TaskSpace {
+        self.task
+    }
+
+    /// Task-space dimension m.
     #[inline]
     pub fn task_dim(&self) -> usize {
-        2
+        self.task.dim()
     }
 
     /// Degree of redundancy r = n − m (0 when the arm is not redundant).
@@ -245,14 +576,55 @@ impl RobotModel {
         self.dof().saturating_sub(self.task_dim())
     }
 
-    /// The links, base first.
-    pub fn links(&self) -> &[Link] {
-        &self.links
+    /// The same arm with another task space (validated like [`RobotModel::from_parts`]).
+    pub fn with_task_space(&self, task: TaskSpace) -> Result<Self, ModelError> {
+        let mut m = Self::from_parts(ModelParts {
+            name: self.name.clone(),
+            joints: self.joints.clone(),
+            bodies: self.bodies.clone(),
+            tip_rotation: self.tip_rotation,
+            tip_translation: self.tip_translation,
+            gravity: self.gravity,
+            task,
+            torque_limits: self.torque_limits.clone(),
+        })?;
+        m.planar_links = self.planar_links.clone();
+        Ok(m)
+    }
+
+    /// The joints, base first.
+    pub fn joints(&self) -> &[Joint] {
+        &self.joints
+    }
+
+    /// The bodies, base first (body i is moved by joint i).
+    pub fn bodies(&self) -> &[Body] {
+        &self.bodies
+    }
+
+    /// The planar links the model was built from by [`RobotModel::planar`], if it was.
+    pub fn planar_links(&self) -> Option<&[Link]> {
+        self.planar_links.as_deref()
+    }
+
+    /// Rotation of the tip frame in the last body's frame.
+    pub fn tip_rotation(&self) -> &Matrix3<f64> {
+        &self.tip_rotation
+    }
+
+    /// Position of the tip frame in the last body's frame, m.
+    pub fn tip_translation(&self) -> &Vector3<f64> {
+        &self.tip_translation
     }
 
     /// Gravity acceleration in the world frame, m/s².
-    pub fn gravity(&self) -> [f64; 2] {
+    pub fn gravity(&self) -> Vector3<f64> {
         self.gravity
+    }
+
+    /// Total mass of the moving bodies, kg.
+    pub fn total_mass(&self) -> f64 {
+        self.bodies.iter().map(|b| b.mass).sum()
     }
 
     /// Per-joint torque limits (`None`: unlimited).
@@ -272,6 +644,31 @@ impl RobotModel {
             torque_limits: vec![None; self.dof()],
             ..self.clone()
         }
+    }
+
+    /// The same arm with these actuator limits (one per joint, validated).
+    pub fn with_torque_limits(&self, limits: Vec<Option<TorqueLimit>>) -> Result<Self, ModelError> {
+        let mut m = self.with_task_space(self.task)?;
+        if limits.len() != self.dof() {
+            return Err(ModelError::Count {
+                what: "torque limits",
+                got: limits.len(),
+                dof: self.dof(),
+            });
+        }
+        for (j, lim) in limits.iter().enumerate() {
+            if let Some(lim) = lim {
+                if !(lim.lower.is_finite() && lim.upper.is_finite() && lim.lower < lim.upper) {
+                    return Err(ModelError::BadLimit {
+                        joint: j + 1,
+                        lower: lim.lower,
+                        upper: lim.upper,
+                    });
+                }
+            }
+        }
+        m.torque_limits = limits;
+        Ok(m)
     }
 
     /// Clamps `tau` (length n) in place to the actuator limits; returns the bit mask of the
@@ -318,10 +715,51 @@ impl RobotModel {
         mask
     }
 
-    /// A 64-bit FNV-1a hash of the model (links, gravity, limits; not the name), computed over
-    /// its canonical bincode encoding. Both sides of a run compare it at the handshake.
+    /// Bit masks of the joints whose position (first) or speed (second) is outside its limit.
+    pub fn state_limit_violations(&self, q: &[f64], qd: &[f64]) -> (u32, u32) {
+        let (mut pos, mut vel) = (0, 0);
+        for (i, j) in self.joints.iter().enumerate() {
+            if let Some([lo, hi]) = j.position_limit {
+                if !(lo..=hi).contains(&q[i]) {
+                    pos |= 1 << i;
+                }
+            }
+            if let Some(v) = j.velocity_limit {
+                if qd[i].abs() > v {
+                    vel |= 1 << i;
+                }
+            }
+        }
+        (pos, vel)
+    }
+
+    /// A 64-bit FNV-1a hash of the model (joint kinds, placements, axes and limits, bodies, tip,
+    /// gravity, task space, torque limits; not the names), computed over its canonical bincode
+    /// encoding. Both sides of a run compare it at the handshake.
     pub fn hash(&self) -> u64 {
-        let canonical = (&self.links, &self.gravity, &self.torque_limits);
+        let joints: Vec<_> = self
+            .joints
+            .iter()
+            .map(|j| {
+                (
+                    j.kind,
+                    j.rotation,
+                    j.translation,
+                    j.axis,
+                    j.position_limit,
+                    j.velocity_limit,
+                )
+            })
+            .collect();
+        let canonical = (
+            joints,
+            &self.bodies,
+            self.tip_rotation,
+            self.tip_translation,
+            self.gravity,
+            self.task,
+            &self.torque_limits,
+        );
         let bytes = bincode::serde::encode_to_vec(canonical, bincode::config::standard())
             .expect("encoding plain numbers into a Vec cannot fail");
         fnv1a(&bytes)
@@ -347,7 +785,10 @@ mod tests {
         let m = RobotModel::paper_3r();
         assert_eq!(m.dof(), 3);
         assert_eq!(m.redundancy(), 1);
-        assert_eq!(m.links()[1].inertia, 0.0521);
+        assert_eq!(m.planar_links().unwrap()[1].inertia, 0.0521);
+        assert_eq!(m.bodies()[1].inertia[(2, 2)], 0.0521);
+        assert_eq!(m.joints()[2].translation.x, 0.25);
+        assert_eq!(m.tip_translation().x, 0.2);
         assert_eq!(
             m.torque_limits()[0],
             Some(TorqueLimit {
@@ -362,30 +803,35 @@ mod tests {
         let a = RobotModel::paper_3r();
         let b = a.without_torque_limits();
         assert_ne!(a.hash(), b.hash());
-        let mut links = a.links().to_vec();
+        let mut links = a.planar_links().unwrap().to_vec();
         links[2].mass += 1e-12;
-        let c = RobotModel::new("x", links, a.gravity(), a.torque_limits().to_vec()).unwrap();
+        let c = RobotModel::planar("x", links, [0.0; 2], a.torque_limits().to_vec()).unwrap();
         assert_ne!(a.hash(), c.hash());
-        let d = RobotModel::new(
+        let d = RobotModel::planar(
             "other",
-            a.links().to_vec(),
-            a.gravity(),
+            a.planar_links().unwrap().to_vec(),
+            [0.0; 2],
             a.torque_limits().to_vec(),
         )
         .unwrap();
         assert_eq!(a.hash(), d.hash());
+        assert_ne!(
+            a.hash(),
+            a.with_task_space(TaskSpace::Position).unwrap().hash()
+        );
     }
 
     #[test]
     fn rejects_bad_models() {
         let a = RobotModel::paper_3r();
-        let mut links = a.links().to_vec();
-        links[1].mass = -1.0;
-        let e = RobotModel::new("x", links, [0.0; 2], vec![None; 3]).unwrap_err();
+        let links = a.planar_links().unwrap();
+        let mut bad = links.to_vec();
+        bad[1].mass = -1.0;
+        let e = RobotModel::planar("x", bad, [0.0; 2], vec![None; 3]).unwrap_err();
         assert!(e.to_string().contains("link 2: mass = -1"), "{e}");
-        let e = RobotModel::new(
+        let e = RobotModel::planar(
             "x",
-            a.links().to_vec(),
+            links.to_vec(),
             [0.0; 2],
             vec![
                 Some(TorqueLimit {
@@ -398,16 +844,58 @@ mod tests {
         )
         .unwrap_err();
         assert!(matches!(e, ModelError::BadLimit { joint: 1, .. }));
-        assert!(RobotModel::new("x", a.links()[..1].to_vec(), [0.0; 2], vec![None]).is_err());
-        assert!(RobotModel::new("x", a.links().to_vec(), [f64::NAN, 0.0], vec![None; 3]).is_err());
+        assert!(RobotModel::planar("x", links[..1].to_vec(), [0.0; 2], vec![None]).is_err());
+        assert!(RobotModel::planar("x", links.to_vec(), [f64::NAN, 0.0], vec![None; 3]).is_err());
+    }
+
+    fn parts_of(m: &RobotModel) -> ModelParts {
+        ModelParts {
+            name: m.name().into(),
+            joints: m.joints().to_vec(),
+            bodies: m.bodies().to_vec(),
+            tip_rotation: *m.tip_rotation(),
+            tip_translation: *m.tip_translation(),
+            gravity: m.gravity(),
+            task: m.task_space(),
+            torque_limits: m.torque_limits().to_vec(),
+        }
+    }
+
+    #[test]
+    fn rejects_bad_spatial_parts() {
+        let a = RobotModel::paper_3r();
+        let mut p = parts_of(&a);
+        p.joints[1].axis = Vector3::new(0.0, 0.0, 2.0);
+        let e = RobotModel::from_parts(p).unwrap_err().to_string();
+        assert!(
+            e.contains("joint 2 (joint2)") && e.contains("unit vector"),
+            "{e}"
+        );
+        let mut p = parts_of(&a);
+        p.bodies[0].inertia = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 3.0));
+        let e = RobotModel::from_parts(p).unwrap_err().to_string();
+        assert!(e.contains("triangle inequality"), "{e}");
+        let mut p = parts_of(&a);
+        p.joints[2].axis = Vector3::x();
+        let e = RobotModel::from_parts(p).unwrap_err().to_string();
+        assert!(e.contains("x-y plane"), "{e}");
+        let mut p = parts_of(&a);
+        p.joints[2].axis = Vector3::x();
+        p.task = TaskSpace::Position;
+        assert!(RobotModel::from_parts(p).is_ok());
+        let mut p = parts_of(&a);
+        p.joints[0].rotation = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0));
+        assert!(RobotModel::from_parts(p).is_err());
+        let mut p = parts_of(&a);
+        p.joints[0].position_limit = Some([1.0, -1.0]);
+        assert!(RobotModel::from_parts(p).is_err());
     }
 
     #[test]
     fn uniform_chain_has_the_stated_reach_and_mass() {
         let m = RobotModel::uniform_chain(7).unwrap();
-        let reach: f64 = m.links().iter().map(|l| l.length).sum();
-        let mass: f64 = m.links().iter().map(|l| l.mass).sum();
-        assert!((reach - 0.75).abs() < 1e-15 && (mass - 40.0).abs() < 1e-12);
+        let reach: f64 = m.planar_links().unwrap().iter().map(|l| l.length).sum();
+        assert!((reach - 0.75).abs() < 1e-15 && (m.total_mass() - 40.0).abs() < 1e-12);
         assert!(!m.has_torque_limits());
         assert!(RobotModel::uniform_chain(1).is_err());
     }

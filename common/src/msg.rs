@@ -12,7 +12,7 @@ pub const MAX_DOF: usize = 16;
 /// Largest task-space dimension a message can carry.
 pub const MAX_TASK: usize = 6;
 /// Version of the wire protocol; both sides must agree at the handshake.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// What a [`PlantState`] or [`JointCommand`] message means.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,7 +43,7 @@ impl MsgKind {
 
 /// Fields every message starts with; the handshake compares them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("CosimHeaderV1")]
+#[type_name("CosimHeaderV2")]
 #[repr(C)]
 pub struct Header {
     /// [`PROTOCOL_VERSION`] of the sender.
@@ -157,7 +157,7 @@ impl Header {
 
 /// State published by the plant at the start of control step k.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("CosimPlantStateV1")]
+#[type_name("CosimPlantStateV2")]
 #[repr(C)]
 pub struct PlantState {
     /// Common header; `header.step` is k.
@@ -187,7 +187,7 @@ impl PlantState {
 /// Besides the torque it carries the controller's diagnostics so that the plant can record a
 /// complete log: the torque before any limit handling, and the desired task and null motion.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("CosimJointCommandV1")]
+#[type_name("CosimJointCommandV2")]
 #[repr(C)]
 pub struct JointCommand {
     /// Common header; `header.step` must equal the answered state's step.
@@ -200,12 +200,16 @@ pub struct JointCommand {
     pub tau: [f64; MAX_DOF],
     /// Torque of the nominal control law before any limit handling, N·m.
     pub tau_raw: [f64; MAX_DOF],
-    /// Desired task position p_d(t_k), m.
+    /// Desired task coordinates x_d(t_k), first m entries: tip position, m; for a pose task
+    /// (m = 6) then the rotation vector of the desired tip orientation, rad.
     pub p_d: [f64; MAX_TASK],
-    /// Desired task velocity ṗ_d(t_k), m/s.
+    /// Desired task velocity ẋ_d(t_k): linear, m/s; angular (pose tasks), rad/s.
     pub v_d: [f64; MAX_TASK],
     /// Desired null velocity q̇_null,d (first r = n − m entries), rad/s.
     pub vnull_d: [f64; MAX_DOF],
+    /// With [`FLAG_TASK_NOT_HELD`]: the task acceleration the reconstruction could not deliver,
+    /// |J M⁻¹ τ̃ − d| (m/s², rad/s² for orientation rows); 0 otherwise.
+    pub task_residual: f64,
 }
 
 /// `JointCommand::flags` bit: the task constraint could not be met (n − s < m or inconsistent).
@@ -223,6 +227,7 @@ impl JointCommand {
             p_d: [0.0; MAX_TASK],
             v_d: [0.0; MAX_TASK],
             vnull_d: [0.0; MAX_DOF],
+            task_residual: 0.0,
         }
     }
 }
@@ -249,8 +254,12 @@ mod tests {
             48 + 2 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
         );
         assert_eq!(
-            size_of::<JointCommand>(),
+            offset_of!(JointCommand, task_residual),
             48 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
+        );
+        assert_eq!(
+            size_of::<JointCommand>(),
+            48 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK + 8
         );
         assert_eq!(align_of::<JointCommand>(), 8);
     }

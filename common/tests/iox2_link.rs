@@ -627,7 +627,7 @@ fn wire_layout_matches_protocol_doc() {
 
     assert_eq!(
         (size_of::<JointCommand>(), align_of::<JointCommand>()),
-        (528, 8)
+        (536, 8)
     );
     let command = [
         offset_of!(JointCommand, header),
@@ -638,8 +638,9 @@ fn wire_layout_matches_protocol_doc() {
         offset_of!(JointCommand, p_d),
         offset_of!(JointCommand, v_d),
         offset_of!(JointCommand, vnull_d),
+        offset_of!(JointCommand, task_residual),
     ];
-    assert_eq!(command, [0, 40, 44, 48, 176, 304, 352, 400]);
+    assert_eq!(command, [0, 40, 44, 48, 176, 304, 352, 400, 528]);
     assert_eq!(
         [
             MsgKind::Hello as u32,

@@ -1,13 +1,14 @@
 //! The kinematically decomposed dynamic controller (eq. 5) with the outer loops of eqs. 22–24.
 
-use cosim_common::config::RunConfig;
+use cosim_common::config::{NullGoal, RunConfig};
 use cosim_common::dynamics::{
-    crba_from_kinematics, manipulability, nonlinear_effects_from_kinematics, null_basis,
-    task_kinematics, RobotData,
+    crba_from_kinematics, manipulability, nonlinear_effects_from_kinematics, rotation_log,
+    task_kinematics, task_pinv, RobotData,
 };
-use cosim_common::model::RobotModel;
-use cosim_common::trajectory::Trajectory;
-use nalgebra::{DMatrix, DVector};
+use cosim_common::model::{RobotModel, TaskSpace};
+use cosim_common::null_space::NullSpace;
+use cosim_common::trajectory::{TaskPoint, Trajectory};
+use nalgebra::{DVector, Matrix3};
 
 use crate::reconstruct::Reconstruction;
 use crate::{ControlError, ControlInput, ControlOutput, Controller};
@@ -15,94 +16,151 @@ use crate::{ControlError, ControlInput, ControlOutput, Controller};
 /// Gains of the outer loops (diagonal matrices as vectors).
 #[derive(Debug, Clone, PartialEq)]
 pub struct KdcGains {
-    /// K_p of eq. 22, per task axis.
-    pub kp: [f64; 2],
-    /// K_v of eq. 22, per task axis.
-    pub kv: [f64; 2],
+    /// K_p of eq. 22, per task axis (m entries).
+    pub kp: Vec<f64>,
+    /// K_v of eq. 22, per task axis (m entries).
+    pub kv: Vec<f64>,
     /// K_null of eq. 23, per null coordinate (r entries).
     pub knull: Vec<f64>,
     /// κ of eq. 24.
     pub kappa: f64,
+    /// What the null motion pursues.
+    pub goal: NullGoal,
+}
+
+/// The task-space command of eq. 22, u = ẍ_d + K_v (ẋ_d − ẋ) + K_p e, into `u` (m entries),
+/// with the desired motion written to `out.p_d`/`out.v_d`. The position rows use
+/// e = p_d − p; the orientation rows of a pose task hold the orientation `r_d` (ω_d = 0) with
+/// e = log(R_d Rᵀ), the rotation vector from the actual to the desired orientation (world
+/// frame), and report the desired orientation as the rotation vector of R_d. Needs
+/// [`task_kinematics`] at the current state in `d`.
+pub fn task_command(
+    model: &RobotModel,
+    d: &RobotData,
+    des: &TaskPoint,
+    r_d: &Matrix3<f64>,
+    kp: &[f64],
+    kv: &[f64],
+    u: &mut DVector<f64>,
+    out: &mut ControlOutput,
+) {
+    let m = model.task_dim();
+    let lin = m.min(3);
+    for i in 0..lin {
+        u[i] = des.a[i] + kv[i] * (des.v[i] - d.xdot[i]) + kp[i] * (des.p[i] - d.p[i]);
+        out.p_d[i] = des.p[i];
+        out.v_d[i] = des.v[i];
+    }
+    if model.task_space() == TaskSpace::Pose {
+        let e = rotation_log(&(r_d * d.tip_rot.transpose()));
+        let rv_d = rotation_log(r_d);
+        for k in 0..3 {
+            u[3 + k] = kv[3 + k] * (0.0 - d.xdot[3 + k]) + kp[3 + k] * e[k];
+            out.p_d[3 + k] = rv_d[k];
+            out.v_d[3 + k] = 0.0;
+        }
+    }
 }
 
 /// The kinematically decomposed dynamic controller of eq. 5:
 ///
-/// τ = M [J⁺ | N] (u_p; u_null) + M d/dt[J⁺ | N] (ṗ; q̇_null) + h,
+/// τ = M [J⁺ | N] (u_p; u_null) + M d/dt[J⁺ | N] (ẋ; q̇_null) + h,
 ///
-/// with u_p = p̈_d + K_v(ṗ_d − ṗ) + K_p(p_d − p) (eq. 22),
-/// u_null = q̈_null,d + K_null(q̇_null,d − q̇_null) (eq. 23) and q̇_null,d = κ Nᵀ∇m (eq. 24).
+/// with u_p = ẍ_d + K_v(ẋ_d − ẋ) + K_p(x_d − x) (eq. 22, see [`task_command`]),
+/// u_null = q̈_null,d + K_null(q̇_null,d − q̇_null) (eq. 23) and q̇_null,d = κ Nᵀ∇g (eq. 24 with
+/// g = the manipulability m(q); or the joint-centring potential; or q̇_null,d = 0).
 ///
-/// Conventions: R(JR)⁻¹ = J⁺ = Jᵀ(JJᵀ)⁻¹; for r = 1, N = ν/|ν| with ν the cross product of the
-/// rows of J (det[J; Nᵀ] > 0, no sign flips); q̇_null = Nᵀq̇. Since [J⁺ | N] = B⁻¹ with
-/// B = [J; Nᵀ], the d/dt term is evaluated analytically as −M B⁻¹ Ḃ q̇ = −M B⁻¹ (J̇q̇; Ṅᵀq̇), using
-/// the actual ṗ = Jq̇ and q̇_null = Nᵀq̇. q̈_null,d is the exact time derivative of κ Nᵀ∇m along the
-/// actual motion: κ (Ṅᵀ∇m + Nᵀ d/dt ∇m).
+/// Conventions: R(JR)⁻¹ = J⁺ = Jᵀ(JJᵀ)⁻¹; N (n × r) is the orthonormal null-space basis
+/// propagated along the motion by [`NullSpace`] (for the paper's 3R arm N = ν/|ν| with ν the
+/// cross product of the rows of J); q̇_null = Nᵀq̇. Since [J⁺ | N] = B⁻¹ with B = [J; Nᵀ], the
+/// d/dt term is evaluated analytically as −M B⁻¹ Ḃ q̇ = −M B⁻¹ (J̇q̇; Ṅᵀq̇), using the actual
+/// ẋ = Jq̇ and q̇_null = Nᵀq̇. q̈_null,d is the exact time derivative of κ Nᵀ∇g along the actual
+/// motion: κ (Ṅᵀ∇g + Nᵀ d/dt ∇g).
 ///
-/// Inputs: measured q, q̇ and time; the trajectory p_d(t). Output: τ (N·m).
+/// Inputs: measured q, q̇ and time; the trajectory x_d(t). Output: τ (N·m).
 /// It computes τ with no consideration for actuator limits; [`Reconstruction`] handles those.
-/// Assumes a fully actuated fixed-base planar arm with r = n − 2 ∈ {0, 1} and exact model
-/// knowledge. Allocates nothing per step.
+/// Assumes a fully actuated fixed-base arm with n ≥ m, any r = n − m, and exact model
+/// knowledge. Stateful only through the propagated null basis (cleared by [`Kdc::reset`]).
+/// Allocates nothing per step.
 #[derive(Debug, Clone)]
 pub struct Kdc {
     model: RobotModel,
     data: RobotData,
+    null: NullSpace,
     gains: KdcGains,
     trajectory: Trajectory,
-    /// B = [J; Nᵀ], (n × n).
-    b: DMatrix<f64>,
-    /// B⁻¹ = [J⁺ | N], (n × n).
-    b_inv: DMatrix<f64>,
+    r_d: Matrix3<f64>,
     /// (u_p − J̇q̇; u_null − Ṅᵀq̇), (n).
     rhs: DVector<f64>,
     /// Reference joint acceleration B⁻¹ rhs, (n).
     qdd_ref: DVector<f64>,
-    /// Last outer-loop commands, for diagnostics and tests.
-    pub u_p: [f64; 2],
-    /// Last u_null, (r).
+    /// ∇g and d/dt ∇g of the null goal, (n).
+    goal_grad: DVector<f64>,
+    goal_grad_dot: DVector<f64>,
+    /// Last task command u_p (eq. 22), (m).
+    pub u_p: DVector<f64>,
+    /// Last u_null (eq. 23), (r).
     pub u_null: DVector<f64>,
 }
 
 impl Kdc {
-    /// Builds the controller; fails when r = n − 2 is not 0 or 1 or the gain counts are wrong.
+    /// Builds the controller; fails when n < m or the gain counts are wrong. A pose task holds
+    /// the identity orientation until [`Kdc::with_orientation`] sets another.
     pub fn new(
         model: &RobotModel,
         gains: KdcGains,
         trajectory: Trajectory,
     ) -> Result<Self, ControlError> {
-        let (n, r) = (model.dof(), model.redundancy());
-        if r > 1 {
+        let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
+        if n < m {
             return Err(ControlError::Config(format!(
-                "the kinematically decomposed controller supports r = n - m of 0 or 1 so far; this arm has n = {n}, m = 2, r = {r}"
+                "the task has m = {m} coordinates but the arm only n = {n} joints"
             )));
         }
-        if gains.knull.len() != r {
-            return Err(ControlError::Config(format!(
-                "knull needs {r} entries, got {}",
-                gains.knull.len()
-            )));
+        for (name, v, len) in [
+            ("kp", &gains.kp, m),
+            ("kv", &gains.kv, m),
+            ("knull", &gains.knull, r),
+        ] {
+            if v.len() != len {
+                return Err(ControlError::Config(format!(
+                    "{name} needs {len} entries, got {}",
+                    v.len()
+                )));
+            }
         }
         Ok(Self {
             model: model.clone(),
             data: RobotData::new(model),
+            null: NullSpace::new(model),
             gains,
             trajectory,
-            b: DMatrix::zeros(n, n),
-            b_inv: DMatrix::zeros(n, n),
+            r_d: Matrix3::identity(),
             rhs: DVector::zeros(n),
             qdd_ref: DVector::zeros(n),
-            u_p: [0.0; 2],
+            goal_grad: DVector::zeros(n),
+            goal_grad_dot: DVector::zeros(n),
+            u_p: DVector::zeros(m),
             u_null: DVector::zeros(r),
         })
+    }
+
+    /// The same controller holding orientation `r_d` (world rotation of the tip) in a pose task.
+    #[must_use]
+    pub fn with_orientation(mut self, r_d: Matrix3<f64>) -> Self {
+        self.r_d = r_d;
+        self
     }
 
     /// The gains from a run configuration.
     pub fn gains_from(cfg: &RunConfig) -> KdcGains {
         let c = &cfg.controller;
         KdcGains {
-            kp: [c.kp[0], c.kp[1]],
-            kv: [c.kv[0], c.kv[1]],
+            kp: c.kp.clone(),
+            kv: c.kv.clone(),
             knull: c.knull.clone(),
             kappa: c.kappa,
+            goal: c.null_goal,
         }
     }
 
@@ -111,78 +169,107 @@ impl Kdc {
         &self.model
     }
 
-    /// Buffers of the last step (M, h, J, N, … at the last input state).
+    /// Buffers of the last step (M, h, J, J⁺, N, … at the last input state).
     pub fn data(&self) -> &RobotData {
         &self.data
     }
 
+    /// Forgets the propagated null basis (call before step 0 of a run).
+    pub fn reset(&mut self) {
+        self.null.reset();
+    }
+
     /// Evaluates eq. 5 at the input state into `out.tau_raw` (and fills the desired motion).
-    /// Leaves M, its Cholesky factor, J and N of this state in [`Kdc::data`].
+    /// Leaves M, J, J⁺ and N of this state in [`Kdc::data`].
     pub fn nominal_torque(
         &mut self,
         input: &ControlInput<'_>,
         out: &mut ControlOutput,
     ) -> Result<(), ControlError> {
-        let (n, r) = (self.model.dof(), self.model.redundancy());
+        let (n, m, r) = (
+            self.model.dof(),
+            self.model.task_dim(),
+            self.model.redundancy(),
+        );
         let step = input.step;
         let err = |source| ControlError::Dynamics { step, source };
         let (q, qd) = (input.q, input.qd);
         let d = &mut self.data;
+        let g = &self.gains;
         task_kinematics(&self.model, d, q, qd);
-        manipulability(&self.model, d, qd).map_err(err)?;
-        null_basis(&self.model, d).map_err(err)?;
+        match g.goal {
+            NullGoal::Manipulability if r > 0 => {
+                manipulability(&self.model, d, qd).map_err(err)?;
+                self.goal_grad.copy_from(&d.manip_grad);
+                self.goal_grad_dot.copy_from(&d.manip_grad_dot);
+            }
+            NullGoal::JointCentre => {
+                task_pinv(&self.model, d).map_err(err)?;
+                for (i, j) in self.model.joints().iter().enumerate() {
+                    (self.goal_grad[i], self.goal_grad_dot[i]) = match j.position_limit {
+                        Some([lo, hi]) => {
+                            let w = 1.0 / ((hi - lo) * (hi - lo));
+                            (-(q[i] - 0.5 * (lo + hi)) * w, -qd[i] * w)
+                        }
+                        None => (0.0, 0.0),
+                    };
+                }
+            }
+            _ => {
+                task_pinv(&self.model, d).map_err(err)?;
+                self.goal_grad.fill(0.0);
+                self.goal_grad_dot.fill(0.0);
+            }
+        }
+        self.null.update(&self.model, d).map_err(err)?;
         // M and h at the positions task_kinematics just computed (no second pass over q).
         crba_from_kinematics(&self.model, d);
         nonlinear_effects_from_kinematics(&self.model, d, qd);
 
         // Eq. 22.
         let des = self.trajectory.sample(input.t);
-        let g = &self.gains;
-        for i in 0..2 {
-            self.u_p[i] =
-                des.a[i] + g.kv[i] * (des.v[i] - d.pdot[i]) + g.kp[i] * (des.p[i] - d.p[i]);
+        task_command(
+            &self.model,
+            d,
+            &des,
+            &self.r_d,
+            &g.kp,
+            &g.kv,
+            &mut self.u_p,
+            out,
+        );
+        for i in 0..m {
             self.rhs[i] = self.u_p[i] - d.jdot_qdot[i];
         }
-        out.p_d = des.p;
-        out.v_d = des.v;
-        // Eqs. 23–24 (r ≤ 1).
+        // Eqs. 23–24.
         for k in 0..r {
             let (mut qn, mut grad_n, mut grad_dot_n, mut ndot_grad, mut ndot_qd) =
                 (0.0, 0.0, 0.0, 0.0, 0.0);
             for i in 0..n {
-                qn += d.null[(i, k)] * qd[i];
-                grad_n += d.null[(i, k)] * d.manip_grad[i];
-                grad_dot_n += d.null[(i, k)] * d.manip_grad_dot[i];
-                ndot_grad += d.null_dot[(i, k)] * d.manip_grad[i];
-                ndot_qd += d.null_dot[(i, k)] * qd[i];
+                let (nk, ndk) = (d.null[(i, k)], d.null_dot[(i, k)]);
+                qn += nk * qd[i];
+                grad_n += nk * self.goal_grad[i];
+                grad_dot_n += nk * self.goal_grad_dot[i];
+                ndot_grad += ndk * self.goal_grad[i];
+                ndot_qd += ndk * qd[i];
             }
             let vnull_d = g.kappa * grad_n;
             let anull_d = g.kappa * (ndot_grad + grad_dot_n);
             self.u_null[k] = anull_d + g.knull[k] * (vnull_d - qn);
             out.vnull_d[k] = vnull_d;
-            self.rhs[2 + k] = self.u_null[k] - ndot_qd;
+            self.rhs[m + k] = self.u_null[k] - ndot_qd;
         }
-        // B = [J; Nᵀ] and B⁻¹ = [J⁺ | N] with J⁺ = Jᵀ (J Jᵀ)⁻¹.
-        let (mut a00, mut a01, mut a11) = (0.0, 0.0, 0.0);
+        // q̈_ref = B⁻¹ rhs = J⁺ rhs_task + N rhs_null; τ = M q̈_ref + h.
         for j in 0..n {
-            a00 += d.jac[(0, j)] * d.jac[(0, j)];
-            a01 += d.jac[(0, j)] * d.jac[(1, j)];
-            a11 += d.jac[(1, j)] * d.jac[(1, j)];
-        }
-        let det = a00 * a11 - a01 * a01;
-        let (k00, k01, k11) = (a11 / det, -a01 / det, a00 / det);
-        for j in 0..n {
-            self.b[(0, j)] = d.jac[(0, j)];
-            self.b[(1, j)] = d.jac[(1, j)];
-            self.b_inv[(j, 0)] = d.jac[(0, j)] * k00 + d.jac[(1, j)] * k01;
-            self.b_inv[(j, 1)] = d.jac[(0, j)] * k01 + d.jac[(1, j)] * k11;
-            for k in 0..r {
-                self.b[(2 + k, j)] = d.null[(j, k)];
-                self.b_inv[(j, 2 + k)] = d.null[(j, k)];
+            let mut x = 0.0;
+            for i in 0..m {
+                x += d.jac_pinv[(j, i)] * self.rhs[i];
             }
+            for k in 0..r {
+                x += d.null[(j, k)] * self.rhs[m + k];
+            }
+            self.qdd_ref[j] = x;
         }
-        // τ = M B⁻¹ rhs + h.
-        self.qdd_ref.gemv(1.0, &self.b_inv, &self.rhs, 0.0);
         out.tau_raw.copy_from(&d.h);
         out.tau_raw.gemv(1.0, &d.m, &self.qdd_ref, 1.0);
         if out.tau_raw.iter().any(|x| !x.is_finite()) {
@@ -193,6 +280,19 @@ impl Kdc {
         }
         Ok(())
     }
+}
+
+/// The tip orientation at the run's initial configuration: what a pose task holds.
+pub fn initial_orientation(
+    cfg: &RunConfig,
+    model: &RobotModel,
+) -> Result<Matrix3<f64>, ControlError> {
+    let q0 = cfg
+        .initial_q(model)
+        .map_err(|e| ControlError::Config(e.to_string()))?;
+    let mut data = RobotData::new(model);
+    cosim_common::dynamics::forward_kinematics(model, &mut data, &q0);
+    Ok(data.tip_rot)
 }
 
 /// How [`KdcController`] treats actuator limits.
@@ -222,8 +322,12 @@ impl KdcController {
         model: &RobotModel,
         handling: TorqueHandling,
     ) -> Result<Self, ControlError> {
+        let mut kdc = Kdc::new(model, Kdc::gains_from(cfg), cfg.task.clone())?;
+        if model.task_space() == TaskSpace::Pose {
+            kdc = kdc.with_orientation(initial_orientation(cfg, model)?);
+        }
         Ok(Self {
-            kdc: Kdc::new(model, Kdc::gains_from(cfg), cfg.task.clone())?,
+            kdc,
             handling,
             reconstruction: Reconstruction::new(model),
         })
@@ -244,7 +348,9 @@ impl Controller for KdcController {
         }
     }
 
-    fn reset(&mut self) {}
+    fn reset(&mut self) {
+        self.kdc.reset();
+    }
 
     fn compute(
         &mut self,
@@ -253,6 +359,7 @@ impl Controller for KdcController {
     ) -> Result<(), ControlError> {
         self.kdc.nominal_torque(input, out)?;
         out.task_not_held = false;
+        out.task_residual = 0.0;
         match self.handling {
             TorqueHandling::AsComputed => {
                 out.tau.copy_from(&out.tau_raw);
@@ -272,6 +379,7 @@ impl Controller for KdcController {
                     })?;
                 out.saturated = report.saturated;
                 out.task_not_held = !report.task_held;
+                out.task_residual = report.task_residual;
             }
         }
         Ok(())

@@ -22,6 +22,7 @@ pub mod runtime;
 use cosim_common::config::RunConfig;
 use cosim_common::dynamics::DynamicsError;
 use cosim_common::model::RobotModel;
+use cosim_common::msg::MAX_TASK;
 use nalgebra::DVector;
 
 pub use kdc::Kdc;
@@ -48,16 +49,20 @@ pub struct ControlOutput {
     pub tau: DVector<f64>,
     /// Torque of the nominal law before any limit handling, N·m, (n).
     pub tau_raw: DVector<f64>,
-    /// Desired task position, m.
-    pub p_d: [f64; 2],
-    /// Desired task velocity, m/s.
-    pub v_d: [f64; 2],
+    /// Desired task coordinates x_d (first m entries: position, m; for a pose task then the
+    /// rotation vector of the desired orientation, rad).
+    pub p_d: [f64; MAX_TASK],
+    /// Desired task velocity ẋ_d (linear, m/s; angular, rad/s).
+    pub v_d: [f64; MAX_TASK],
     /// Desired null velocity, rad/s, (r).
     pub vnull_d: DVector<f64>,
     /// Joints the controller found (or left) at their torque limit, bit i = joint i+1.
     pub saturated: u32,
     /// The task could not be held exactly by the reconstruction.
     pub task_not_held: bool,
+    /// |J M⁻¹ τ − J M⁻¹ τ_cmd|-type residual of the reconstruction: the task acceleration it
+    /// could not deliver, m/s² (0 when held or not reconstructing).
+    pub task_residual: f64,
 }
 
 impl ControlOutput {
@@ -66,11 +71,12 @@ impl ControlOutput {
         Self {
             tau: DVector::zeros(model.dof()),
             tau_raw: DVector::zeros(model.dof()),
-            p_d: [0.0; 2],
-            v_d: [0.0; 2],
+            p_d: [0.0; MAX_TASK],
+            v_d: [0.0; MAX_TASK],
             vnull_d: DVector::zeros(model.redundancy()),
             saturated: 0,
             task_not_held: false,
+            task_residual: 0.0,
         }
     }
 }

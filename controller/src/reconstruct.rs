@@ -64,16 +64,16 @@ pub struct Reconstruction {
 impl Reconstruction {
     /// Buffers for `model`.
     pub fn new(model: &RobotModel) -> Self {
-        let (n, r) = (model.dof(), model.redundancy());
+        let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
         Self {
             m_inv: DMatrix::zeros(n, n),
             chol: DMatrix::zeros(n, n),
             col: DVector::zeros(n),
-            jm: DMatrix::zeros(2, n),
+            jm: DMatrix::zeros(m, n),
             nm: DMatrix::zeros(r, n),
-            c: Mat::with_capacity(n, n),
+            c: Mat::with_capacity(m.max(n), n),
             e: Mat::with_capacity(n, n),
-            d: vec![0.0; n],
+            d: vec![0.0; m.max(n)],
             f: vec![0.0; n],
             x: vec![0.0; n],
             free: Vec::with_capacity(n),
@@ -90,7 +90,7 @@ impl Reconstruction {
         tau: &DVector<f64>,
         tau_star: &mut DVector<f64>,
     ) -> Result<SaturationReport, DynamicsError> {
-        let (n, r) = (model.dof(), model.redundancy());
+        let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
         let mut report = SaturationReport {
             saturated: 0,
             passes: 0,
@@ -136,7 +136,7 @@ impl Reconstruction {
             self.free.extend((0..n).filter(|k| sat & (1 << k) == 0));
             let nf = self.free.len();
             // d = (J M⁻¹)_S Δτ, f = Nᵀ (M⁻¹)_S Δτ (eqs. 14, 17).
-            for i in 0..2 {
+            for i in 0..m {
                 self.d[i] = (0..n)
                     .filter(|k| sat & (1 << k) != 0)
                     .map(|k| self.jm[(i, k)] * (tau[k] - hat[k]))
@@ -149,10 +149,10 @@ impl Reconstruction {
                     .sum();
             }
             // C = J M̂⁻¹ (eq. 19), E = Nᵀ M̂⁻¹ (eq. 18).
-            self.c.reshape_zeroed(2, nf);
+            self.c.reshape_zeroed(m, nf);
             self.e.reshape_zeroed(r, nf);
             for (jf, &k) in self.free.iter().enumerate() {
-                for i in 0..2 {
+                for i in 0..m {
                     self.c[(i, jf)] = self.jm[(i, k)];
                 }
                 for i in 0..r {
@@ -175,9 +175,9 @@ impl Reconstruction {
             for (jf, &k) in self.free.iter().enumerate() {
                 tau_star[k] += self.x[jf];
             }
-            let scale = self.d[..2].iter().fold(1.0f64, |a, x| a.max(x.abs()));
+            let scale = self.d[..m].iter().fold(1.0f64, |a, x| a.max(x.abs()));
             report.task_residual = lse.constraint_residual;
-            report.task_held = nf >= 2 && lse.constraint_residual <= 1e-9 * scale;
+            report.task_held = nf >= m && lse.constraint_residual <= 1e-9 * scale;
             let mut null_res2 = 0.0;
             for i in 0..r {
                 let mut e_x = 0.0;

@@ -143,8 +143,9 @@ impl ControllerRuntime {
         let o = &self.out;
         cmd.tau[..n].copy_from_slice(o.tau.as_slice());
         cmd.tau_raw[..n].copy_from_slice(o.tau_raw.as_slice());
-        cmd.p_d[..2].copy_from_slice(&o.p_d);
-        cmd.v_d[..2].copy_from_slice(&o.v_d);
+        cmd.p_d = o.p_d;
+        cmd.v_d = o.v_d;
+        cmd.task_residual = o.task_residual;
         let r = o.vnull_d.len().min(MAX_DOF);
         cmd.vnull_d[..r].copy_from_slice(&o.vnull_d.as_slice()[..r]);
         cmd.saturated = o.saturated;

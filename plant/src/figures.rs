@@ -295,6 +295,9 @@ fn axis_name(i: usize) -> String {
         0 => "x".to_string(),
         1 => "y".to_string(),
         2 => "z".to_string(),
+        3 => "ωx".to_string(),
+        4 => "ωy".to_string(),
+        5 => "ωz".to_string(),
         _ => format!("axis {}", i + 1),
     }
 }

@@ -16,10 +16,11 @@ pub mod session;
 
 use cosim_common::config::{MissPolicy, RunConfig};
 use cosim_common::dynamics::{
-    forward_dynamics, null_basis, task_kinematics, DynamicsError, RobotData,
+    forward_dynamics, rotation_log, task_kinematics, task_pinv, DynamicsError, RobotData,
 };
-use cosim_common::model::RobotModel;
-use cosim_common::msg::{HandshakeMismatch, Header, MsgKind, PlantState, MAX_DOF};
+use cosim_common::model::{RobotModel, TaskSpace};
+use cosim_common::msg::{HandshakeMismatch, Header, MsgKind, PlantState, MAX_DOF, MAX_TASK};
+use cosim_common::null_space::NullSpace;
 use cosim_common::transport::TransportError;
 use nalgebra::DVector;
 
@@ -160,6 +161,7 @@ pub struct Plant {
     model: RobotModel,
     data: RobotData,
     kin: RobotData,
+    null: NullSpace,
     rk4: Rk4,
     q: DVector<f64>,
     qd: DVector<f64>,
@@ -184,6 +186,7 @@ impl Plant {
         Self {
             data: RobotData::new(&model),
             kin: RobotData::new(&model),
+            null: NullSpace::new(&model),
             rk4: Rk4::new(n),
             q: q0,
             qd: qd0,
@@ -309,27 +312,42 @@ impl Plant {
     }
 
     /// Task position, velocity and null velocity of the current state (for the log):
-    /// (p, ṗ, Nᵀq̇); the null velocity is NaN where the Jacobian is singular.
-    pub fn task_state(&mut self) -> ([f64; 2], [f64; 2], [f64; MAX_DOF]) {
+    /// (x, ẋ, Nᵀq̇), first m (task) and r (null) entries used. For a pose task the last three
+    /// entries of x are the rotation vector of the tip orientation and those of ẋ its angular
+    /// velocity. N is propagated along the states this is called with (the same rule as the
+    /// controller's, see `cosim_common::null_space`), so call it at every step; the null
+    /// velocity is NaN where the Jacobian is singular.
+    pub fn task_state(&mut self) -> ([f64; MAX_TASK], [f64; MAX_TASK], [f64; MAX_DOF]) {
         task_kinematics(&self.model, &mut self.kin, &self.q, &self.qd);
         let mut vnull = [0.0; MAX_DOF];
         let r = self.model.redundancy();
-        if null_basis(&self.model, &mut self.kin).is_ok() {
-            for (k, v) in vnull
-                .iter_mut()
-                .enumerate()
-                .take(r.min(self.kin.null.ncols()))
-            {
+        let ok = task_pinv(&self.model, &mut self.kin).is_ok()
+            && self.null.update(&self.model, &mut self.kin).is_ok();
+        if ok {
+            for (k, v) in vnull.iter_mut().enumerate().take(r) {
                 *v = self.kin.null.column(k).dot(&self.qd);
             }
         } else {
             vnull[..r].fill(f64::NAN);
         }
-        (
-            [self.kin.p.x, self.kin.p.y],
-            [self.kin.pdot.x, self.kin.pdot.y],
-            vnull,
-        )
+        let (mut x, mut xd) = ([0.0; MAX_TASK], [0.0; MAX_TASK]);
+        let m = self.model.task_dim();
+        for k in 0..m.min(3) {
+            x[k] = self.kin.p[k];
+        }
+        xd[..m].copy_from_slice(self.kin.xdot.as_slice());
+        if self.model.task_space() == TaskSpace::Pose {
+            let rv = rotation_log(&self.kin.tip_rot);
+            x[3..6].copy_from_slice(rv.as_slice());
+        }
+        (x, xd, vnull)
+    }
+
+    /// Bit masks of the joints outside their position (first) and velocity (second) limits at
+    /// the current state.
+    pub fn state_limit_violations(&self) -> (u32, u32) {
+        self.model
+            .state_limit_violations(self.q.as_slice(), self.qd.as_slice())
     }
 }
 

@@ -9,7 +9,7 @@ use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use cosim_common::model::RobotModel;
-use cosim_common::msg::{JointCommand, PlantState, MAX_DOF};
+use cosim_common::msg::{JointCommand, PlantState, MAX_DOF, MAX_TASK};
 use serde::{Deserialize, Serialize};
 
 use crate::figures::{plot_run, FigureData};
@@ -19,6 +19,8 @@ use crate::figures::{plot_run, FigureData};
 pub struct StepRecord {
     /// Number of joints n.
     pub n: usize,
+    /// Task dimension m.
+    pub m: usize,
     /// Null-space dimension r.
     pub r: usize,
     /// Step k.
@@ -35,27 +37,33 @@ pub struct StepRecord {
     pub tau_cmd: [f64; MAX_DOF],
     /// Torque the plant applied, N·m.
     pub tau: [f64; MAX_DOF],
-    /// Task position p(t_k), m.
-    pub p: [f64; 2],
-    /// Desired p_d(t_k), m.
-    pub p_d: [f64; 2],
-    /// Task velocity ṗ(t_k), m/s.
-    pub v: [f64; 2],
-    /// Desired ṗ_d(t_k), m/s.
-    pub v_d: [f64; 2],
+    /// Task coordinates x(t_k) (m entries: position, m, then for a pose task the rotation
+    /// vector of the tip orientation, rad).
+    pub p: [f64; MAX_TASK],
+    /// Desired x_d(t_k).
+    pub p_d: [f64; MAX_TASK],
+    /// Task velocity ẋ(t_k) (linear, m/s, then angular, rad/s).
+    pub v: [f64; MAX_TASK],
+    /// Desired ẋ_d(t_k).
+    pub v_d: [f64; MAX_TASK],
     /// Null velocity Nᵀq̇, rad/s.
     pub vnull: [f64; MAX_DOF],
     /// Desired null velocity, rad/s.
     pub vnull_d: [f64; MAX_DOF],
     /// Joints at their torque limit (applied), bit i = joint i+1.
     pub saturated: u32,
+    /// The controller reported that its reconstruction could not hold the task.
+    pub task_not_held: bool,
+    /// The task acceleration it could not deliver (0 when held).
+    pub task_residual: f64,
 }
 
 impl StepRecord {
-    /// A zeroed record for n joints and r null coordinates.
-    pub fn new(n: usize, r: usize) -> Self {
+    /// A zeroed record for n joints, m task coordinates and r null coordinates.
+    pub fn new(n: usize, m: usize, r: usize) -> Self {
         Self {
             n,
+            m,
             r,
             step: 0,
             t: 0.0,
@@ -64,13 +72,15 @@ impl StepRecord {
             tau_raw: [0.0; MAX_DOF],
             tau_cmd: [0.0; MAX_DOF],
             tau: [0.0; MAX_DOF],
-            p: [0.0; 2],
-            p_d: [0.0; 2],
-            v: [0.0; 2],
-            v_d: [0.0; 2],
+            p: [0.0; MAX_TASK],
+            p_d: [0.0; MAX_TASK],
+            v: [0.0; MAX_TASK],
+            v_d: [0.0; MAX_TASK],
             vnull: [0.0; MAX_DOF],
             vnull_d: [0.0; MAX_DOF],
             saturated: 0,
+            task_not_held: false,
+            task_residual: 0.0,
         }
     }
 
@@ -81,8 +91,8 @@ impl StepRecord {
         t: f64,
         state: &PlantState,
         cmd: &JointCommand,
-        p: [f64; 2],
-        v: [f64; 2],
+        p: [f64; MAX_TASK],
+        v: [f64; MAX_TASK],
         vnull: &[f64; MAX_DOF],
     ) {
         self.step = k;
@@ -93,10 +103,12 @@ impl StepRecord {
         self.tau_cmd = cmd.tau;
         self.p = p;
         self.v = v;
-        self.p_d = [cmd.p_d[0], cmd.p_d[1]];
-        self.v_d = [cmd.v_d[0], cmd.v_d[1]];
+        self.p_d = cmd.p_d;
+        self.v_d = cmd.v_d;
         self.vnull = *vnull;
         self.vnull_d = cmd.vnull_d;
+        self.task_not_held = cmd.flags & cosim_common::msg::FLAG_TASK_NOT_HELD != 0;
+        self.task_residual = cmd.task_residual;
     }
 
     /// Sets the applied torque and the at-limit mask.
@@ -332,18 +344,24 @@ pub struct RealtimeSummary {
     pub controller_back_at: Vec<u64>,
 }
 
-/// The `log.csv` column names for n joints and r null coordinates.
-pub fn csv_header(n: usize, r: usize) -> String {
+/// The `log.csv` column names for n joints, m task coordinates and r null coordinates.
+pub fn csv_header(n: usize, m: usize, r: usize) -> String {
     let mut cols = vec!["step".to_string(), "t".to_string()];
-    for prefix in ["q", "qd", "tau_raw", "tau_cmd", "tau"] {
-        cols.extend((1..=n).map(|i| format!("{prefix}{i}")));
-    }
-    for name in ["p1", "p2", "p_d1", "p_d2", "v1", "v2", "v_d1", "v_d2"] {
-        cols.push(name.into());
+    for prefix in [
+        "q", "qd", "tau_raw", "tau_cmd", "tau", "p", "p_d", "v", "v_d",
+    ] {
+        let count = if prefix.starts_with('p') || prefix.starts_with('v') {
+            m
+        } else {
+            n
+        };
+        cols.extend((1..=count).map(|i| format!("{prefix}{i}")));
     }
     cols.extend((1..=r).map(|i| format!("vnull{i}")));
     cols.extend((1..=r).map(|i| format!("vnull_d{i}")));
     cols.push("saturated".into());
+    cols.push("task_not_held".into());
+    cols.push("task_residual".into());
     cols.join(",")
 }
 
@@ -370,10 +388,30 @@ pub struct Summary {
     pub peak_abs_tau_raw: Vec<f64>,
     /// Per joint: fraction of steps at the torque limit.
     pub saturated_fraction: Vec<f64>,
-    /// Task position error |p_d − p|, m.
+    /// Task space: "planar", "position" or "pose".
+    #[serde(default)]
+    pub task_space: String,
+    /// Task position error |p_d − p| (the tip position part), m.
     pub position_error: ErrorStats,
-    /// Task velocity error |ṗ_d − ṗ|, m/s.
+    /// Task velocity error |ṗ_d − ṗ| (linear part), m/s.
     pub velocity_error: ErrorStats,
+    /// Pose tasks: orientation error, the angle of R_d Rᵀ, rad.
+    #[serde(default)]
+    pub orientation_error: Option<ErrorStats>,
+    /// Pose tasks: angular velocity error |ω_d − ω|, rad/s.
+    #[serde(default)]
+    pub angular_velocity_error: Option<ErrorStats>,
+    /// Steps at which the controller reported that its reconstruction could not hold the
+    /// task (n − s < m or an inconsistent constraint; least-squares fallback).
+    #[serde(default)]
+    pub task_not_held_steps: u64,
+    /// Per joint: steps whose state was outside the joint's position limit (reported, not
+    /// enforced: the plant simulates no end stops).
+    #[serde(default)]
+    pub position_limit_steps: Vec<u64>,
+    /// Per joint: steps whose speed exceeded the joint's velocity limit.
+    #[serde(default)]
+    pub velocity_limit_steps: Vec<u64>,
     /// Null velocity error |q̇_null,d − q̇_null|, rad/s.
     pub null_velocity_error: ErrorStats,
     /// Rejected commands by reason (see docs/robustness.md).
@@ -440,6 +478,23 @@ impl ErrAcc {
     }
 }
 
+/// The angle of R_d Rᵀ for two rotation vectors (NaN when the desired one is NaN).
+fn orientation_angle(rv: &[f64], rv_d: &[f64]) -> f64 {
+    let rot = |v: &[f64]| {
+        let v = nalgebra::Vector3::new(v[0], v[1], v[2]);
+        let angle = v.norm();
+        if angle == 0.0 {
+            nalgebra::Matrix3::identity()
+        } else {
+            cosim_common::dynamics::axis_rotation(&(v / angle), angle)
+        }
+    };
+    if rv_d.iter().any(|x| x.is_nan()) {
+        return f64::NAN;
+    }
+    cosim_common::dynamics::rotation_log(&(rot(rv_d) * rot(rv).transpose())).norm()
+}
+
 fn norm(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
@@ -456,7 +511,10 @@ pub struct RunOutputs {
     label: String,
     run: String,
     n: usize,
+    m: usize,
     r: usize,
+    task_space: &'static str,
+    model: RobotModel,
     dt: f64,
     model_hash: u64,
     limits: Vec<Option<(f64, f64)>>,
@@ -466,7 +524,12 @@ pub struct RunOutputs {
     sat_count: Vec<u64>,
     pos: ErrAcc,
     vel: ErrAcc,
+    rot: ErrAcc,
+    ang: ErrAcc,
     null: ErrAcc,
+    pos_limit: Vec<u64>,
+    vel_limit: Vec<u64>,
+    not_held: u64,
     line: String,
     events: Option<BufWriter<File>>,
     timing: Option<BufWriter<File>>,
@@ -503,15 +566,18 @@ impl RunOutputs {
             File::create(&path)
                 .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?,
         );
-        let (n, r) = (model.dof(), model.redundancy());
-        writeln!(log, "{}", csv_header(n, r))?;
+        let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
+        writeln!(log, "{}", csv_header(n, m, r))?;
         Ok(Self {
             dir: dir.to_owned(),
             log,
             label: label.into(),
             run: run.into(),
             n,
+            m,
             r,
+            task_space: model.task_space().name(),
+            model: model.clone(),
             dt,
             model_hash: model.hash(),
             limits: model
@@ -525,7 +591,12 @@ impl RunOutputs {
             sat_count: vec![0; n],
             pos: ErrAcc::default(),
             vel: ErrAcc::default(),
+            rot: ErrAcc::default(),
+            ang: ErrAcc::default(),
             null: ErrAcc::default(),
+            pos_limit: vec![0; n],
+            vel_limit: vec![0; n],
+            not_held: 0,
             line: String::with_capacity(1024),
             events: None,
             timing: None,
@@ -597,8 +668,14 @@ impl RunOutputs {
                     }
                 })
                 .collect(),
+            task_space: self.task_space.into(),
             position_error: self.pos.stats(),
             velocity_error: self.vel.stats(),
+            orientation_error: (self.m == 6).then(|| self.rot.stats()),
+            angular_velocity_error: (self.m == 6).then(|| self.ang.stats()),
+            task_not_held_steps: self.not_held,
+            position_limit_steps: self.pos_limit.clone(),
+            velocity_limit_steps: self.vel_limit.clone(),
             null_velocity_error: self.null.stats(),
             rejected: self.rejected.clone(),
             stale_commands: self.stale,
@@ -639,7 +716,7 @@ impl RunOutputs {
 impl Recorder for RunOutputs {
     fn record(&mut self, rec: &StepRecord, write_row: bool) -> std::io::Result<()> {
         use std::fmt::Write as _;
-        let (n, r) = (self.n, self.r);
+        let (n, m, r) = (self.n, self.m, self.r);
         if self.steps == 0 {
             self.rss_start = rss_kib();
         }
@@ -653,13 +730,21 @@ impl Recorder for RunOutputs {
                     let _ = write!(l, ",{x}");
                 }
             }
-            for x in rec.p.iter().chain(&rec.p_d).chain(&rec.v).chain(&rec.v_d) {
-                let _ = write!(l, ",{x}");
+            for arr in [&rec.p, &rec.p_d, &rec.v, &rec.v_d] {
+                for x in &arr[..m] {
+                    let _ = write!(l, ",{x}");
+                }
             }
             for x in rec.vnull[..r].iter().chain(&rec.vnull_d[..r]) {
                 let _ = write!(l, ",{x}");
             }
-            let _ = write!(l, ",{}", rec.saturated);
+            let _ = write!(
+                l,
+                ",{},{},{}",
+                rec.saturated,
+                u8::from(rec.task_not_held),
+                rec.task_residual
+            );
             writeln!(self.log, "{l}")?;
         }
         self.steps += 1;
@@ -672,8 +757,26 @@ impl Recorder for RunOutputs {
                 self.sat_count[i] += 1;
             }
         }
-        self.pos.add(norm(&rec.p, &rec.p_d));
-        self.vel.add(norm(&rec.v, &rec.v_d));
+        if rec.task_not_held {
+            self.not_held += 1;
+        }
+        let lin = m.min(3);
+        self.pos.add(norm(&rec.p[..lin], &rec.p_d[..lin]));
+        self.vel.add(norm(&rec.v[..lin], &rec.v_d[..lin]));
+        if m == 6 {
+            self.rot
+                .add(orientation_angle(&rec.p[3..6], &rec.p_d[3..6]));
+            self.ang.add(norm(&rec.v[3..6], &rec.v_d[3..6]));
+        }
+        let (pos_out, vel_out) = self.model.state_limit_violations(&rec.q[..n], &rec.qd[..n]);
+        for i in 0..n {
+            if pos_out & (1 << i) != 0 {
+                self.pos_limit[i] += 1;
+            }
+            if vel_out & (1 << i) != 0 {
+                self.vel_limit[i] += 1;
+            }
+        }
         self.null.add(norm(&rec.vnull[..r], &rec.vnull_d[..r]));
         Ok(())
     }
@@ -778,10 +881,13 @@ pub fn figure_data_from_log(
     let tau_i: Vec<usize> = (1..=n)
         .map(|i| col(format!("tau{i}")))
         .collect::<Result<_, _>>()?;
-    let v_i: Vec<usize> = (1..=2)
+    let m = (1..)
+        .take_while(|i| idx(&format!("v{i}")).is_some())
+        .count();
+    let v_i: Vec<usize> = (1..=m)
         .map(|i| col(format!("v{i}")))
         .collect::<Result<_, _>>()?;
-    let vd_i: Vec<usize> = (1..=2)
+    let vd_i: Vec<usize> = (1..=m)
         .map(|i| col(format!("v_d{i}")))
         .collect::<Result<_, _>>()?;
     let vn_i: Vec<usize> = (1..=r)

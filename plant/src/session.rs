@@ -201,7 +201,7 @@ impl Session {
         let (n, r) = (model.dof(), model.redundancy());
         Ok(Self {
             hello: Header::for_run(model, spec.cfg.dt_ns()),
-            record: StepRecord::new(n, r),
+            record: StepRecord::new(n, model.task_dim(), r),
             stats: RunStats::default(),
             fallback: [0.0; MAX_DOF],
             damping: spec.cfg.plant.damping,

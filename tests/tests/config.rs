@@ -3,8 +3,9 @@
 use std::path::Path;
 
 use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{manipulability, null_basis, task_kinematics, RobotData};
+use cosim_common::dynamics::{manipulability, task_kinematics, RobotData};
 use cosim_common::model::RobotModel;
+use cosim_common::null_space::NullSpace;
 use cosim_tests::workspace_file;
 use nalgebra::DVector;
 
@@ -41,7 +42,7 @@ fn initial_configuration_maximises_manipulability_on_the_self_motion_manifold() 
     task_kinematics(&model, &mut d, &q0, &zero);
     assert!((d.p.x - 0.5).abs() < 1e-12 && d.p.y.abs() < 1e-12);
     let m0 = manipulability(&model, &mut d, &zero).unwrap();
-    null_basis(&model, &mut d).unwrap();
+    NullSpace::new(&model).update(&model, &mut d).unwrap();
     let n = d.null.column(0).into_owned();
     assert!(
         n.dot(&d.manip_grad).abs() < 1e-9,

@@ -3,8 +3,9 @@
 //! acceleration under saturation (eq. 16).
 
 use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{forward_dynamics, null_basis, task_kinematics, RobotData};
+use cosim_common::dynamics::{forward_dynamics, task_kinematics, task_pinv, RobotData};
 use cosim_common::model::{RobotModel, TorqueLimit};
+use cosim_common::null_space::NullSpace;
 use cosim_controller::kdc::{Kdc, KdcGains};
 use cosim_controller::{ControlInput, ControlOutput, ControllerKind, Reconstruction};
 use cosim_tests::{random_vec, rng, workspace_file};
@@ -13,10 +14,11 @@ use rand::Rng;
 
 fn gains() -> KdcGains {
     KdcGains {
-        kp: [1000.0, 1000.0],
-        kv: [10.0, 10.0],
+        kp: vec![1000.0, 1000.0],
+        kv: vec![10.0, 10.0],
         knull: vec![100.0],
         kappa: 30.0,
+        goal: cosim_common::config::NullGoal::Manipulability,
     }
 }
 
@@ -34,7 +36,8 @@ fn closed_loop(
     let mut d = RobotData::new(model);
     let qdd = forward_dynamics(model, &mut d, q, qd, tau).unwrap().clone();
     task_kinematics(model, &mut d, q, qd);
-    null_basis(model, &mut d).unwrap();
+    task_pinv(model, &mut d).unwrap();
+    NullSpace::new(model).update(model, &mut d).unwrap();
     let pdd = &d.jac * &qdd + DVector::from_column_slice(d.jdot_qdot.as_slice());
     let qnull_dd = d.null.column(0).dot(&qdd) + d.null_dot.column(0).dot(qd);
     ([pdd[0], pdd[1]], qnull_dd)
@@ -52,9 +55,9 @@ fn kdc_decouples_task_and_null_motion() {
     let cfg = paper_cfg();
     for model in [
         RobotModel::paper_3r(),
-        RobotModel::new(
+        RobotModel::planar(
             "g",
-            RobotModel::paper_3r().links().to_vec(),
+            RobotModel::paper_3r().planar_links().unwrap().to_vec(),
             [0.0, -9.81],
             vec![None; 3],
         )
@@ -72,6 +75,8 @@ fn kdc_decouples_task_and_null_motion() {
             checked += 1;
             let qd = random_vec(&mut r, 3, 3.0);
             let t = r.random_range(0.0..2.0);
+            // Unrelated random states are not a motion: start the null basis afresh.
+            kdc.reset();
             kdc.nominal_torque(
                 &ControlInput {
                     step: 0,
@@ -160,7 +165,13 @@ fn limited(limit: f64, joints: &[usize]) -> RobotModel {
             upper: limit,
         });
     }
-    RobotModel::new("lim", base.links().to_vec(), [0.0, 0.0], lims).unwrap()
+    RobotModel::planar(
+        "lim",
+        base.planar_links().unwrap().to_vec(),
+        [0.0, 0.0],
+        lims,
+    )
+    .unwrap()
 }
 
 /// Eq. 16: J M⁻¹ τ* = J M⁻¹ τ, joint 1 stays within its limit, and the closed-loop task
@@ -279,6 +290,6 @@ fn every_builtin_controller_runs_the_paper_start() {
         )
         .unwrap();
         assert!(out.tau.iter().all(|x| x.is_finite()));
-        assert_eq!(out.p_d, [0.5, 0.0]);
+        assert_eq!(out.p_d[..2], [0.5, 0.0]);
     }
 }

@@ -2,19 +2,20 @@
 //! Lagrangian of the 3R arm, finite differences of every derivative, and identities.
 
 use cosim_common::dynamics::{
-    crba, energy, forward_dynamics, forward_kinematics, manipulability, null_basis, rnea,
-    task_kinematics, RobotData,
+    crba, energy, forward_dynamics, forward_kinematics, manipulability, rnea, task_kinematics,
+    task_pinv, RobotData,
 };
 use cosim_common::model::{Link, RobotModel};
+use cosim_common::null_space::NullSpace;
 use cosim_tests::{random_vec, rng};
 use nalgebra::{DMatrix, DVector, Vector2};
 
 /// The paper arm with gravity, so the gravity terms are exercised too.
 fn arm_with_gravity() -> RobotModel {
     let a = RobotModel::paper_3r();
-    RobotModel::new(
+    RobotModel::planar(
         "g",
-        a.links().to_vec(),
+        a.planar_links().unwrap().to_vec(),
         [0.3, -9.81],
         a.torque_limits().to_vec(),
     )
@@ -89,9 +90,10 @@ fn lagrangian_tau(
     qd: &DVector<f64>,
     qdd: &DVector<f64>,
 ) -> DVector<f64> {
-    let l = model.links();
+    let l = model.planar_links().unwrap();
+    let g = model.gravity();
     let (m, dm) = closed_form_m(l, q);
-    let mut tau = &m * qdd + closed_form_gravity(l, model.gravity(), q);
+    let mut tau = &m * qdd + closed_form_gravity(l, [g.x, g.y], q);
     for i in 0..3 {
         for j in 0..3 {
             for k in 0..3 {
@@ -123,7 +125,7 @@ fn rnea_and_crba_match_the_closed_form_lagrangian() {
             "{got} vs {expect}"
         );
         let m = crba(&model, &mut d, &q).clone();
-        let (m_cf, _) = closed_form_m(model.links(), &q);
+        let (m_cf, _) = closed_form_m(model.planar_links().unwrap(), &q);
         assert!(max_abs(&(&m - &m_cf)) < 1e-13, "M {m} vs {m_cf}");
     }
 }
@@ -204,8 +206,8 @@ fn task_derivatives_match_finite_differences() {
             continue; // stay away from singularities where FD is ill-conditioned
         }
         checked += 1;
-        null_basis(&model, &mut d).unwrap();
-        let (jac, jdot, jdq) = (d.jac.clone(), d.jac_dot.clone(), d.jdot_qdot);
+        NullSpace::new(&model).update(&model, &mut d).unwrap();
+        let (jac, jdot, jdq) = (d.jac.clone(), d.jac_dot.clone(), d.jdot_qdot.clone());
         let (grad, grad_dot, n, ndot) = (
             d.manip_grad.clone(),
             d.manip_grad_dot.clone(),
@@ -280,7 +282,8 @@ fn task_derivatives_match_finite_differences() {
         let nd_fd = fd(
             |x| {
                 task_kinematics(&model, &mut dd, x, &zero);
-                null_basis(&model, &mut dd).unwrap();
+                task_pinv(&model, &mut dd).unwrap();
+                NullSpace::new(&model).update(&model, &mut dd).unwrap();
                 dd.null.column(0).into_owned()
             },
             &q,

@@ -77,12 +77,12 @@ fn robot_values_are_checked() {
         format!("{}{}", &t[..second], &t[sim..])
     };
     let e = load(&one_link).unwrap_err();
-    assert!(e.contains("2 to 64 links, got 1"), "{e}");
+    assert!(e.contains("2 to 64 joints, got 1"), "{e}");
     // More joints than the wire carries.
     let extra =
         "[[robot.link]]\nlength = 0.01\ncom = 0.005\nmass = 0.1\ninertia = 0.001\n\n".repeat(14);
     let e = load(&paper_text().replacen("[sim]", &format!("{extra}[sim]"), 1)).unwrap_err();
-    assert!(e.contains("17 links") && e.contains("at most 16"), "{e}");
+    assert!(e.contains("17 joints") && e.contains("at most 16"), "{e}");
 }
 
 #[test]
