@@ -30,6 +30,31 @@ pub enum Elbow {
     Up,
 }
 
+/// The link lengths of a planar 3R chain in the x-y plane: revolute joints about +z whose
+/// frames are not rotated and sit along the previous link's x axis (joint 1 at the origin),
+/// the tip along the last link's x axis — the shape of [`RobotModel::planar`] and of
+/// `models/paper_3r.urdf`. `None` for any other chain.
+pub fn planar_lengths(model: &RobotModel) -> Option<[f64; 3]> {
+    use nalgebra::{Matrix3, Vector3};
+    let j = model.joints();
+    if j.len() != 3 || model.task_space() != TaskSpace::Planar {
+        return None;
+    }
+    let along_x = |v: &Vector3<f64>| v.y == 0.0 && v.z == 0.0;
+    let joints_ok = j.iter().enumerate().all(|(i, j)| {
+        j.kind == crate::model::JointKind::Revolute
+            && j.axis == Vector3::z()
+            && j.rotation == Matrix3::identity()
+            && along_x(&j.translation)
+            && (i > 0 || j.translation.x == 0.0)
+    });
+    let tip = model.tip_translation();
+    if !(joints_ok && along_x(tip)) {
+        return None;
+    }
+    Some([j[1].translation.x, j[2].translation.x, tip.x])
+}
+
 /// The configuration of a planar 3R arm that puts the tip at `p` and maximises the
 /// manipulability m(q) = sqrt(det(J Jᵀ)) over the one-dimensional self-motion manifold, on the
 /// chosen elbow branch.
@@ -43,10 +68,9 @@ pub fn max_manipulability_3r(
     p: [f64; 2],
     elbow: Elbow,
 ) -> Result<DVector<f64>, IkError> {
-    let Some(l) = model.planar_links().filter(|l| l.len() == 3) else {
+    let Some([l1, l2, l3]) = planar_lengths(model) else {
         return Err(IkError::Unsupported(model.dof()));
     };
-    let (l1, l2, l3) = (l[0].length, l[1].length, l[2].length);
     let mut data = RobotData::new(model);
     let zero = DVector::zeros(3);
     let config = |phi: f64| -> Option<DVector<f64>> {
