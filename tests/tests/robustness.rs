@@ -305,3 +305,133 @@ fn controller_refuses_bad_states() {
     let e = rt.respond(&b).unwrap_err();
     assert!(e.to_string().contains("singular"), "{e}");
 }
+
+fn panda_text() -> String {
+    std::fs::read_to_string(workspace_file("configs/panda.toml")).unwrap()
+}
+
+/// Replaces `from` by `to` in configs/panda.toml (read as if it lived in configs/, so that its
+/// relative URDF path resolves) and expects an error naming every `expect`.
+fn panda_refused(from: &str, to: &str, expect: &[&str]) {
+    let text = panda_text();
+    assert!(text.contains(from), "fixture {from:?} not in panda.toml");
+    let path = workspace_file("configs/bad-panda.toml");
+    let err = RunConfig::from_toml_str(&text.replacen(from, to, 1), &path)
+        .map(|_| ())
+        .expect_err(to)
+        .to_string();
+    assert!(err.contains("bad-panda.toml"), "{err}");
+    for e in expect {
+        assert!(err.contains(e), "{to:?}: {err:?} lacks {e:?}");
+    }
+}
+
+/// URDF arms: a missing file, unknown links and joints, a task the arm cannot serve, a missing
+/// seed and contradictory robot descriptions are refused with the field and the element named.
+#[test]
+fn urdf_robot_values_are_checked() {
+    let text = panda_text();
+    assert!(RunConfig::from_toml_str(&text, &workspace_file("configs/panda.toml")).is_ok());
+    panda_refused(
+        "../models/panda_like.urdf",
+        "../models/no_such.urdf",
+        &["robot.urdf", "no_such.urdf", "cannot read"],
+    );
+    panda_refused(
+        "tip = \"panda_hand_tcp\"",
+        "tip = \"panda_finger\"",
+        &["robot.urdf", "\"panda_finger\"", "no such link"],
+    );
+    panda_refused(
+        "base = \"panda_link0\"",
+        "base = \"panda_link8\"",
+        &["robot.urdf", "no movable joint"],
+    );
+    panda_refused(
+        "base = \"panda_link0\"\ntip = \"panda_hand_tcp\"",
+        "base = \"panda_link4\"\ntip = \"panda_link2\"",
+        &[
+            "robot.urdf",
+            "\"panda_link2\"",
+            "is not below the base link",
+        ],
+    );
+    panda_refused("tip = \"panda_hand_tcp\"\n", "", &["robot", "tip"]);
+    panda_refused(
+        "panda_joint2 = [-40.0, 40.0]",
+        "panda_joint9 = [-40.0, 40.0]",
+        &[
+            "robot.torque_limit.panda_joint9",
+            "no joint of that name",
+            "panda_joint7",
+        ],
+    );
+    panda_refused(
+        "panda_joint2 = [-40.0, 40.0]",
+        "panda_joint2 = [40.0, -40.0]",
+        &["robot.torque_limit", "joint 2"],
+    );
+    panda_refused(
+        "task = \"position\"",
+        "task = \"planar\"",
+        &["robot.urdf", "x-y plane"],
+    );
+    panda_refused(
+        "task = \"position\"",
+        "task = \"orbit\"",
+        &["unknown variant"],
+    );
+    panda_refused(
+        "seed = [0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]",
+        "",
+        &["initial.seed", "needs a seed"],
+    );
+    panda_refused(
+        "seed = [0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]",
+        "seed = [0.0, -0.3]",
+        &["initial.seed", "7"],
+    );
+    panda_refused(
+        "kp = [1000.0, 1000.0, 1000.0]",
+        "kp = [1000.0, 1000.0]",
+        &["controller.kp", "3 entries"],
+    );
+    panda_refused(
+        "knull = [20.0, 20.0, 20.0, 20.0]",
+        "knull = [20.0]",
+        &["controller.knull", "4 entries"],
+    );
+    panda_refused(
+        "gravity = [0.0, 0.0, -9.81]",
+        "gravity = [0.0, 0.0, -9.81, 1.0]",
+        &["robot.gravity", "2 or 3 entries"],
+    );
+    panda_refused(
+        "normal = [1.0, 0.0, 1.0]",
+        "normal = [0.0, 0.0, 0.0]",
+        &["task", "normal"],
+    );
+    panda_refused(
+        "center = [0.42, 0.0, 0.56]",
+        "center = [5.0, 0.0, 0.56]",
+        &["initial.q", "did not converge"],
+    );
+    panda_refused(
+        "torque_limits = \"urdf\"",
+        "torque_limits = \"urdf\"\n[[robot.link]]\nlength = 0.1\ncom = 0.05\nmass = 1.0\ninertia = 0.01",
+        &["robot", "not both"],
+    );
+    // A pose task needs 6 joints at least: the planar 4R arm cannot serve it.
+    let four = std::fs::read_to_string(workspace_file("configs/planar-4r.toml")).unwrap();
+    let err = RunConfig::from_toml_str(
+        &four.replacen("task = \"planar\"", "task = \"pose\"", 1),
+        &workspace_file("configs/bad-4r.toml"),
+    )
+    .map(|_| ())
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("robot.task") && err.contains("only n = 4"),
+        "{err}"
+    );
+}
