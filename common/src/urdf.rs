@@ -471,6 +471,16 @@ mod tests {
     }
 
     #[test]
+    fn continuous_joints_are_revolute_without_position_limits() {
+        let text = two_link("").replace(r#"type="revolute""#, r#"type="continuous""#);
+        let m = from_str(&text, Path::new("t.urdf"), &chain()).unwrap();
+        assert_eq!(m.joints()[0].kind, JointKind::Revolute);
+        assert_eq!(m.joints()[0].position_limit, None);
+        assert_eq!(m.joints()[0].velocity_limit, Some(2.0));
+        assert!(m.torque_limits()[0].is_some());
+    }
+
+    #[test]
     fn merges_fixed_children_about_the_common_centre_of_mass() {
         // A 1 kg point mass 0.2 m along x of body a, on a fixed joint.
         let extra = r#"<link name="lump"><inertial><origin xyz="0 0 0" rpy="0 0 0"/>
