@@ -176,3 +176,79 @@ fn paper_urdf_is_the_builtin_preset() {
     assert_eq!(model.bodies(), preset.bodies());
     assert_eq!(model.torque_limits(), preset.torque_limits());
 }
+
+/// Identities on the spatial arms, independent of any reference library: M q̈ + h = RNEA,
+/// forward dynamics inverts RNEA, M is symmetric positive definite, and the energy of free
+/// motion under gravity is conserved by a fine RK4 integration.
+#[test]
+fn spatial_identities_hold_on_the_4r_and_7dof_arms() {
+    use cosim_common::dynamics::{forward_dynamics, task_pinv};
+    use cosim_tests::{random_vec, rng};
+    for (name, base, task) in [
+        ("planar_4r", "base", TaskSpace::Planar),
+        ("panda_like", "panda_link0", TaskSpace::Position),
+    ] {
+        let (_, model) = load_fixture(name, base, task);
+        let n = model.dof();
+        let mut d = RobotData::new(&model);
+        let mut r = rng(77);
+        for _ in 0..200 {
+            let q = random_vec(&mut r, n, 2.5);
+            let qd = random_vec(&mut r, n, 2.0);
+            let qdd = random_vec(&mut r, n, 20.0);
+            let m = crba(&model, &mut d, &q).clone();
+            assert!((&m - m.transpose()).amax() == 0.0, "{name}: M symmetric");
+            let eig = m.clone().symmetric_eigenvalues();
+            assert!(eig.min() > 0.0, "{name}: M positive definite {eig}");
+            let h = nonlinear_effects(&model, &mut d, &q, &qd).clone();
+            let tau = rnea(&model, &mut d, &q, &qd, &qdd).clone();
+            let scale = 1.0 + tau.amax();
+            assert!((&m * &qdd + &h - &tau).amax() < 1e-12 * scale, "{name}");
+            let back = forward_dynamics(&model, &mut d, &q, &qd, &tau)
+                .unwrap()
+                .clone();
+            assert!((&back - &qdd).amax() < 1e-9 * (1.0 + qdd.amax()), "{name}");
+            // J⁺ is a right inverse of J where J has full rank.
+            task_kinematics(&model, &mut d, &q, &qd);
+            if task_pinv(&model, &mut d).is_ok() && d.manipulability > 1e-3 {
+                let id = &d.jac * &d.jac_pinv;
+                let m_dim = model.task_dim();
+                assert!(
+                    (id - DMatrix::identity(m_dim, m_dim)).amax() < 1e-9,
+                    "{name}"
+                );
+            }
+        }
+        // Free motion (τ = 0) under gravity: RK4 at 0.2 ms for 1 s conserves energy.
+        let zero = DVector::zeros(n);
+        let mut q = DVector::from_fn(n, |i, _| 0.3 - 0.2 * i as f64);
+        let mut qd = DVector::from_fn(n, |i, _| 0.5 * (-1.0f64).powi(i as i32));
+        let e0 = energy(&model, &mut d, &q, &qd);
+        let dt = 2e-4;
+        let mut dd = RobotData::new(&model);
+        let mut worst = 0.0f64;
+        let mut f = |q: &DVector<f64>, qd: &DVector<f64>| {
+            forward_dynamics(&model, &mut d, q, qd, &zero)
+                .unwrap()
+                .clone()
+        };
+        for k in 0..5_000 {
+            let k1v = f(&q, &qd);
+            let k1q = qd.clone();
+            let k2v = f(&(&q + &k1q * (dt / 2.0)), &(&qd + &k1v * (dt / 2.0)));
+            let k2q = &qd + &k1v * (dt / 2.0);
+            let k3v = f(&(&q + &k2q * (dt / 2.0)), &(&qd + &k2v * (dt / 2.0)));
+            let k3q = &qd + &k2v * (dt / 2.0);
+            let k4v = f(&(&q + &k3q * dt), &(&qd + &k3v * dt));
+            let k4q = &qd + &k3v * dt;
+            q += (&k1q + &k2q * 2.0 + &k3q * 2.0 + &k4q) * (dt / 6.0);
+            qd += (&k1v + &k2v * 2.0 + &k3v * 2.0 + &k4v) * (dt / 6.0);
+            if k % 10 == 9 {
+                worst = worst.max((energy(&model, &mut dd, &q, &qd) - e0).abs());
+            }
+        }
+        let ke_scale = 1.0 + e0.abs();
+        eprintln!("{name}: energy drift over 1 s of free motion {worst:.2e} J (E0 = {e0:.3} J)");
+        assert!(worst < 1e-8 * ke_scale, "{name}: energy drift {worst:e}");
+    }
+}
