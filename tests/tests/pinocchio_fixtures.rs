@@ -160,6 +160,14 @@ fn panda_like_matches_pinocchio() {
     assert_close(&e);
 }
 
+/// Prismatic joints, rotated joint frames, oblique axes, products of inertia and fixed-joint
+/// merging (a massive link inside the chain and one on a branch), against Pinocchio.
+#[test]
+fn mixed_revolute_prismatic_chain_matches_pinocchio() {
+    let e = compare("mixed_5dof", "base", TaskSpace::Position);
+    assert_close(&e);
+}
+
 /// The URDF paper arm is the built-in preset, to the bit (same joints, bodies, tip, limits).
 #[test]
 fn paper_urdf_is_the_builtin_preset() {
@@ -250,5 +258,71 @@ fn spatial_identities_hold_on_the_4r_and_7dof_arms() {
         let ke_scale = 1.0 + e0.abs();
         eprintln!("{name}: energy drift over 1 s of free motion {worst:.2e} J (E0 = {e0:.3} J)");
         assert!(worst < 1e-8 * ke_scale, "{name}: energy drift {worst:e}");
+    }
+}
+
+/// ∇m, d/dt ∇m and J̇ on spatial arms (prismatic joints included, m = 3 and 6) against central
+/// finite differences of m(q) and J(q).
+#[test]
+fn manipulability_gradient_and_jdot_match_finite_differences_on_spatial_arms() {
+    use cosim_common::dynamics::manipulability;
+    use cosim_tests::{random_vec, rng};
+    for (name, base, task) in [
+        ("mixed_5dof", "base", TaskSpace::Position),
+        ("panda_like", "panda_link0", TaskSpace::Position),
+        ("panda_like", "panda_link0", TaskSpace::Pose),
+    ] {
+        let (_, model) = load_fixture(name, base, task);
+        let n = model.dof();
+        let (mut d, mut dd) = (RobotData::new(&model), RobotData::new(&model));
+        let zero = DVector::zeros(n);
+        let mut r = rng(5);
+        let h = 1e-6;
+        let mut checked = 0;
+        while checked < 30 {
+            let q = random_vec(&mut r, n, 1.5) * 0.2;
+            let qd = random_vec(&mut r, n, 1.0);
+            task_kinematics(&model, &mut d, &q, &qd);
+            let Ok(w) = manipulability(&model, &mut d, &qd) else {
+                continue;
+            };
+            if w < 1e-3 {
+                continue;
+            }
+            checked += 1;
+            let mut m_at = |x: &DVector<f64>| {
+                task_kinematics(&model, &mut dd, x, &zero);
+                manipulability(&model, &mut dd, &zero).unwrap()
+            };
+            for k in 0..n {
+                let mut e = DVector::zeros(n);
+                e[k] = h;
+                let g = (m_at(&(&q + &e)) - m_at(&(&q - &e))) / (2.0 * h);
+                assert!(
+                    (g - d.manip_grad[k]).abs() < 1e-7 * (1.0 + g.abs()),
+                    "{name} {task:?} ∂m/∂q{k}: {g} vs {}",
+                    d.manip_grad[k]
+                );
+            }
+            let mut grad_at = |x: &DVector<f64>| {
+                task_kinematics(&model, &mut dd, x, &zero);
+                manipulability(&model, &mut dd, &zero).unwrap();
+                (dd.manip_grad.clone(), dd.jac.clone())
+            };
+            let (gp, jp) = grad_at(&(&q + &qd * h));
+            let (gm, jm) = grad_at(&(&q - &qd * h));
+            let gd = (gp - gm) / (2.0 * h);
+            let jd = (jp - jm) / (2.0 * h);
+            assert!(
+                (&gd - &d.manip_grad_dot).amax() < 1e-6 * (1.0 + gd.amax()),
+                "{name} {task:?} d/dt ∇m: {gd} vs {}",
+                d.manip_grad_dot
+            );
+            assert!(
+                (&jd - &d.jac_dot).amax() < 1e-7,
+                "{name} {task:?} J̇: {jd} vs {}",
+                d.jac_dot
+            );
+        }
     }
 }
