@@ -24,7 +24,8 @@ pub struct Scenario {
     pub controller: ControllerKind,
     /// Whether the actuators are unlimited.
     pub no_torque_limits: bool,
-    /// Figure title.
+    /// Figure title; `{limits}` stands for the configuration's torque limits (see
+    /// [`limits_phrase`]).
     pub title: &'static str,
 }
 
@@ -40,7 +41,7 @@ pub const SCENARIOS: [Scenario; 3] = [
         name: "clip",
         controller: ControllerKind::Clip,
         no_torque_limits: false,
-        title: "clip: joint 1 limited to ±200 N·m, no compensation (Fig. 2)",
+        title: "clip: {limits}, no compensation (Fig. 2)",
     },
     Scenario {
         name: "reconstruct",
@@ -78,9 +79,29 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
         None => PAPER_TOML.to_string(),
     };
     let config = out.join("config.toml");
+    // A URDF path in the configuration is relative to the file it was written in: check the
+    // configuration where it is, and keep it resolved (absolute URDF path) with the results.
+    let text = match &args.config {
+        Some(p) => {
+            let cfg = RunConfig::from_toml_str(&text, p)?;
+            if cfg.robot.urdf.is_some() {
+                let resolved = toml::to_string(&cfg)
+                    .with_context(|| format!("cannot write {} back as TOML", p.display()))?;
+                format!(
+                    "# {} with its URDF path resolved, as used by `cosim paper`.\n{resolved}",
+                    p.display()
+                )
+            } else {
+                text
+            }
+        }
+        None => text,
+    };
     std::fs::write(&config, &text).with_context(|| format!("cannot write {}", config.display()))?;
     let cfg = RunConfig::from_file(&config)?;
     let model = cfg.model()?;
+    let limits_text = limits_phrase(&model);
+    let title = |sc: &Scenario| sc.title.replace("{limits}", &limits_text);
     let mut summaries = Vec::new();
     for sc in SCENARIOS {
         let spec = RunSpec {
@@ -88,7 +109,7 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
             config: config.clone(),
             controller: sc.controller,
             out: out.join(sc.name),
-            label: sc.title.into(),
+            label: title(&sc),
             no_torque_limits: sc.no_torque_limits,
             transport: args.transport,
             mode: cosim_plant::cli::Mode::Lockstep,
@@ -110,7 +131,7 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
         } else {
             limits.clone()
         };
-        match figure_data_from_log(&out.join(sc.name).join("log.csv"), sc.title, &lim) {
+        match figure_data_from_log(&out.join(sc.name).join("log.csv"), &title(&sc), &lim) {
             Ok(f) => figs.push(f),
             Err(e) => figure_errors.push(format!("{}: {e}", sc.name)),
         }
@@ -122,7 +143,12 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
         }
     }
     let wall_time_s = start.elapsed().as_secs_f64();
-    let table = table(&summaries, args.transport, wall_time_s);
+    let table = table(
+        &summaries,
+        reported_joint(&model, &summaries),
+        args.transport,
+        wall_time_s,
+    );
     std::fs::write(out.join("summary.md"), &table)
         .with_context(|| format!("cannot write {}", out.join("summary.md").display()))?;
     Ok(PaperReport {
@@ -134,17 +160,75 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
     })
 }
 
-/// The comparison table in Markdown.
-pub fn table(summaries: &[(Scenario, Summary)], transport: Transport, wall: f64) -> String {
+/// "joint 1 limited to ±200 N·m" when one joint has a (symmetric) torque limit, otherwise
+/// "joints 2, 5 limited" or "actuator torque limits" for many.
+pub fn limits_phrase(model: &cosim_common::model::RobotModel) -> String {
+    let limited: Vec<(usize, cosim_common::model::TorqueLimit)> = model
+        .torque_limits()
+        .iter()
+        .enumerate()
+        .filter_map(|(i, l)| l.map(|l| (i + 1, l)))
+        .collect();
+    match limited.as_slice() {
+        [] => "no torque limit".into(),
+        [(j, l)] if l.lower == -l.upper => format!("joint {j} limited to ±{} N·m", l.upper),
+        [(j, l)] => format!("joint {j} limited to [{}, {}] N·m", l.lower, l.upper),
+        many if many.len() <= 3 => format!(
+            "joints {} limited",
+            many.iter()
+                .map(|(j, _)| j.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        _ => "actuator torque limits".into(),
+    }
+}
+
+/// The joint the table reports (0-based): the one that is at its limit most often in the
+/// limited scenarios, or the first limited joint, or joint 1.
+pub fn reported_joint(
+    model: &cosim_common::model::RobotModel,
+    summaries: &[(Scenario, Summary)],
+) -> usize {
+    let n = model.dof();
+    let mut best = (0, 0.0);
+    for (_, m) in summaries.iter().filter(|(sc, _)| !sc.no_torque_limits) {
+        for j in 0..n {
+            let f = m.saturated_fraction.get(j).copied().unwrap_or(0.0);
+            if f > best.1 {
+                best = (j, f);
+            }
+        }
+    }
+    if best.1 > 0.0 {
+        best.0
+    } else {
+        model
+            .torque_limits()
+            .iter()
+            .position(Option::is_some)
+            .unwrap_or(0)
+    }
+}
+
+/// The comparison table in Markdown, reporting the peak torque and saturation of joint
+/// `joint` (0-based).
+pub fn table(
+    summaries: &[(Scenario, Summary)],
+    joint: usize,
+    transport: Transport,
+    wall: f64,
+) -> String {
     let mut s = String::new();
-    s.push_str("| scenario | peak abs tau1 [N·m] | joint 1 saturated | task pos. err RMS [m] | task vel. err RMS [m/s] | task vel. err max [m/s] | null vel. err RMS [rad/s] | null vel. err max [rad/s] | wall [s] |\n");
+    let j = joint + 1;
+    s.push_str(&format!("| scenario | peak abs tau{j} [N·m] | joint {j} saturated | task pos. err RMS [m] | task vel. err RMS [m/s] | task vel. err max [m/s] | null vel. err RMS [rad/s] | null vel. err max [rad/s] | wall [s] |\n"));
     s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for (sc, m) in summaries {
         s.push_str(&format!(
             "| {} | {:.1} | {:.1} % | {:.3e} | {:.3e} | {:.3e} | {:.3e} | {:.3e} | {:.3} |\n",
             sc.name,
-            m.peak_abs_tau.first().copied().unwrap_or(0.0),
-            100.0 * m.saturated_fraction.first().copied().unwrap_or(0.0),
+            m.peak_abs_tau.get(joint).copied().unwrap_or(0.0),
+            100.0 * m.saturated_fraction.get(joint).copied().unwrap_or(0.0),
             m.position_error.rms,
             m.velocity_error.rms,
             m.velocity_error.max,

@@ -117,3 +117,38 @@ fn planar_4r_and_pose_task_configs_run() {
     assert!(num(&s, &["orientation_error", "max"]) < 1e-4, "{s}");
     assert!(outp.join("figure.png").is_file());
 }
+
+/// `cosim paper --config` runs the three scenarios on another arm: the table reports the joint
+/// that saturates (joint 2 of the 7-DOF arm), and the configuration kept with the results
+/// names the URDF by an absolute path, so it runs again from the output directory.
+#[test]
+fn paper_scenarios_run_on_the_7dof_arm() {
+    let (dir, _) = scratch("paper7");
+    let out = dir.join("p");
+    let o = cosim(&[
+        "paper",
+        "--config",
+        config("panda.toml").to_str().unwrap(),
+        "--transport",
+        "in-process",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("peak abs tau2") && table.contains("| reconstruct |"),
+        "{table}"
+    );
+    assert!(out.join("comparison.png").is_file());
+    let kept = out.join("config.toml");
+    let text = String::from_utf8_lossy(&read(&kept)).into_owned();
+    assert!(text.contains("panda_like.urdf"), "{text}");
+    let again = dir.join("again");
+    let o = run_cmd(&kept, "reconstruct", &again, "in-process", "again");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_logs_equal(
+        &out.join("reconstruct").join("log.csv"),
+        &again.join("log.csv"),
+    );
+}
