@@ -10,9 +10,12 @@
 //!    the last column so that det[J; Nᵀ] > 0 (for the paper's 3R arm this is N = ν/|ν| with
 //!    ν = J₁ × J₂, the convention of the paper's example).
 //! 2. Every later state projects the previous basis onto the new null space, A = P N_prev, and
-//!    re-orthonormalises it by modified Gram–Schmidt. A is N_prev up to a change of order Δt in
-//!    the row space of J, so the basis does not turn within the null space to first order: in
-//!    the limit of small steps this is the parallel transport of the basis along q(t).
+//!    re-orthonormalises it symmetrically, N = A (AᵀA)^(−1/2) (the orthonormal matrix closest
+//!    to A; (AᵀA)^(−1/2) by Newton–Schulz iteration, AᵀA = I − O(Δt²)). A is N_prev up to a
+//!    change of order Δt in the row space of J and the symmetric factor adds no rotation within
+//!    the null space, so the basis turns within the null space only at O(Δt²) per step (a
+//!    Gram–Schmidt re-orthonormalisation would turn it at O(Δt²)·(1/Δt) = O(Δt) over a unit
+//!    time): in the limit of small steps this is the parallel transport of the basis along q(t).
 //! 3. Ṅ is the derivative of that transported basis: J N = 0 gives J Ṅ = −J̇ N, and no turning
 //!    within the null space means Nᵀ Ṅ = 0, so Ṅ = −J⁺ J̇ N.
 //!
@@ -41,6 +44,8 @@ pub struct NullSpace {
     a: DMatrix<f64>,
     lu: DMatrix<f64>,
     jdn: DMatrix<f64>,
+    // r × r scratch of the Newton–Schulz iteration.
+    ns: [DMatrix<f64>; 5],
     rebuilds: u64,
 }
 
@@ -57,6 +62,7 @@ impl NullSpace {
             a: DMatrix::zeros(n, r),
             lu: DMatrix::zeros(n, n),
             jdn: DMatrix::zeros(m, r),
+            ns: std::array::from_fn(|_| DMatrix::zeros(r, r)),
             rebuilds: 0,
         }
     }
@@ -93,7 +99,12 @@ impl NullSpace {
         let mut ok = false;
         if self.has_prev {
             self.a.gemm(1.0, &self.proj, &self.prev, 0.0);
-            ok = orthonormalise(&mut self.a);
+            ok = if r == 1 {
+                // The closest unit vector: A/|A| (the same as the symmetric factor for r = 1).
+                orthonormalise(&mut self.a)
+            } else {
+                self.symmetric_orthonormalise()
+            };
             if !ok {
                 self.rebuilds += 1;
             }
@@ -112,6 +123,67 @@ impl NullSpace {
         self.prev.copy_from(&self.a);
         self.has_prev = true;
         Ok(())
+    }
+
+    /// `a ← a (aᵀa)^(−1/2)` by the coupled Newton–Schulz iteration Y₀ = aᵀa, Z₀ = I,
+    /// T = (3I − Z Y)/2, Y ← Y T, Z ← T Z (Z → (aᵀa)^(−1/2)), for aᵀa within 0.25 of I; false
+    /// otherwise or when it does not converge (the caller rebuilds the basis).
+    fn symmetric_orthonormalise(&mut self) -> bool {
+        let r = self.r;
+        let [y, z, t, y2, z2] = &mut self.ns;
+        y.gemm_tr(1.0, &self.a, &self.a, 0.0);
+        let mut dev = 0.0f64;
+        for i in 0..r {
+            for j in 0..r {
+                let id = if i == j { 1.0 } else { 0.0 };
+                dev = dev.max((y[(i, j)] - id).abs());
+            }
+        }
+        if dev.is_nan() || dev > 0.25 {
+            return false;
+        }
+        z.fill_with_identity();
+        for _ in 0..20 {
+            // T = (3I − Z Y) / 2
+            t.gemm(-0.5, z, y, 0.0);
+            let mut off = 0.0f64;
+            for i in 0..r {
+                t[(i, i)] += 1.5;
+                for j in 0..r {
+                    let id = if i == j { 1.0 } else { 0.0 };
+                    off = off.max((t[(i, j)] - id).abs());
+                }
+            }
+            y2.gemm(1.0, y, t, 0.0);
+            z2.gemm(1.0, t, z, 0.0);
+            std::mem::swap(y, y2);
+            std::mem::swap(z, z2);
+            // Quadratic convergence: after a correction of size `off` the error left is
+            // O(off²), below rounding once off < 1e-8.
+            if off < 1e-8 {
+                break;
+            }
+            if !off.is_finite() {
+                return false;
+            }
+        }
+        // a ← a Z, through the projector buffer's first r columns as scratch.
+        let n = self.n;
+        for i in 0..n {
+            for j in 0..r {
+                let mut x = 0.0;
+                for k in 0..r {
+                    x += self.a[(i, k)] * z[(k, j)];
+                }
+                self.lu[(i, j)] = x;
+            }
+        }
+        for i in 0..n {
+            for j in 0..r {
+                self.a[(i, j)] = self.lu[(i, j)];
+            }
+        }
+        true
     }
 
     /// Gram–Schmidt on the columns of P, largest remaining column first, into `a`.

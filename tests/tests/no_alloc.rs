@@ -37,31 +37,40 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-#[test]
-fn lockstep_steps_allocate_nothing() {
-    let cfg = RunConfig::from_file(&workspace_file("configs/paper.toml")).unwrap();
+/// Steps `window` of a run of `config` (after the steps before it), counting allocations.
+fn allocations_in(config: &str, window: std::ops::Range<u64>) {
+    let cfg = RunConfig::from_file(&workspace_file(config)).unwrap();
     let model = cfg.model().unwrap();
+    let n = model.dof();
     let hello = Header::for_run(&model, cfg.dt_ns());
     for kind in ControllerKind::ALL {
         let mut plant = Plant::from_config(&cfg).unwrap();
         let mut ctrl = ControllerRuntime::new(&cfg, &model, kind).unwrap();
-        // Run to the saturated part of the circle, then count.
         let mut counted = 0;
-        for k in 0..900 {
+        for k in 0..window.end {
             let before = ALLOCS.load(Ordering::Relaxed);
             let state = plant.observe(&hello);
             let cmd = ctrl.respond(&state).unwrap();
             let _ = plant.task_state();
-            plant.advance(&cmd.tau[..3]).unwrap();
-            if k >= 800 {
+            plant.advance(&cmd.tau[..n]).unwrap();
+            if window.contains(&k) {
                 counted += ALLOCS.load(Ordering::Relaxed) - before;
             }
         }
         assert_eq!(
             counted,
             0,
-            "{}: {counted} allocations in 100 steps",
-            kind.name()
+            "{config} {}: {counted} allocations in {} steps",
+            kind.name(),
+            window.end - window.start
         );
     }
+}
+
+#[test]
+fn lockstep_steps_allocate_nothing() {
+    // The paper arm on the saturated part of the circle.
+    allocations_in("configs/paper.toml", 800..900);
+    // The 7-DOF arm (r = 4, propagated null basis) while joint 2 saturates (t ≈ 1.4-1.65 s).
+    allocations_in("configs/panda.toml", 1400..1500);
 }
