@@ -204,12 +204,14 @@ fn default_null_damping() -> f64 {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitialConfig {
-    /// `"max-manipulability"` (elbow-down maximum of m(q) on the self-motion manifold of
-    /// p_d(0); planar 3-joint arms), `"ik"` (Newton steps from `seed` to p_d(0); any arm) or
-    /// explicit joint positions, rad (m for prismatic joints).
+    /// `"max-manipulability"` (the maximum of m(q) on the self-motion manifold of p_d(0):
+    /// closed-form elbow-down for planar 3R chains, a search from `seed` otherwise), `"ik"`
+    /// (Newton steps from `seed` to p_d(0); any arm) or explicit joint positions, rad (m for
+    /// prismatic joints).
     #[serde(default = "default_q")]
     pub q: InitialQ,
-    /// Starting guess for `q = "ik"`, one entry per joint.
+    /// Starting guess for `q = "ik"` and the search of `q = "max-manipulability"`, one entry
+    /// per joint.
     #[serde(default)]
     pub seed: Option<Vec<f64>>,
     /// Joint velocities, rad/s (default zero).
@@ -766,8 +768,30 @@ impl RunConfig {
             }
             InitialQ::Rule(rule) if rule == "max-manipulability" => {
                 let p = self.task.sample(0.0).p;
-                max_manipulability_3r(model, [p[0], p[1]], Elbow::Down)
-                    .map_err(|e| self.invalid("initial.q", e.to_string()))
+                match (&self.initial.seed, crate::ik::planar_lengths(model)) {
+                    // A planar 3R chain without a seed: the closed-form elbow-down maximum.
+                    (None, Some(_)) => max_manipulability_3r(model, [p[0], p[1]], Elbow::Down),
+                    (Some(seed), _) if seed.len() == model.dof() => {
+                        crate::ik::max_manipulability_from_seed(
+                            model,
+                            p,
+                            &nalgebra::DVector::from_column_slice(seed),
+                        )
+                    }
+                    (Some(_), _) => {
+                        return Err(self.invalid(
+                            "initial.seed",
+                            format!("needs {} entries", model.dof()),
+                        ))
+                    }
+                    (None, None) => {
+                        return Err(self.invalid(
+                            "initial.seed",
+                            "initial.q = \"max-manipulability\" needs a seed for arms other than planar 3R chains (the search climbs from it)",
+                        ))
+                    }
+                }
+                .map_err(|e| self.invalid("initial.q", e.to_string()))
             }
             InitialQ::Rule(rule) if rule == "ik" => {
                 let Some(seed) = &self.initial.seed else {

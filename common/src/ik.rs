@@ -11,7 +11,7 @@ use crate::model::{RobotModel, TaskSpace};
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum IkError {
     /// The rule is implemented for 3-joint planar arms only.
-    #[error("the maximum-manipulability start is available for planar 3-joint arms only (this one has {0} joints); use initial.q = \"ik\" with initial.seed, or explicit angles")]
+    #[error("the closed-form maximum-manipulability start is available for planar 3R chains only (this arm has {0} joints); give initial.seed to search from it")]
     Unsupported(usize),
     /// The Newton iteration did not reach the point.
     #[error("inverse kinematics from the seed did not converge to ({0}, {1}, {2}): {3}")]
@@ -147,13 +147,23 @@ pub fn solve_from_seed(
     p: [f64; 3],
     seed: &DVector<f64>,
 ) -> Result<DVector<f64>, IkError> {
+    let mut data = RobotData::new(model);
+    forward_kinematics(model, &mut data, seed);
+    solve_towards(model, p, &data.tip_rot, seed)
+}
+
+/// [`solve_from_seed`] with the orientation a pose task keeps given explicitly.
+fn solve_towards(
+    model: &RobotModel,
+    p: [f64; 3],
+    r_target: &nalgebra::Matrix3<f64>,
+    seed: &DVector<f64>,
+) -> Result<DVector<f64>, IkError> {
     let n = model.dof();
     let m = model.task_dim();
     let mut data = RobotData::new(model);
     let zero = DVector::zeros(n);
     let mut q = seed.clone();
-    forward_kinematics(model, &mut data, &q);
-    let r_target = data.tip_rot;
     let fail = |why: String| IkError::NoConvergence(p[0], p[1], p[2], why);
     let mut err = DVector::zeros(m);
     for _ in 0..100 {
@@ -186,4 +196,67 @@ pub fn solve_from_seed(
         q += step;
     }
     Err(fail(format!("error {:.3e} after 100 steps", err.norm())))
+}
+
+/// The configuration that puts the tip at `p` (a pose task: with the seed's orientation) and
+/// maximises the manipulability m(q) = sqrt(det(J Jᵀ)) on the self-motion manifold, reached
+/// from `seed` by projected gradient ascent: steps along the null-space part (I − J⁺J)∇m of
+/// the gradient, each followed by Newton steps back onto the manifold, accepted when m grows
+/// and every joint stays within its position limits; the step halves on refusal and the
+/// search ends when it falls below 1e-10 rad (a local maximum, or a maximum on a joint
+/// limit). For a planar 3R chain it reaches the maximum that [`max_manipulability_3r`]
+/// computes in closed form, on the branch of the seed.
+pub fn max_manipulability_from_seed(
+    model: &RobotModel,
+    p: [f64; 3],
+    seed: &DVector<f64>,
+) -> Result<DVector<f64>, IkError> {
+    let n = model.dof();
+    let mut data = RobotData::new(model);
+    forward_kinematics(model, &mut data, seed);
+    let r_target = data.tip_rot;
+    let mut q = solve_towards(model, p, &r_target, seed)?;
+    let zero = DVector::zeros(n);
+    let within = |q: &DVector<f64>| {
+        model.joints().iter().zip(q.iter()).all(|(j, x)| {
+            j.position_limit
+                .is_none_or(|[lo, hi]| (lo..=hi).contains(x))
+        })
+    };
+    let score = |q: &DVector<f64>, data: &mut RobotData| -> Option<f64> {
+        task_kinematics(model, data, q, &zero);
+        manipulability(model, data, &zero).ok()
+    };
+    let fail = |why: &str| IkError::NoConvergence(p[0], p[1], p[2], why.into());
+    let mut w = score(&q, &mut data).ok_or_else(|| fail("the start is singular"))?;
+    let mut step = 0.05;
+    for _ in 0..20_000 {
+        // Null-space part of ∇m.
+        let g = data.manip_grad.clone();
+        let pg = &g - &data.jac_pinv * (&data.jac * &g);
+        let norm = pg.norm();
+        if norm <= 1e-14 || step < 1e-10 {
+            return Ok(q);
+        }
+        let trial = &q + &pg * (step / norm);
+        let accepted = solve_towards(model, p, &r_target, &trial)
+            .ok()
+            .filter(within)
+            .and_then(|c| {
+                let mut d = RobotData::new(model);
+                score(&c, &mut d).filter(|wc| *wc > w).map(|wc| (c, wc))
+            });
+        match accepted {
+            Some((c, wc)) => {
+                q = c;
+                w = wc;
+                step = (step * 1.5).min(0.2);
+                score(&q, &mut data);
+            }
+            None => step *= 0.5,
+        }
+    }
+    Err(fail(
+        "the manipulability search did not settle in 20000 steps",
+    ))
 }

@@ -136,3 +136,48 @@ fn missing_file_is_a_clear_error() {
         .to_string();
     assert!(err.contains("/nonexistent/cosim.toml"), "{err}");
 }
+
+/// The general maximum-manipulability search (projected gradient ascent from a seed) finds,
+/// on the paper arm, the configuration of the closed-form 3R rule; on the planar 4R arm its
+/// result is a maximum on the self-motion manifold: Nᵀ∇m vanishes and nearby configurations
+/// on the manifold have lower manipulability.
+#[test]
+fn general_max_manipulability_search_matches_the_closed_form_and_is_a_maximum() {
+    use cosim_common::ik::{max_manipulability_3r, max_manipulability_from_seed, Elbow};
+    let model = RobotModel::paper_3r();
+    let closed = max_manipulability_3r(&model, [0.5, 0.0], Elbow::Down).unwrap();
+    let seed = DVector::from_vec(vec![-0.6, 1.0, 0.5]);
+    let found = max_manipulability_from_seed(&model, [0.5, 0.0, 0.0], &seed).unwrap();
+    assert!((&found - &closed).amax() < 1e-6, "{found} vs {closed}");
+
+    let cfg = RunConfig::from_file(&workspace_file("configs/planar-4r.toml")).unwrap();
+    let four = cfg.model().unwrap();
+    let p = cfg.task.sample(0.0).p;
+    let seed = DVector::from_column_slice(cfg.initial.seed.as_ref().unwrap());
+    let q = max_manipulability_from_seed(&four, p, &seed).unwrap();
+    let zero = DVector::zeros(4);
+    let mut d = RobotData::new(&four);
+    task_kinematics(&four, &mut d, &q, &zero);
+    assert!(((d.p.x - p[0]).powi(2) + (d.p.y - p[1]).powi(2)).sqrt() < 1e-10);
+    let w = manipulability(&four, &mut d, &zero).unwrap();
+    NullSpace::new(&four).update(&four, &mut d).unwrap();
+    let proj = d.null.transpose() * &d.manip_grad;
+    assert!(
+        proj.amax() < 1e-6 * d.manip_grad.amax().max(1.0),
+        "Nᵀ∇m = {proj}"
+    );
+    // Move along the manifold (null directions, back onto the path start) and compare.
+    let n = d.null.clone();
+    for (a, b) in [(1.0, 0.0), (0.0, 1.0), (0.7, -0.7), (-0.6, -0.8)] {
+        for s in [1e-3, 1e-2] {
+            let trial = &q + (n.column(0) * a + n.column(1) * b) * s;
+            let back = cosim_common::ik::solve_from_seed(&four, p, &trial).unwrap();
+            task_kinematics(&four, &mut d, &back, &zero);
+            let wt = manipulability(&four, &mut d, &zero).unwrap();
+            assert!(
+                wt <= w + 1e-12,
+                "m rises to {wt} from {w} along ({a}, {b})·{s}"
+            );
+        }
+    }
+}
