@@ -204,7 +204,12 @@ fn interrupting_the_launcher_stops_both_processes_with_outputs_flushed() {
         "--run-id",
         &id,
     ]);
-    std::thread::sleep(Duration::from_millis(1000));
+    // Interrupt a run that is under way: wait (bounded) until its log has rows, since a
+    // loaded machine may take a while to start both processes.
+    let started = Instant::now();
+    while log_rows_or_zero(&out) < 10 && started.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
     nix::sys::signal::kill(
         nix::unistd::Pid::from_raw(launcher.id() as i32),
         nix::sys::signal::Signal::SIGINT,
@@ -226,6 +231,13 @@ fn interrupting_the_launcher_stops_both_processes_with_outputs_flushed() {
         wait_until_gone(&id, Duration::from_secs(5)),
         "children left running"
     );
+}
+
+/// Rows written so far to `dir/log.csv` (0 while it does not exist).
+fn log_rows_or_zero(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("log.csv"))
+        .map(|t| t.lines().count().saturating_sub(1))
+        .unwrap_or(0)
 }
 
 /// Processes whose command line names `run_id` are gone within `limit`.
