@@ -22,6 +22,35 @@ use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use crate::linalg;
 use crate::model::{JointKind, RobotModel};
 
+/// Calls `$f(m)` with `m` a literal for each task dimension (2, 3, 6), so that the inlined
+/// body's loops over the task rows are unrolled for that size (the operations are the same).
+macro_rules! with_task_dim {
+    ($m:expr, $f:expr) => {
+        match $m {
+            2 => $f(2),
+            3 => $f(3),
+            6 => $f(6),
+            m => $f(m),
+        }
+    };
+}
+
+/// Calls `$f(n)` with `n` a literal for 2 ≤ n ≤ 7 joints, so that the inlined body's loops over
+/// the joints are unrolled for that size (the operations are the same); larger n at run time.
+macro_rules! with_small_dof {
+    ($n:expr, $f:expr) => {
+        match $n {
+            2 => $f(2),
+            3 => $f(3),
+            4 => $f(4),
+            5 => $f(5),
+            6 => $f(6),
+            7 => $f(7),
+            n => $f(n),
+        }
+    };
+}
+
 /// Per-step buffers for the algorithms of this module, sized for one model.
 #[derive(Debug, Clone)]
 pub struct RobotData {
@@ -96,7 +125,8 @@ pub struct RobotData {
     k_dot: DMatrix<f64>,
     a_dot: DMatrix<f64>,
     jk_dot: DMatrix<f64>,
-    kcol: DVector<f64>,
+    // Rows of J⁺ and of J̇ᵀK + JᵀK̇ paired for the gradient loop of `manipulability`, (n).
+    pinv_rows: Vec<[(f64, f64); 6]>,
     /// Null-space basis N (orthonormal columns, J N = 0), (n × r); see
     /// [`crate::null_space::NullSpace`].
     pub null: DMatrix<f64>,
@@ -165,8 +195,8 @@ impl RobotData {
             k: DMatrix::zeros(m, m),
             k_dot: DMatrix::zeros(m, m),
             a_dot: DMatrix::zeros(m, m),
-            kcol: DVector::zeros(m),
             jk_dot: DMatrix::zeros(n, m),
+            pinv_rows: vec![[(0.0, 0.0); 6]; n],
             null: DMatrix::zeros(n, r),
             null_dot: DMatrix::zeros(n, r),
         }
@@ -218,6 +248,48 @@ fn mul_rot(a: &Matrix3<f64>, b: &Matrix3<f64>) -> Matrix3<f64> {
     }
 }
 
+/// `rj · R(axis, q)` and the world axis `rj · axis` for a revolute joint. For an axis along ±z
+/// (every joint of the shipped arms) only the two columns the rotation mixes are computed: the
+/// products with the zero and unit entries of R are exact, so the result equals the full
+/// product (up to the sign of an exact zero).
+#[inline(always)]
+fn revolute_frame(rj: &Matrix3<f64>, axis: &Vector3<f64>, q: f64) -> (Matrix3<f64>, Vector3<f64>) {
+    if axis.x == 0.0 && axis.y == 0.0 {
+        let (s, c) = q.sin_cos();
+        let s = s * axis.z;
+        let (c0, c1, c2) = (rj.column(0), rj.column(1), rj.column(2));
+        (
+            Matrix3::from_columns(&[c0 * c + c1 * s, c0 * (-s) + c1 * c, c2.into_owned()]),
+            c2 * axis.z,
+        )
+    } else {
+        (rj * axis_rotation(axis, q), rj * axis)
+    }
+}
+
+/// `r I rᵀ`; a diagonal `I` (planar arms) skips the products with its zero entries, which are
+/// exact (the result is the full product up to the sign of an exact zero).
+#[inline(always)]
+fn world_inertia(r: &Matrix3<f64>, inertia: &Matrix3<f64>) -> Matrix3<f64> {
+    let i = inertia;
+    let diagonal = i[(1, 0)] == 0.0
+        && i[(2, 0)] == 0.0
+        && i[(0, 1)] == 0.0
+        && i[(2, 1)] == 0.0
+        && i[(0, 2)] == 0.0
+        && i[(1, 2)] == 0.0;
+    let ri = if diagonal {
+        Matrix3::from_columns(&[
+            r.column(0) * i[(0, 0)],
+            r.column(1) * i[(1, 1)],
+            r.column(2) * i[(2, 2)],
+        ])
+    } else {
+        r * i
+    };
+    ri * r.transpose()
+}
+
 /// Positions: body frames, joint axes, centres of mass, world inertias and the tip p(q) with
 /// its orientation.
 pub fn forward_kinematics<'d>(
@@ -226,33 +298,51 @@ pub fn forward_kinematics<'d>(
     q: &DVector<f64>,
 ) -> &'d Vector3<f64> {
     debug_assert!(data.is_compatible(model) && q.len() == model.dof());
+    let n = model.dof();
+    let (joints, bodies, q) = (
+        &model.joints()[..n],
+        &model.bodies()[..n],
+        &q.as_slice()[..n],
+    );
+    let (rots, origins, axes) = (
+        &mut data.rot[..n],
+        &mut data.origin[..n],
+        &mut data.axis[..n],
+    );
+    let (coms, inertias) = (&mut data.com[..n], &mut data.inertia[..n]);
+    let (s_ang, s_lin) = (&mut data.s_ang[..n], &mut data.s_lin[..n]);
     let mut rot = Matrix3::identity();
     let mut o = Vector3::zeros();
-    for (i, (joint, body)) in model.joints().iter().zip(model.bodies()).enumerate() {
+    for i in 0..n {
+        let (joint, body) = (&joints[i], &bodies[i]);
         let rj = mul_rot(&rot, &joint.rotation);
-        let oj = o + rot * joint.translation;
-        let z = rj * joint.axis;
+        let oj = if joint.translation == Vector3::zeros() {
+            o
+        } else {
+            o + rot * joint.translation
+        };
+        let z;
         match joint.kind {
             JointKind::Revolute => {
-                rot = rj * axis_rotation(&joint.axis, q[i]);
+                (rot, z) = revolute_frame(&rj, &joint.axis, q[i]);
                 o = oj;
-                data.s_ang[i] = z;
-                data.s_lin[i] = o.cross(&z);
+                s_ang[i] = z;
+                s_lin[i] = o.cross(&z);
             }
             JointKind::Prismatic => {
+                z = rj * joint.axis;
                 rot = rj;
                 o = oj + z * q[i];
-                data.s_ang[i] = Vector3::zeros();
-                data.s_lin[i] = z;
+                s_ang[i] = Vector3::zeros();
+                s_lin[i] = z;
             }
         }
-        data.rot[i] = rot;
-        data.origin[i] = o;
-        data.axis[i] = z;
-        data.com[i] = o + rot * body.com;
-        data.inertia[i] = rot * body.inertia * rot.transpose();
+        rots[i] = rot;
+        origins[i] = o;
+        axes[i] = z;
+        coms[i] = o + rot * body.com;
+        inertias[i] = world_inertia(&rot, &body.inertia);
     }
-    let n = model.dof();
     data.p = o + rot * model.tip_translation();
     data.tip_rot = mul_rot(&rot, model.tip_rotation());
     data.origin[n] = data.p;
@@ -269,57 +359,68 @@ pub fn task_kinematics(
 ) {
     forward_kinematics(model, data, q);
     let n = model.dof();
+    let joints = &model.joints()[..n];
+    let qd = &qd.as_slice()[..n];
+    let (origins, axes) = (&data.origin[..=n], &data.axis[..n]);
+    let (omega, origin_vel) = (&mut data.omega[..n], &mut data.origin_vel[..=n]);
     let (mut w, mut v, mut o_prev) = (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
-    for (i, joint) in model.joints().iter().enumerate() {
-        let o = data.origin[i];
-        let z = data.axis[i];
+    for i in 0..n {
+        let o = origins[i];
+        let z = axes[i];
         v += w.cross(&(o - o_prev));
-        match joint.kind {
+        match joints[i].kind {
             JointKind::Revolute => w += z * qd[i],
             JointKind::Prismatic => v += z * qd[i],
         }
-        data.omega[i] = w;
-        data.origin_vel[i] = v;
+        omega[i] = w;
+        origin_vel[i] = v;
         o_prev = o;
     }
     let p = data.p;
     let pd = v + w.cross(&(p - o_prev));
-    data.origin_vel[n] = pd;
+    origin_vel[n] = pd;
     data.pdot = pd;
     data.tip_omega = w;
+    // Column j of the 6-row Jacobians is contiguous (linear x, y, z, angular x, y, z).
+    let j6 = &mut data.jac6.as_mut_slice()[..6 * n];
+    let j6d = &mut data.jac6_dot.as_mut_slice()[..6 * n];
     let mut w_parent = Vector3::zeros();
-    for (j, joint) in model.joints().iter().enumerate() {
-        let z = data.axis[j];
+    for j in 0..n {
+        let z = axes[j];
         let zd = w_parent.cross(&z);
-        let (lin, ang, lin_d, ang_d) = match joint.kind {
+        let (lin, ang, lin_d, ang_d) = match joints[j].kind {
             JointKind::Revolute => {
-                let r = p - data.origin[j];
-                let rd = pd - data.origin_vel[j];
+                let r = p - origins[j];
+                let rd = pd - origin_vel[j];
                 (z.cross(&r), z, zd.cross(&r) + z.cross(&rd), zd)
             }
             JointKind::Prismatic => (z, Vector3::zeros(), zd, Vector3::zeros()),
         };
-        for k in 0..3 {
-            data.jac6[(k, j)] = lin[k];
-            data.jac6[(3 + k, j)] = ang[k];
-            data.jac6_dot[(k, j)] = lin_d[k];
-            data.jac6_dot[(3 + k, j)] = ang_d[k];
-        }
-        w_parent = data.omega[j];
+        let (c, cd) = (&mut j6[6 * j..6 * j + 6], &mut j6d[6 * j..6 * j + 6]);
+        c[..3].copy_from_slice(lin.as_slice());
+        c[3..].copy_from_slice(ang.as_slice());
+        cd[..3].copy_from_slice(lin_d.as_slice());
+        cd[3..].copy_from_slice(ang_d.as_slice());
+        w_parent = omega[j];
     }
+    // The task rows, and J q̇, J̇ q̇ summed over j in order.
     let rows = model.task_space().rows();
-    for (r, &row) in rows.iter().enumerate() {
-        let (mut x, mut xd) = (0.0, 0.0);
-        for j in 0..n {
-            let (a, b) = (data.jac6[(row, j)], data.jac6_dot[(row, j)]);
-            data.jac[(r, j)] = a;
-            data.jac_dot[(r, j)] = b;
-            x += a * qd[j];
-            xd += b * qd[j];
+    let m = rows.len();
+    let (jac, jac_dot) = (data.jac.as_mut_slice(), data.jac_dot.as_mut_slice());
+    let (mut x, mut xd) = ([0.0; 6], [0.0; 6]);
+    for j in 0..n {
+        let (c, cd) = (&j6[6 * j..6 * j + 6], &j6d[6 * j..6 * j + 6]);
+        let (t, td) = (&mut jac[m * j..m * j + m], &mut jac_dot[m * j..m * j + m]);
+        for (r, &row) in rows.iter().enumerate() {
+            let (a, b) = (c[row], cd[row]);
+            t[r] = a;
+            td[r] = b;
+            x[r] += a * qd[j];
+            xd[r] += b * qd[j];
         }
-        data.xdot[r] = x;
-        data.jdot_qdot[r] = xd;
     }
+    data.xdot.as_mut_slice()[..m].copy_from_slice(&x[..m]);
+    data.jdot_qdot.as_mut_slice()[..m].copy_from_slice(&xd[..m]);
 }
 
 /// Recursive Newton–Euler inverse dynamics: τ = M(q) q̈ + h(q, q̇), gravity included, stored
@@ -337,7 +438,8 @@ pub fn rnea<'d>(
 }
 
 /// The two passes of [`rnea`] on the positions already in `data`; `qdd = None` is q̈ = 0 (the
-/// same arithmetic as a zero vector, so results are bit-identical). Writes `data.tau`.
+/// z q̈ terms, exact zeros, are skipped, so results equal those with a zero vector). Writes
+/// `data.tau`.
 ///
 /// Forward: angular velocity ω_i and acceleration α_i of each body and the linear acceleration
 /// of its origin, with gravity entering as an upward acceleration of the base. Backward: the
@@ -350,46 +452,60 @@ fn rnea_passes(
     qdd: Option<&DVector<f64>>,
 ) {
     let n = model.dof();
+    let (joints, bodies) = (&model.joints()[..n], &model.bodies()[..n]);
+    let qd = &qd.as_slice()[..n];
+    let qdd = qdd.map(|v| &v.as_slice()[..n]);
+    let (origins, axes, coms) = (&data.origin[..=n], &data.axis[..n], &data.com[..n]);
+    let (rn_omega, alpha) = (&mut data.rn_omega[..n], &mut data.alpha[..n]);
+    let acc_com = &mut data.acc_com[..n];
     let (mut w, mut al, mut a) = (Vector3::zeros(), Vector3::zeros(), -model.gravity());
     let mut o_prev = Vector3::zeros();
-    for (i, joint) in model.joints().iter().enumerate() {
-        let o = data.origin[i];
-        let z = data.axis[i];
+    for i in 0..n {
+        let o = origins[i];
+        let z = axes[i];
         let r = o - o_prev;
         a += al.cross(&r) + w.cross(&w.cross(&r));
-        let qdd_i = qdd.map_or(0.0, |v| v[i]);
         let zqd = z * qd[i];
-        match joint.kind {
-            JointKind::Revolute => {
-                al += z * qdd_i + w.cross(&zqd);
+        // With q̈ = 0 the z q̈_i terms are exact zeros and skipped.
+        match (joints[i].kind, qdd) {
+            (JointKind::Revolute, Some(qdd)) => {
+                al += z * qdd[i] + w.cross(&zqd);
                 w += zqd;
             }
-            JointKind::Prismatic => {
-                a += z * qdd_i + w.cross(&zqd) * 2.0;
+            (JointKind::Revolute, None) => {
+                al += w.cross(&zqd);
+                w += zqd;
+            }
+            (JointKind::Prismatic, Some(qdd)) => {
+                a += z * qdd[i] + w.cross(&zqd) * 2.0;
+            }
+            (JointKind::Prismatic, None) => {
+                a += w.cross(&zqd) * 2.0;
             }
         }
-        let rc = data.com[i] - o;
-        data.rn_omega[i] = w;
-        data.alpha[i] = al;
-        data.acc_com[i] = a + al.cross(&rc) + w.cross(&w.cross(&rc));
+        let rc = coms[i] - o;
+        rn_omega[i] = w;
+        alpha[i] = al;
+        acc_com[i] = a + al.cross(&rc) + w.cross(&w.cross(&rc));
         o_prev = o;
     }
+    let inertias = &data.inertia[..n];
+    let tau = &mut data.tau.as_mut_slice()[..n];
     let (mut f, mut nm) = (Vector3::zeros(), Vector3::zeros());
     for i in (0..n).rev() {
-        let body = &model.bodies()[i];
-        let o = data.origin[i];
-        let f_in = data.acc_com[i] * body.mass;
-        let iw = &data.inertia[i];
-        let w = data.rn_omega[i];
+        let o = origins[i];
+        let f_in = acc_com[i] * bodies[i].mass;
+        let iw = &inertias[i];
+        let w = rn_omega[i];
         // Moment of the outboard force about o_i, then this body's own terms.
         if i + 1 < n {
-            nm += (data.origin[i + 1] - o).cross(&f);
+            nm += (origins[i + 1] - o).cross(&f);
         }
-        nm += iw * data.alpha[i] + w.cross(&(iw * w)) + (data.com[i] - o).cross(&f_in);
+        nm += iw * alpha[i] + w.cross(&(iw * w)) + (coms[i] - o).cross(&f_in);
         f += f_in;
-        data.tau[i] = match model.joints()[i].kind {
-            JointKind::Revolute => data.axis[i].dot(&nm),
-            JointKind::Prismatic => data.axis[i].dot(&f),
+        tau[i] = match joints[i].kind {
+            JointKind::Revolute => axes[i].dot(&nm),
+            JointKind::Prismatic => axes[i].dot(&f),
         };
     }
 }
@@ -433,26 +549,40 @@ pub fn crba<'d>(model: &RobotModel, data: &'d mut RobotData, q: &DVector<f64>) -
 /// axis S_i = (ω; v) it gives the force (Ī ω + h × v; m v − h × ω), and
 /// M_ji = S_j · (that force) for j ≤ i.
 pub fn crba_from_kinematics<'d>(model: &RobotModel, data: &'d mut RobotData) -> &'d DMatrix<f64> {
-    let n = model.dof();
+    with_small_dof!(model.dof(), |n| crba_body(model, data, n));
+    &data.m
+}
+
+/// [`crba_from_kinematics`] for n joints.
+#[inline(always)]
+fn crba_body(model: &RobotModel, data: &mut RobotData, n: usize) {
+    let bodies = &model.bodies()[..n];
+    let (coms, inertias) = (&data.com[..n], &data.inertia[..n]);
+    let (s_ang, s_lin) = (&data.s_ang[..n], &data.s_lin[..n]);
+    // Column-major: column i holds M_ji for j = 0..n, contiguous.
+    let m = &mut data.m.as_mut_slice()[..n * n];
     let (mut ic, mut hc, mut mc) = (Matrix3::zeros(), Vector3::zeros(), 0.0);
     for i in (0..n).rev() {
-        let body = &model.bodies()[i];
-        let c = data.com[i];
-        let mass = body.mass;
-        ic += data.inertia[i]
+        let c = coms[i];
+        let mass = bodies[i].mass;
+        ic += inertias[i]
             + (Matrix3::from_diagonal_element(c.norm_squared()) - c * c.transpose()) * mass;
         hc += c * mass;
         mc += mass;
-        let (w, v) = (data.s_ang[i], data.s_lin[i]);
+        let (w, v) = (s_ang[i], s_lin[i]);
         let fn_ = ic * w + hc.cross(&v);
         let ff = v * mc - hc.cross(&w);
-        for j in 0..=i {
-            let x = data.s_ang[j].dot(&fn_) + data.s_lin[j].dot(&ff);
-            data.m[(i, j)] = x;
-            data.m[(j, i)] = x;
+        let col = &mut m[i * n..i * n + i + 1];
+        for ((x, sa), sl) in col.iter_mut().zip(&s_ang[..=i]).zip(&s_lin[..=i]) {
+            *x = sa.dot(&fn_) + sl.dot(&ff);
         }
     }
-    &data.m
+    // The strict lower triangle from the upper one (M_ij = M_ji).
+    for j in 0..n {
+        for i in j + 1..n {
+            m[j * n + i] = m[i * n + j];
+        }
+    }
 }
 
 /// Forward dynamics q̈ = M(q)⁻¹ (τ − h(q, q̇)), stored in `data.qdd` (also leaves M, its
@@ -534,14 +664,25 @@ pub fn task_pinv(model: &RobotModel, data: &mut RobotData) -> Result<(), Dynamic
             manipulability: 0.0,
         });
     }
-    for a in 0..m {
-        for b in 0..=a {
-            let mut s = 0.0;
-            for j in 0..n {
-                s += data.jac[(a, j)] * data.jac[(b, j)];
+    with_task_dim!(m, |m| task_pinv_body(data, n, m))
+}
+
+/// [`task_pinv`] for n joints and m ≤ n task rows.
+#[inline(always)]
+fn task_pinv_body(data: &mut RobotData, n: usize, m: usize) -> Result<(), DynamicsError> {
+    // The lower triangle of J Jᵀ, each entry summed over j in order (the factorisation reads
+    // only the lower triangle and zeroes the upper one).
+    {
+        let jac = &data.jac.as_slice()[..m * n];
+        let jjt = &mut data.jjt_chol.as_mut_slice()[..m * m];
+        jjt.fill(0.0);
+        for col in jac.chunks_exact(m) {
+            for b in 0..m {
+                let cb = col[b];
+                for (x, ca) in jjt[b * m + b..b * m + m].iter_mut().zip(&col[b..]) {
+                    *x += ca * cb;
+                }
             }
-            data.jjt_chol[(a, b)] = s;
-            data.jjt_chol[(b, a)] = s;
         }
     }
     if m > 1 && !linalg::cholesky_mut(&mut data.jjt_chol) {
@@ -558,16 +699,23 @@ pub fn task_pinv(model: &RobotModel, data: &mut RobotData) -> Result<(), Dynamic
         }
         data.jjt_chol[(0, 0)] = x.sqrt();
     }
-    // K = (J Jᵀ)⁻¹ column by column, then J⁺ = Jᵀ K.
-    for c in 0..m {
-        data.kcol.fill(0.0);
-        data.kcol[c] = 1.0;
-        solve_lower_upper(&data.jjt_chol, &mut data.kcol, m);
-        for a in 0..m {
-            data.k[(a, c)] = data.kcol[a];
+    // K = (J Jᵀ)⁻¹ column by column (L Lᵀ k_c = e_c), then J⁺ = Jᵀ K.
+    {
+        let l = &data.jjt_chol.as_slice()[..m * m];
+        let k = &mut data.k.as_mut_slice()[..m * m];
+        for (c, kc) in k.chunks_exact_mut(m).enumerate() {
+            kc.fill(0.0);
+            kc[c] = 1.0;
+            solve_lower_upper(l, kc);
         }
     }
-    data.jac_pinv.gemm_tr(1.0, &data.jac, &data.k, 0.0);
+    tr_mul(
+        data.jac.as_slice(),
+        data.k.as_slice(),
+        data.jac_pinv.as_mut_slice(),
+        (m, n),
+        false,
+    );
     let mut det = 1.0;
     for a in 0..m {
         det *= data.jjt_chol[(a, a)];
@@ -576,69 +724,81 @@ pub fn task_pinv(model: &RobotModel, data: &mut RobotData) -> Result<(), Dynamic
     Ok(())
 }
 
-/// Solves L Lᵀ x = b for the leading `m` entries of `b` with the m × m factor `l`.
-fn solve_lower_upper(l: &DMatrix<f64>, b: &mut DVector<f64>, m: usize) {
+/// Solves L Lᵀ x = b in place for the m × m factor `l` (column-major, m = `b.len()`).
+#[inline(always)]
+fn solve_lower_upper(l: &[f64], b: &mut [f64]) {
+    let m = b.len();
     for k in 0..m {
-        let yk = b[k] / l[(k, k)];
+        let col = &l[k * m..k * m + m];
+        let yk = b[k] / col[k];
         b[k] = yk;
-        for i in k + 1..m {
-            b[i] -= l[(i, k)] * yk;
+        for (bi, lik) in b[k + 1..].iter_mut().zip(&col[k + 1..]) {
+            *bi -= lik * yk;
         }
     }
     for i in (0..m).rev() {
+        let col = &l[i * m..i * m + m];
         let mut s = b[i];
-        for k in i + 1..m {
-            s -= l[(k, i)] * b[k];
+        for (lki, bk) in col[i + 1..].iter().zip(&b[i + 1..]) {
+            s -= lki * bk;
         }
-        b[i] = s / l[(i, i)];
+        b[i] = s / col[i];
     }
 }
 
-/// Column j of ∂J₆/∂q_i and of its time derivative, as 6-vectors (linear; angular).
+/// `out ← aᵀ b` (or `out ← aᵀ b + out` with `accumulate`) for `a` m × n and `b` m × m, all
+/// column-major (`out` n × m): every entry is its m products summed in order from zero, then
+/// added to the old entry, as nalgebra's `gemm_tr` does for m < 8.
+#[inline(always)]
+fn tr_mul(a: &[f64], b: &[f64], out: &mut [f64], (m, n): (usize, usize), accumulate: bool) {
+    debug_assert!(m < 8);
+    let (a, b, out) = (&a[..m * n], &b[..m * m], &mut out[..n * m]);
+    for (bc, oc) in b.chunks_exact(m).zip(out.chunks_exact_mut(n)) {
+        for (aj, o) in a.chunks_exact(m).zip(oc) {
+            let mut s = 0.0;
+            for (x, y) in aj.iter().zip(bc) {
+                s += x * y;
+            }
+            *o = if accumulate { s + *o } else { s };
+        }
+    }
+}
+
+/// Column j of ∂J₆/∂q_i and of its time derivative, as 6-vectors (linear; angular), from the
+/// columns i and j of J₆ and J̇₆ (`ci`, `cj`, `cid`, `cjd`; linear then angular). Only the
+/// linear halves are computed unless `angular` (they are all a position task uses).
 ///
 /// For i ≤ j and joint i revolute both z_j and p − o_j turn with joint i: the column turns,
 /// ∂J_j/∂q_i = z_i × J_j (each half). For i > j only p moves, by J_i's linear part:
 /// ∂J_j/∂q_i = (J_j,ang × J_i,lin; 0). A prismatic joint i ≤ j changes nothing.
-#[inline]
+#[inline(always)]
 fn jacobian_derivative(
-    model: &RobotModel,
-    data: &RobotData,
-    i: usize,
-    j: usize,
+    i_le_j: bool,
+    i_revolute: bool,
+    angular: bool,
+    (ci, cid): (&[f64; 6], &[f64; 6]),
+    (cj, cjd): (&[f64; 6], &[f64; 6]),
 ) -> ([f64; 6], [f64; 6]) {
-    let c = |m: &DMatrix<f64>, col: usize, off: usize| {
-        Vector3::new(m[(off, col)], m[(off + 1, col)], m[(off + 2, col)])
-    };
-    let (j6, j6d) = (&data.jac6, &data.jac6_dot);
+    let v = |c: &[f64; 6], off: usize| Vector3::new(c[off], c[off + 1], c[off + 2]);
     let (mut h, mut hd) = ([0.0; 6], [0.0; 6]);
-    let mut put = |a: Vector3<f64>, b: Vector3<f64>, ad: Vector3<f64>, bd: Vector3<f64>| {
-        for k in 0..3 {
-            h[k] = a[k];
-            h[3 + k] = b[k];
-            hd[k] = ad[k];
-            hd[3 + k] = bd[k];
-        }
+    let mut put = |off: usize, a: Vector3<f64>, ad: Vector3<f64>| {
+        h[off..off + 3].copy_from_slice(a.as_slice());
+        hd[off..off + 3].copy_from_slice(ad.as_slice());
     };
-    if i <= j {
-        if model.joints()[i].kind == JointKind::Revolute {
-            let (zi, zdi) = (c(j6, i, 3), c(j6d, i, 3));
-            let (jl, ja, jld, jad) = (c(j6, j, 0), c(j6, j, 3), c(j6d, j, 0), c(j6d, j, 3));
-            put(
-                zi.cross(&jl),
-                zi.cross(&ja),
-                zdi.cross(&jl) + zi.cross(&jld),
-                zdi.cross(&ja) + zi.cross(&jad),
-            );
+    if i_le_j {
+        if i_revolute {
+            let (zi, zdi) = (v(ci, 3), v(cid, 3));
+            let (jl, jld) = (v(cj, 0), v(cjd, 0));
+            put(0, zi.cross(&jl), zdi.cross(&jl) + zi.cross(&jld));
+            if angular {
+                let (ja, jad) = (v(cj, 3), v(cjd, 3));
+                put(3, zi.cross(&ja), zdi.cross(&ja) + zi.cross(&jad));
+            }
         }
     } else {
-        let (ja, jad) = (c(j6, j, 3), c(j6d, j, 3));
-        let (il, ild) = (c(j6, i, 0), c(j6d, i, 0));
-        put(
-            ja.cross(&il),
-            Vector3::zeros(),
-            jad.cross(&il) + ja.cross(&ild),
-            Vector3::zeros(),
-        );
+        let (ja, jad) = (v(cj, 3), v(cjd, 3));
+        let (il, ild) = (v(ci, 0), v(cid, 0));
+        put(0, ja.cross(&il), jad.cross(&il) + ja.cross(&ild));
     }
     (h, hd)
 }
@@ -665,50 +825,131 @@ pub fn manipulability(
             manipulability: 0.0,
         });
     }
-    // K̇ = −K (J̇Jᵀ + JJ̇ᵀ) K; (J⁺)˙ helper: J̇ᵀK + JᵀK̇.
-    for a in 0..m {
-        for b in 0..m {
-            let mut s = 0.0;
-            for j in 0..n {
-                s += data.jac_dot[(a, j)] * data.jac[(b, j)]
-                    + data.jac[(a, j)] * data.jac_dot[(b, j)];
-            }
-            data.a_dot[(a, b)] = s;
-        }
-    }
-    for a in 0..m {
-        for b in 0..m {
-            let mut s = 0.0;
-            for c in 0..m {
-                for d in 0..m {
-                    s += data.k[(a, c)] * data.a_dot[(c, d)] * data.k[(d, b)];
+    with_task_dim!(m, |m| manipulability_body(model, data, qd, n, m));
+    Ok(w)
+}
+
+/// The gradient part of [`manipulability`] (after [`task_pinv`]), for n joints and m task rows.
+#[inline(always)]
+fn manipulability_body(
+    model: &RobotModel,
+    data: &mut RobotData,
+    qd: &DVector<f64>,
+    n: usize,
+    m: usize,
+) {
+    let w = data.manipulability;
+    // Ȧ = J̇Jᵀ + JJ̇ᵀ, each entry summed over j in order.
+    {
+        let (jac, jd) = (
+            &data.jac.as_slice()[..m * n],
+            &data.jac_dot.as_slice()[..m * n],
+        );
+        let a_dot = &mut data.a_dot.as_mut_slice()[..m * m];
+        a_dot.fill(0.0);
+        for (c, cd) in jac.chunks_exact(m).zip(jd.chunks_exact(m)) {
+            for b in 0..m {
+                let (cb, cdb) = (c[b], cd[b]);
+                for ((x, ca), cda) in a_dot[b * m..b * m + m].iter_mut().zip(c).zip(cd) {
+                    *x += cda * cb + ca * cdb;
                 }
             }
-            data.k_dot[(a, b)] = -s;
         }
     }
-    data.jk_dot.gemm_tr(1.0, &data.jac_dot, &data.k, 0.0);
-    data.jk_dot.gemm_tr(1.0, &data.jac, &data.k_dot, 1.0);
-    let rows = model.task_space().rows();
-    for i in 0..n {
-        let (mut g, mut gd) = (0.0, 0.0);
-        for j in 0..n {
-            let (h, hd) = jacobian_derivative(model, data, i, j);
-            for (r, &row) in rows.iter().enumerate() {
-                g += h[row] * data.jac_pinv[(j, r)];
-                gd += hd[row] * data.jac_pinv[(j, r)] + h[row] * data.jk_dot[(j, r)];
+    // K̇ = −K Ȧ K: for each (a, b) the terms (K_ac Ȧ_cd) K_db are summed over c, then d, in that
+    // order (as the quadruple loop it replaces), the product K_ac Ȧ_cd formed once for every b.
+    {
+        let k = &data.k.as_slice()[..m * m];
+        let a_dot = &data.a_dot.as_slice()[..m * m];
+        // Row d of K, contiguous: kt[d * m + b] = K_db.
+        let mut kt = [0.0; 36];
+        for d in 0..m {
+            for b in 0..m {
+                kt[d * m + b] = k[b * m + d];
             }
         }
-        data.manip_grad[i] = w * g;
+        let k_dot = &mut data.k_dot.as_mut_slice()[..m * m];
+        for a in 0..m {
+            let mut s = [0.0; 6];
+            for c in 0..m {
+                let kac = k[c * m + a];
+                for d in 0..m {
+                    let p = kac * a_dot[d * m + c];
+                    for (sb, kdb) in s[..m].iter_mut().zip(&kt[d * m..d * m + m]) {
+                        *sb += p * kdb;
+                    }
+                }
+            }
+            for b in 0..m {
+                k_dot[b * m + a] = -s[b];
+            }
+        }
+    }
+    // J̇ᵀK + JᵀK̇.
+    tr_mul(
+        data.jac_dot.as_slice(),
+        data.k.as_slice(),
+        data.jk_dot.as_mut_slice(),
+        (m, n),
+        false,
+    );
+    tr_mul(
+        data.jac.as_slice(),
+        data.k_dot.as_slice(),
+        data.jk_dot.as_mut_slice(),
+        (m, n),
+        true,
+    );
+    let rows = &model.task_space().rows()[..m];
+    let angular = m > 3;
+    let joints = &model.joints()[..n];
+    let (j6, j6d) = (
+        &data.jac6.as_slice()[..6 * n],
+        &data.jac6_dot.as_slice()[..6 * n],
+    );
+    let col = |s: &'_ [f64], j: usize| -> [f64; 6] {
+        let mut c = [0.0; 6];
+        c.copy_from_slice(&s[6 * j..6 * j + 6]);
+        c
+    };
+    let (pinv, jk_dot) = (
+        &data.jac_pinv.as_slice()[..n * m],
+        &data.jk_dot.as_slice()[..n * m],
+    );
+    // Row j of J⁺ and of J̇ᵀK + JᵀK̇ side by side, contiguous: pj_rows[j][r] = (J⁺_jr, ·_jr).
+    let pj_rows = &mut data.pinv_rows[..n];
+    for (j, row) in pj_rows.iter_mut().enumerate() {
+        for r in 0..m {
+            row[r] = (pinv[r * n + j], jk_dot[r * n + j]);
+        }
+    }
+    let (grad, grad_dot) = (
+        &mut data.manip_grad.as_mut_slice()[..n],
+        &mut data.manip_grad_dot.as_mut_slice()[..n],
+    );
+    let scratch = &mut data.scratch.as_mut_slice()[..n];
+    for i in 0..n {
+        let (ci, cid) = (col(j6, i), col(j6d, i));
+        let i_revolute = joints[i].kind == JointKind::Revolute;
+        let (mut g, mut gd) = (0.0, 0.0);
+        for j in 0..n {
+            let (cj, cjd) = (col(j6, j), col(j6d, j));
+            let (h, hd) =
+                jacobian_derivative(i <= j, i_revolute, angular, (&ci, &cid), (&cj, &cjd));
+            for (&row, &(pj, kj)) in rows.iter().zip(&pj_rows[j]) {
+                g += h[row] * pj;
+                gd += hd[row] * pj + h[row] * kj;
+            }
+        }
+        grad[i] = w * g;
         // Stash g; ẇ is known only after the full gradient.
-        data.manip_grad_dot[i] = g;
-        data.scratch[i] = w * gd;
+        grad_dot[i] = g;
+        scratch[i] = w * gd;
     }
     let wdot = data.manip_grad.dot(qd);
     for i in 0..n {
         data.manip_grad_dot[i] = wdot * data.manip_grad_dot[i] + data.scratch[i];
     }
-    Ok(w)
 }
 
 /// The rotation vector θ·u of a rotation matrix (its matrix logarithm), |θ| ≤ π.

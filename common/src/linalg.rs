@@ -220,26 +220,34 @@ impl Mat {
     pub fn set_product(&mut self, a: &Mat, b: &Mat) {
         debug_assert_eq!(a.cols, b.rows);
         self.reshape_zeroed(a.rows, b.cols);
+        let cols = b.cols;
         for i in 0..a.rows {
-            for k in 0..a.cols {
-                let aik = a[(i, k)];
+            let row = &mut self.data[i * self.cap_cols..i * self.cap_cols + cols];
+            for (k, &aik) in a.row(i).iter().enumerate() {
                 if aik != 0.0 {
-                    for j in 0..b.cols {
-                        self[(i, j)] += aik * b[(k, j)];
+                    for (x, bkj) in row.iter_mut().zip(b.row(k)) {
+                        *x += aik * bkj;
                     }
                 }
             }
         }
     }
 
+    /// Row `i` of the logical matrix (`cols` entries, contiguous).
+    #[inline]
+    fn row(&self, i: usize) -> &[f64] {
+        &self.data[i * self.cap_cols..i * self.cap_cols + self.cols]
+    }
+
     /// y ← self · x for the first `cols` entries of `x` (y gets `rows` entries).
     pub fn mul_vec(&self, x: &[f64], y: &mut [f64]) {
-        for i in 0..self.rows {
+        let x = &x[..self.cols];
+        for (i, yi) in y[..self.rows].iter_mut().enumerate() {
             let mut s = 0.0;
-            for j in 0..self.cols {
-                s += self[(i, j)] * x[j];
+            for (a, xj) in self.row(i).iter().zip(x) {
+                s += a * xj;
             }
-            y[i] = s;
+            *yi = s;
         }
     }
 }
@@ -273,51 +281,81 @@ pub const RANK_TOL: f64 = 1e-9;
 /// Workspace of [`pinv_mut`]: one-sided Jacobi SVD buffers for matrices up to `cap × cap`.
 #[derive(Debug, Clone)]
 pub struct SvdWorkspace {
-    work: Mat,
-    v: Mat,
+    cap: usize,
+    /// W, column-major (column j at `j * rows`).
+    work: Vec<f64>,
+    /// V, column-major (column j at `j * cols`).
+    v: Vec<f64>,
 }
 
 impl SvdWorkspace {
     /// Buffers for matrices with at most `cap` rows and `cap` columns.
     pub fn new(cap: usize) -> Self {
         Self {
-            work: Mat::with_capacity(cap, cap),
-            v: Mat::with_capacity(cap, cap),
+            cap,
+            work: vec![0.0; cap * cap],
+            v: vec![0.0; cap * cap],
         }
     }
+}
+
+/// Two distinct columns `p < q` of the column-major `data` (columns of `len` entries).
+#[inline(always)]
+fn column_pair(data: &mut [f64], len: usize, p: usize, q: usize) -> (&mut [f64], &mut [f64]) {
+    let (left, right) = data.split_at_mut(q * len);
+    (&mut left[p * len..p * len + len], &mut right[..len])
 }
 
 /// Moore–Penrose pseudo-inverse `out ← a⁺` by a one-sided (Hestenes) Jacobi SVD, keeping the
 /// singular values above `tol` (absolute, see [`RANK_TOL`]). Returns the numerical rank.
 /// Allocates nothing.
+///
+/// W and V are kept by columns (contiguous), so the rotations run over contiguous memory; every
+/// entry sees the same operations in the same order as on the row-major [`Mat`].
 pub fn pinv_mut(a: &Mat, tol: f64, ws: &mut SvdWorkspace, out: &mut Mat) -> usize {
     let (m, n) = (a.rows(), a.cols());
+    assert!(
+        m <= ws.cap && n <= ws.cap,
+        "SvdWorkspace capacity {0}x{0} exceeded by {m}x{n}",
+        ws.cap
+    );
     // Columns of `w` are orthogonalised by plane rotations accumulated in `v`: A V = W, with
     // W's columns mutually orthogonal, so A = Σ_j w_j v_jᵀ and A⁺ = Σ_j v_j w_jᵀ / |w_j|².
-    let w = &mut ws.work;
-    let v = &mut ws.v;
-    w.reshape_zeroed(m, n);
+    let w = &mut ws.work[..m * n];
+    let v = &mut ws.v[..n * n];
+    let mut frob2 = 0.0;
     for i in 0..m {
         for j in 0..n {
-            w[(i, j)] = a[(i, j)];
+            let x = a[(i, j)];
+            w[j * m + i] = x;
+            frob2 += x * x;
         }
     }
-    v.reshape_zeroed(n, n);
+    // A column whose squared norm is at most this is zero to rounding (|w_j| ≤ 16 ε |A|_F): it
+    // takes part in no rotation. Rotating such columns against each other (or against the
+    // others) only shuffles rounding noise and never meets the relative test below, so without
+    // this a rank-deficient A ran all 60 sweeps.
+    let negligible = frob2 * (16.0 * f64::EPSILON) * (16.0 * f64::EPSILON);
+    v.fill(0.0);
     for j in 0..n {
-        v[(j, j)] = 1.0;
+        v[j * n + j] = 1.0;
     }
     for _sweep in 0..60 {
         let mut rotated = false;
         for p in 0..n {
             for q in (p + 1)..n {
+                let (wp, wq) = column_pair(w, m, p, q);
                 let (mut alpha, mut beta, mut gamma) = (0.0, 0.0, 0.0);
-                for i in 0..m {
-                    let (x, y) = (w[(i, p)], w[(i, q)]);
+                for (x, y) in wp.iter().zip(wq.iter()) {
                     alpha += x * x;
                     beta += y * y;
                     gamma += x * y;
                 }
-                if gamma == 0.0 || gamma.abs() <= 1e-15 * (alpha * beta).sqrt() {
+                if gamma == 0.0
+                    || alpha <= negligible
+                    || beta <= negligible
+                    || gamma.abs() <= 1e-15 * (alpha * beta).sqrt()
+                {
                     continue;
                 }
                 rotated = true;
@@ -325,15 +363,16 @@ pub fn pinv_mut(a: &Mat, tol: f64, ws: &mut SvdWorkspace, out: &mut Mat) -> usiz
                 let t = zeta.signum() / (zeta.abs() + (1.0 + zeta * zeta).sqrt());
                 let c = 1.0 / (1.0 + t * t).sqrt();
                 let s = c * t;
-                for i in 0..m {
-                    let (x, y) = (w[(i, p)], w[(i, q)]);
-                    w[(i, p)] = c * x - s * y;
-                    w[(i, q)] = s * x + c * y;
+                for (xp, yq) in wp.iter_mut().zip(wq.iter_mut()) {
+                    let (x, y) = (*xp, *yq);
+                    *xp = c * x - s * y;
+                    *yq = s * x + c * y;
                 }
-                for i in 0..n {
-                    let (x, y) = (v[(i, p)], v[(i, q)]);
-                    v[(i, p)] = c * x - s * y;
-                    v[(i, q)] = s * x + c * y;
+                let (vp, vq) = column_pair(v, n, p, q);
+                for (xp, yq) in vp.iter_mut().zip(vq.iter_mut()) {
+                    let (x, y) = (*xp, *yq);
+                    *xp = c * x - s * y;
+                    *yq = s * x + c * y;
                 }
             }
         }
@@ -342,21 +381,24 @@ pub fn pinv_mut(a: &Mat, tol: f64, ws: &mut SvdWorkspace, out: &mut Mat) -> usiz
         }
     }
     out.reshape_zeroed(n, m);
+    let stride = out.cap_cols;
     let mut rank = 0;
     for j in 0..n {
+        let wj = &w[j * m..j * m + m];
         let mut s2 = 0.0;
-        for i in 0..m {
-            s2 += w[(i, j)] * w[(i, j)];
+        for x in wj {
+            s2 += x * x;
         }
         if s2.sqrt() <= tol {
             continue;
         }
         rank += 1;
         for r in 0..n {
-            let vr = v[(r, j)] / s2;
+            let vr = v[j * n + r] / s2;
             if vr != 0.0 {
-                for c in 0..m {
-                    out[(r, c)] += vr * w[(c, j)];
+                let row = &mut out.data[r * stride..r * stride + m];
+                for (o, x) in row.iter_mut().zip(wj) {
+                    *o += vr * x;
                 }
             }
         }
@@ -426,12 +468,16 @@ pub fn solve_lse(
     debug_assert_eq!(e.cols(), nx);
     let rank_c = pinv_mut(c, tol, &mut ws.svd, &mut ws.c_pinv);
     ws.c_pinv.mul_vec(d, &mut ws.x0);
-    // Z = I − C⁺C
-    ws.z.set_product(&ws.c_pinv, c);
-    for i in 0..nx {
-        for j in 0..nx {
-            let id = if i == j { 1.0 } else { 0.0 };
-            ws.z[(i, j)] = if rank_c == nx { 0.0 } else { id - ws.z[(i, j)] };
+    // Z = I − C⁺C, exactly zero when C has full column rank (then C⁺C is not formed).
+    if rank_c == nx {
+        ws.z.reshape_zeroed(nx, nx);
+    } else {
+        ws.z.set_product(&ws.c_pinv, c);
+        for i in 0..nx {
+            for j in 0..nx {
+                let id = if i == j { 1.0 } else { 0.0 };
+                ws.z[(i, j)] = id - ws.z[(i, j)];
+            }
         }
     }
     let rank_ez = if rank_c == nx {
@@ -552,6 +598,110 @@ mod tests {
             }
             let mut bad = -DMatrix::<f64>::identity(n, n);
             assert!(!cholesky_mut(&mut bad), "n = {n}");
+        }
+    }
+
+    /// The SVD before columns of rounding size were left out of the rotations: every pair is
+    /// rotated until the relative test holds, or for 60 sweeps.
+    fn pinv_reference(a: &DMatrix<f64>, tol: f64) -> (DMatrix<f64>, usize) {
+        let (m, n) = a.shape();
+        let mut w = a.clone();
+        let mut v = DMatrix::<f64>::identity(n, n);
+        for _sweep in 0..60 {
+            let mut rotated = false;
+            for p in 0..n {
+                for q in (p + 1)..n {
+                    let (mut alpha, mut beta, mut gamma) = (0.0, 0.0, 0.0);
+                    for i in 0..m {
+                        let (x, y) = (w[(i, p)], w[(i, q)]);
+                        alpha += x * x;
+                        beta += y * y;
+                        gamma += x * y;
+                    }
+                    if gamma == 0.0 || gamma.abs() <= 1e-15 * (alpha * beta).sqrt() {
+                        continue;
+                    }
+                    rotated = true;
+                    let zeta = (beta - alpha) / (2.0 * gamma);
+                    let t = zeta.signum() / (zeta.abs() + (1.0 + zeta * zeta).sqrt());
+                    let c = 1.0 / (1.0 + t * t).sqrt();
+                    let s = c * t;
+                    for i in 0..m {
+                        let (x, y) = (w[(i, p)], w[(i, q)]);
+                        w[(i, p)] = c * x - s * y;
+                        w[(i, q)] = s * x + c * y;
+                    }
+                    for i in 0..n {
+                        let (x, y) = (v[(i, p)], v[(i, q)]);
+                        v[(i, p)] = c * x - s * y;
+                        v[(i, q)] = s * x + c * y;
+                    }
+                }
+            }
+            if !rotated {
+                break;
+            }
+        }
+        let mut out = DMatrix::zeros(n, m);
+        let mut rank = 0;
+        for j in 0..n {
+            let mut s2 = 0.0;
+            for i in 0..m {
+                s2 += w[(i, j)] * w[(i, j)];
+            }
+            if s2.sqrt() <= tol {
+                continue;
+            }
+            rank += 1;
+            for r in 0..n {
+                let vr = v[(r, j)] / s2;
+                if vr != 0.0 {
+                    for c in 0..m {
+                        out[(r, c)] += vr * w[(c, j)];
+                    }
+                }
+            }
+        }
+        (out, rank)
+    }
+
+    /// Rank-deficient wide and tall matrices (the reconstruction's J M̂⁻¹ and Nᵀ M̂⁻¹ Z when
+    /// the task leaves spare redundancy): the pseudo-inverse agrees with the exhaustive SVD to
+    /// rounding, has the same rank and meets the Moore–Penrose conditions; full-rank matrices
+    /// give the same bits.
+    #[test]
+    fn pinv_leaves_rounding_columns_out_without_changing_the_result() {
+        let mut ws = SvdWorkspace::new(8);
+        let mut out = Mat::with_capacity(8, 8);
+        let mut a_mat = Mat::with_capacity(8, 8);
+        for (rows, cols, rank) in [
+            (3, 6, 3),
+            (4, 6, 3),
+            (6, 6, 4),
+            (7, 6, 5),
+            (3, 3, 1),
+            (6, 6, 6),
+            (2, 2, 2),
+        ] {
+            for seed in 0..5 {
+                let (g, _) = spd(rows.max(cols), seed + 7 * rows as u64 + 31 * rank as u64);
+                let a = g.view((0, 0), (rows, rank)) * g.view((0, 0), (rank, cols));
+                a_mat.copy_from_dmatrix(&a);
+                let got_rank = pinv_mut(&a_mat, RANK_TOL, &mut ws, &mut out);
+                let p = out.to_dmatrix();
+                let (p_ref, rank_ref) = pinv_reference(&a, RANK_TOL);
+                assert_eq!((got_rank, rank_ref), (rank, rank), "{rows}x{cols}");
+                let scale = p_ref.amax();
+                assert!(
+                    (&p - &p_ref).amax() <= 1e-12 * scale,
+                    "{rows}x{cols} rank {rank}"
+                );
+                assert!((&a * &p * &a - &a).amax() <= 1e-12 * a.amax(), "A A+ A = A");
+                assert!((&p * &a * &p - &p).amax() <= 1e-12 * scale, "A+ A A+ = A+");
+                if rank == rows.min(cols) && rows == cols {
+                    assert_eq!(p, p_ref, "full rank: bit-identical");
+                }
+            }
         }
     }
 }
