@@ -1,7 +1,9 @@
 //! Per-call cost of the rigid-body algorithms: M(q) (CRBA), h(q, q̇) (RNEA with q̈ = 0), inverse
 //! dynamics (RNEA), forward dynamics (CRBA + RNEA + Cholesky), the task kinematics and the
-//! manipulability gradient, for the paper's arm and for planar chains of n = 3, 7, 14, 28 and 64
-//! links (the scaling study of issue 5; docs/performance.md quotes the medians).
+//! manipulability gradient, for the paper's arm, the Panda-like 7-DOF arm of
+//! `models/panda_like.urdf` (pose task, m = 6, and position task, m = 3; gravity (0, 0, −9.81))
+//! and for planar chains of n = 3, 7, 14, 28 and 64 links (the scaling study of issue 5;
+//! docs/performance.md quotes the medians).
 //!
 //! `cargo bench -p cosim-common --bench dynamics` (add `-- --quick` for a faster, rougher run).
 
@@ -11,9 +13,10 @@ use std::time::Duration;
 use cosim_common::dynamics::{
     crba, forward_dynamics, manipulability, nonlinear_effects, rnea, task_kinematics, RobotData,
 };
-use cosim_common::model::RobotModel;
+use cosim_common::model::{RobotModel, TaskSpace};
+use cosim_common::urdf::{load, UrdfChain};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use nalgebra::DVector;
+use nalgebra::{DVector, Vector3};
 
 /// Chain lengths of the scaling study.
 const CHAIN_DOFS: [usize; 5] = [3, 7, 14, 28, 64];
@@ -31,51 +34,83 @@ fn state(n: usize) -> (DVector<f64>, DVector<f64>, DVector<f64>) {
     (q, qd, x)
 }
 
-fn models() -> Vec<(String, RobotModel)> {
-    let mut v = vec![("paper-3r".to_string(), RobotModel::paper_3r())];
-    v.extend(CHAIN_DOFS.iter().map(|&n| (format!("chain/{n}"), chain(n))));
+/// The shipped Panda-like arm, base `panda_link0`, tip `panda_hand_tcp`.
+fn panda(task: TaskSpace) -> RobotModel {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/panda_like.urdf");
+    load(
+        &path,
+        &UrdfChain {
+            base: "panda_link0",
+            tip: "panda_hand_tcp",
+            task,
+            gravity: Vector3::new(0.0, 0.0, -9.81),
+        },
+    )
+    .expect("the shipped Panda-like URDF loads")
+}
+
+/// (name, model, whether to time the task-independent dynamics too).
+fn models() -> Vec<(String, RobotModel, bool)> {
+    let mut v = vec![
+        ("paper-3r".to_string(), RobotModel::paper_3r(), true),
+        ("panda-like".to_string(), panda(TaskSpace::Pose), true),
+        // M, h, RNEA and forward dynamics do not depend on the task space.
+        (
+            "panda-like-position".to_string(),
+            panda(TaskSpace::Position),
+            false,
+        ),
+    ];
+    v.extend(
+        CHAIN_DOFS
+            .iter()
+            .map(|&n| (format!("chain/{n}"), chain(n), true)),
+    );
     v
+}
+
+type Group<'a> = criterion::BenchmarkGroup<'a, criterion::measurement::WallTime>;
+
+/// M, h, RNEA and forward dynamics (they do not depend on the task space).
+fn bench_task_independent(
+    g: &mut Group<'_>,
+    name: &str,
+    model: &RobotModel,
+    data: &mut RobotData,
+    (q, qd, x): (&DVector<f64>, &DVector<f64>, &DVector<f64>),
+) {
+    g.bench_function(BenchmarkId::new("M_crba", name), |b| {
+        b.iter(|| {
+            crba(model, data, black_box(q));
+        })
+    });
+    g.bench_function(BenchmarkId::new("h_nonlinear_effects", name), |b| {
+        b.iter(|| {
+            nonlinear_effects(model, data, black_box(q), black_box(qd));
+        })
+    });
+    g.bench_function(BenchmarkId::new("rnea", name), |b| {
+        b.iter(|| {
+            rnea(model, data, black_box(q), black_box(qd), black_box(x));
+        })
+    });
+    g.bench_function(BenchmarkId::new("forward_dynamics", name), |b| {
+        b.iter(|| {
+            forward_dynamics(model, data, black_box(q), black_box(qd), black_box(x))
+                .expect("positive definite");
+        })
+    });
 }
 
 fn bench_dynamics(c: &mut Criterion) {
     let mut g = c.benchmark_group("dynamics");
-    for (name, model) in models() {
+    for (name, model, dynamics) in models() {
         let n = model.dof();
         let (q, qd, x) = state(n);
         let mut data = RobotData::new(&model);
-        g.bench_function(BenchmarkId::new("M_crba", &name), |b| {
-            b.iter(|| {
-                crba(&model, &mut data, black_box(&q));
-            })
-        });
-        g.bench_function(BenchmarkId::new("h_nonlinear_effects", &name), |b| {
-            b.iter(|| {
-                nonlinear_effects(&model, &mut data, black_box(&q), black_box(&qd));
-            })
-        });
-        g.bench_function(BenchmarkId::new("rnea", &name), |b| {
-            b.iter(|| {
-                rnea(
-                    &model,
-                    &mut data,
-                    black_box(&q),
-                    black_box(&qd),
-                    black_box(&x),
-                );
-            })
-        });
-        g.bench_function(BenchmarkId::new("forward_dynamics", &name), |b| {
-            b.iter(|| {
-                forward_dynamics(
-                    &model,
-                    &mut data,
-                    black_box(&q),
-                    black_box(&qd),
-                    black_box(&x),
-                )
-                .expect("positive definite");
-            })
-        });
+        if dynamics {
+            bench_task_independent(&mut g, &name, &model, &mut data, (&q, &qd, &x));
+        }
         g.bench_function(BenchmarkId::new("task_kinematics", &name), |b| {
             b.iter(|| {
                 task_kinematics(&model, &mut data, black_box(&q), black_box(&qd));

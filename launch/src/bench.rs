@@ -17,8 +17,10 @@
 //!   process answers at once with a command (no dynamics, no control law), per waiting
 //!   strategy, and the same exchange through a trait-object call in one process. These are the
 //!   limits the lockstep rates are compared with.
-//! - `steps`: the per-step work on the paper's arm (controller steps, one RK4 step, the
-//!   plant's task state), measured in this process.
+//! - `steps`: the per-step work (RNEA, M, forward dynamics, one RK4 step, the plant's task
+//!   state, the controller steps) on the paper's arm and on the Panda-like 7-DOF arm of
+//!   `models/panda_like.urdf` (built in) with a pose and a position task, measured in this
+//!   process.
 //! - `scaling`: M, h, forward dynamics, RK4 step and the resolved-acceleration controller on
 //!   planar chains of n = 3, 7, 14, 28 (64 for the dynamics), with the fitted exponent of
 //!   t ∝ nᵖ.
@@ -39,7 +41,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use clap::Parser;
 use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{crba, forward_dynamics, nonlinear_effects, RobotData};
+use cosim_common::dynamics::{crba, forward_dynamics, nonlinear_effects, rnea, RobotData};
 use cosim_common::model::RobotModel;
 use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState};
 use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, Iox2PlantLink, WaitStrategy};
@@ -70,7 +72,7 @@ pub enum Section {
     Breakdown,
     /// The transport alone: state/command round trips with an answer-at-once peer.
     Pingpong,
-    /// Per-step work on the paper's arm.
+    /// Per-step work on the paper's arm and the Panda-like 7-DOF arm (pose and position task).
     Steps,
     /// Cost growth with the number of joints.
     Scaling,
@@ -268,6 +270,8 @@ pub struct BreakdownRow {
 /// A function timed in this process.
 #[derive(Debug, Clone, Serialize)]
 pub struct FnRow {
+    /// The arm (and task space) it ran on.
+    pub arm: String,
     /// What was timed.
     pub name: String,
     /// Per-call time over batches of calls (median and p99 of the batch means).
@@ -339,7 +343,7 @@ pub struct BenchReport {
     pub breakdown: Vec<BreakdownRow>,
     /// The transport alone.
     pub pingpong: Vec<TransportRow>,
-    /// Per-step work on the paper's arm.
+    /// Per-step work on the paper's arm and the Panda-like 7-DOF arm.
     pub steps: Vec<FnRow>,
     /// Cost growth with n.
     pub scaling: Vec<ScalingRow>,
@@ -1074,8 +1078,9 @@ struct Visited {
 }
 
 /// Runs the reconstruct scenario of `cfg` in process and returns the first state at which
-/// eq. 5 exceeds a torque limit and the state at step 100 (unsaturated), if they exist.
-fn paper_states(cfg: &RunConfig) -> anyhow::Result<(Option<Visited>, Visited)> {
+/// eq. 5 exceeds a torque limit after step `at` (if any) and the state at step `at` (or the last
+/// step of a shorter run).
+fn run_states(cfg: &RunConfig, at: u64) -> anyhow::Result<(Option<Visited>, Visited)> {
     let model = cfg.model()?;
     let mut plant = Plant::from_config(cfg)?;
     let mut ctrl = ControllerRuntime::new(cfg, &model, ControllerKind::Reconstruct)?;
@@ -1091,7 +1096,7 @@ fn paper_states(cfg: &RunConfig) -> anyhow::Result<(Option<Visited>, Visited)> {
         let cmd = ctrl
             .respond(&plant.observe(&hello))
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        if k == 100.min(cfg.steps() - 1) {
+        if k == at.min(cfg.steps() - 1) {
             unsat = Some(Visited {
                 step: k,
                 q: visited.q.clone(),
@@ -1110,34 +1115,168 @@ fn paper_states(cfg: &RunConfig) -> anyhow::Result<(Option<Visited>, Visited)> {
     Ok((None, unsat.context("the run has no steps")?))
 }
 
-fn step_rows(cfg: &RunConfig, budget: Duration) -> anyhow::Result<Vec<FnRow>> {
+/// The Panda-like 7-DOF arm (`models/panda_like.urdf`), built into the executable so that
+/// `cosim bench` runs from any directory.
+const PANDA_URDF: &str = include_str!("../../models/panda_like.urdf");
+/// IK seed of the Panda-like scenarios (a "ready" pose, elbow up, wrist turned down).
+const PANDA_SEED: [f64; 7] = [0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8];
+/// Step of the Panda-like scenarios whose state is timed: mid-circle, moving fast.
+const PANDA_STEP: u64 = 1000;
+/// Radius of the Panda-like circle, m.
+const PANDA_RADIUS: f64 = 0.1;
+
+/// The Panda-like benchmark scenario: the URDF arm (base `panda_link0`, tip `panda_hand_tcp`,
+/// gravity (0, 0, −9.81), the URDF's effort limits) with `task`, tracing a horizontal circle of
+/// 0.1 m once in 2 s from the tip position at [`PANDA_SEED`] (`initial.q = "ik"`); `limit`
+/// overrides one joint's torque limit with ±value.
+fn panda_cfg(
+    urdf: &Path,
+    task: cosim_common::model::TaskSpace,
+    limit: Option<(&str, f64)>,
+) -> anyhow::Result<RunConfig> {
+    let model = cosim_common::urdf::load(
+        urdf,
+        &cosim_common::urdf::UrdfChain {
+            base: "panda_link0",
+            tip: "panda_hand_tcp",
+            task,
+            gravity: nalgebra::Vector3::new(0.0, 0.0, -9.81),
+        },
+    )?;
+    let mut data = RobotData::new(&model);
+    let p0 = *cosim_common::dynamics::forward_kinematics(
+        &model,
+        &mut data,
+        &DVector::from_column_slice(&PANDA_SEED),
+    );
+    let (m, r) = (model.task_dim(), model.redundancy());
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:?}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let mut toml = format!(
+        "[robot]\nname = \"panda-like\"\nurdf = {urdf:?}\nbase = \"panda_link0\"\n\
+         tip = \"panda_hand_tcp\"\ntask = \"{task}\"\n",
+        urdf = urdf.display().to_string(),
+        task = task.name()
+    );
+    if let Some((joint, value)) = limit {
+        let _ = writeln!(
+            toml,
+            "[robot.torque_limit]\n{joint} = [{:?}, {value:?}]",
+            -value
+        );
+    }
+    let _ = write!(
+        toml,
+        "[sim]\ndt = 0.001\nduration = 2.0\n\
+         [task]\ntype = \"circle\"\ncenter = [{}]\nradius = {PANDA_RADIUS:?}\nturns = 1.0\n\
+         duration = 2.0\n\
+         [controller]\nkp = [{}]\nkv = [{}]\nknull = [{}]\nkappa = 1.0\n\
+         [initial]\nq = \"ik\"\nseed = [{}]\n",
+        list(&[p0.x - PANDA_RADIUS, p0.y, p0.z]),
+        list(&vec![400.0; m]),
+        list(&vec![40.0; m]),
+        list(&vec![10.0; r]),
+        list(&PANDA_SEED),
+    );
+    Ok(RunConfig::from_toml_str(
+        &toml,
+        &urdf.with_file_name("panda-bench.toml"),
+    )?)
+}
+
+/// The controllers timed on one arm: (row name, kind, configuration, state).
+type Case<'a> = (&'static str, ControllerKind, &'a RunConfig, &'a Visited);
+
+/// Times the per-step work on one arm: RNEA, M, forward dynamics, one RK4 step, the plant's
+/// task state and the controller `cases`, into `names`/`fns` (arm label first).
+fn arm_rows(
+    arm: &str,
+    cfg: &RunConfig,
+    state: &Visited,
+    cases: &[Case<'_>],
+    names: &mut Vec<(String, String)>,
+    fns: &mut Vec<Timed>,
+) -> anyhow::Result<()> {
     use std::hint::black_box as bb;
     let model = cfg.model()?;
-    let (sat, unsat) = paper_states(cfg)?;
-    let mut cases = vec![
-        ("controller nolimit", ControllerKind::Nolimit, &unsat),
-        (
-            "controller reconstruct, unsaturated",
-            ControllerKind::Reconstruct,
-            &unsat,
-        ),
-        (
-            "controller resolved-acceleration",
-            ControllerKind::ResolvedAcceleration,
-            &unsat,
-        ),
-    ];
-    if let Some(sat) = &sat {
-        cases.insert(1, ("controller clip, saturated", ControllerKind::Clip, sat));
-        cases.push((
-            "controller reconstruct, saturated",
-            ControllerKind::Reconstruct,
-            sat,
-        ));
+    let n = model.dof();
+    let mut push = |name: &str, f: Timed| {
+        names.push((arm.to_string(), name.to_string()));
+        fns.push(f);
+    };
+    let (q0, qd0) = (state.q.clone(), state.qd.clone());
+    let tau = DVector::from_fn(n, |i, _| 50.0 - 20.0 * i as f64);
+    let qdd = DVector::from_fn(n, |i, _| 2.0 * ((i as f64) * 0.9 + 0.4).sin());
+    {
+        let (m, q, qd, x, mut d) = (
+            model.clone(),
+            q0.clone(),
+            qd0.clone(),
+            qdd.clone(),
+            RobotData::new(&model),
+        );
+        push(
+            "RNEA (inverse dynamics)",
+            Timed::new(move || {
+                bb(rnea(&m, &mut d, bb(&q), bb(&qd), bb(&x)));
+            }),
+        );
     }
-    let mut names = Vec::new();
-    let mut fns = Vec::new();
-    for (name, kind, state) in cases {
+    {
+        let (m, q, mut d) = (model.clone(), q0.clone(), RobotData::new(&model));
+        push(
+            "M(q), CRBA",
+            Timed::new(move || {
+                bb(crba(&m, &mut d, bb(&q)));
+            }),
+        );
+    }
+    {
+        let (m, q, qd, t, mut d) = (
+            model.clone(),
+            q0.clone(),
+            qd0.clone(),
+            tau.clone(),
+            RobotData::new(&model),
+        );
+        forward_dynamics(&m, &mut d, &q, &qd, &t)?;
+        push(
+            "forward dynamics (prepare + solve)",
+            Timed::new(move || {
+                let _ = bb(forward_dynamics(&m, &mut d, bb(&q), bb(&qd), bb(&t)));
+            }),
+        );
+    }
+    {
+        let (mut q, mut qd) = (q0.clone(), qd0.clone());
+        let (q0, qd0) = (q0.clone(), qd0.clone());
+        let mut data = RobotData::new(&model);
+        let mut rk4 = Rk4::new(n);
+        let h = cfg.dt_ns() as f64 * 1e-9 / f64::from(cfg.sim.substeps.max(1));
+        let m = model.clone();
+        push(
+            "plant RK4 step",
+            Timed::new(move || {
+                q.copy_from(&q0);
+                qd.copy_from(&qd0);
+                let _ = bb(rk4.step(&m, &mut data, &mut q, &mut qd, &tau, h));
+            }),
+        );
+    }
+    let mut plant = Plant::from_config(cfg)?;
+    push(
+        "plant task state (p, ṗ, Nᵀq̇ for the log)",
+        Timed::new(move || {
+            bb(plant.task_state());
+        }),
+    );
+    for &(name, kind, cfg, state) in cases {
+        // The case's own model: its limits may differ from the arm's.
+        let model = cfg.model()?;
         let mut ctrl = kind.build(cfg, &model)?;
         let mut out = ControlOutput::new(&model);
         let (step, q, qd) = (state.step, state.q.clone(), state.qd.clone());
@@ -1149,38 +1288,125 @@ fn step_rows(cfg: &RunConfig, budget: Duration) -> anyhow::Result<Vec<FnRow>> {
                 q: &q,
                 qd: &qd,
             };
-            bb(ctrl.compute(bb(&inp), &mut out)).map(|_| ())
+            bb(ctrl.compute(bb(&inp), &mut out)).map(|_| out.saturated)
         };
-        call()?;
-        names.push(name.to_string());
-        fns.push(Timed::new(move || {
-            let _ = call();
-        }));
+        let saturated = call()?;
+        if name.ends_with(", saturated") && saturated == 0 {
+            bail!("{arm}: the state for {name:?} does not saturate any joint");
+        }
+        push(
+            name,
+            Timed::new(move || {
+                let _ = call();
+            }),
+        );
     }
-    let n = model.dof();
-    let (q0, qd0) = (unsat.q.clone(), unsat.qd.clone());
-    let tau = DVector::from_fn(n, |i, _| 50.0 - 20.0 * i as f64);
-    let (mut q, mut qd) = (q0.clone(), qd0.clone());
-    let mut data = RobotData::new(&model);
-    let mut rk4 = Rk4::new(n);
-    let h = cfg.dt_ns() as f64 * 1e-9 / f64::from(cfg.sim.substeps.max(1));
-    let m = model.clone();
-    names.push("plant RK4 step".into());
-    fns.push(Timed::new(move || {
-        q.copy_from(&q0);
-        qd.copy_from(&qd0);
-        let _ = bb(rk4.step(&m, &mut data, &mut q, &mut qd, &tau, h));
-    }));
-    let mut plant = Plant::from_config(cfg)?;
-    names.push("plant task state (p, ṗ, Nᵀq̇ for the log)".into());
-    fns.push(Timed::new(move || {
-        bb(plant.task_state());
-    }));
+    Ok(())
+}
+
+/// Arm label of the paper arm's rows in the steps section.
+const PAPER_ARM: &str = "paper-3r";
+/// Arm labels of the Panda-like rows (pose task, position task).
+const PANDA_POSE: &str = "panda-like, pose (m = 6, r = 1)";
+const PANDA_POSITION: &str = "panda-like, position (m = 3, r = 4)";
+
+fn step_rows(cfg: &RunConfig, work: &Path, budget: Duration) -> anyhow::Result<Vec<FnRow>> {
+    use cosim_common::model::TaskSpace;
+    let mut names = Vec::new();
+    let mut fns = Vec::new();
+    // The paper arm: the lockstep scenario, step 100 (unsaturated) and the first state where
+    // eq. 5 exceeds joint 1's limit.
+    let (sat, unsat) = run_states(cfg, 100)?;
+    let mut cases: Vec<Case<'_>> = vec![
+        ("controller nolimit", ControllerKind::Nolimit, cfg, &unsat),
+        (
+            "controller reconstruct, unsaturated",
+            ControllerKind::Reconstruct,
+            cfg,
+            &unsat,
+        ),
+        (
+            "controller resolved-acceleration",
+            ControllerKind::ResolvedAcceleration,
+            cfg,
+            &unsat,
+        ),
+    ];
+    if let Some(sat) = &sat {
+        cases.insert(
+            1,
+            ("controller clip, saturated", ControllerKind::Clip, cfg, sat),
+        );
+        cases.push((
+            "controller reconstruct, saturated",
+            ControllerKind::Reconstruct,
+            cfg,
+            sat,
+        ));
+    }
+    arm_rows(PAPER_ARM, cfg, &unsat, &cases, &mut names, &mut fns)?;
+    // The Panda-like arm, pose and position task: mid-circle, with the URDF's limits
+    // (unsaturated), and the same state with panda_joint2 limited to 80 % of the torque eq. 5
+    // asks of it there (saturated).
+    let urdf = work.join("panda_like.urdf");
+    std::fs::write(&urdf, PANDA_URDF)
+        .with_context(|| format!("cannot write {}", urdf.display()))?;
+    for (arm, task) in [
+        (PANDA_POSE, TaskSpace::Pose),
+        (PANDA_POSITION, TaskSpace::Position),
+    ] {
+        let base = panda_cfg(&urdf, task, None)?;
+        let (_, state) = run_states(&base, PANDA_STEP)?;
+        let model = base.model()?;
+        let mut out = ControlOutput::new(&model);
+        ControllerKind::Nolimit.build(&base, &model)?.compute(
+            &ControlInput {
+                step: state.step,
+                t: state.step as f64 * base.dt_ns() as f64 * 1e-9,
+                q: &state.q,
+                qd: &state.qd,
+            },
+            &mut out,
+        )?;
+        let limited = panda_cfg(
+            &urdf,
+            task,
+            Some(("panda_joint2", 0.8 * out.tau_raw[1].abs())),
+        )?;
+        let cases: Vec<Case<'_>> = vec![
+            ("controller nolimit", ControllerKind::Nolimit, &base, &state),
+            (
+                "controller clip, saturated",
+                ControllerKind::Clip,
+                &limited,
+                &state,
+            ),
+            (
+                "controller reconstruct, unsaturated",
+                ControllerKind::Reconstruct,
+                &base,
+                &state,
+            ),
+            (
+                "controller resolved-acceleration",
+                ControllerKind::ResolvedAcceleration,
+                &base,
+                &state,
+            ),
+            (
+                "controller reconstruct, saturated",
+                ControllerKind::Reconstruct,
+                &limited,
+                &state,
+            ),
+        ];
+        arm_rows(arm, &base, &state, &cases, &mut names, &mut fns)?;
+    }
     let stats = time_all(&mut fns, budget);
     Ok(names
         .into_iter()
         .zip(stats)
-        .map(|(name, stats)| FnRow { name, stats })
+        .map(|((arm, name), stats)| FnRow { arm, name, stats })
         .collect())
 }
 
@@ -1402,8 +1628,8 @@ fn utc_now() -> String {
     )
 }
 
-fn find_fn<'a>(rows: &'a [FnRow], name: &str) -> Option<&'a FnRow> {
-    rows.iter().find(|r| r.name == name)
+fn find_fn<'a>(rows: &'a [FnRow], arm: &str, name: &str) -> Option<&'a FnRow> {
+    rows.iter().find(|r| r.arm == arm && r.name == name)
 }
 
 fn targets(r: &BenchReport) -> Vec<TargetRow> {
@@ -1449,18 +1675,55 @@ fn targets(r: &BenchReport) -> Vec<TargetRow> {
             });
         }
     }
-    if let Some(c) = find_fn(&r.steps, "controller reconstruct, saturated") {
+    if let Some(c) = find_fn(&r.steps, PAPER_ARM, "controller reconstruct, saturated") {
         t.push(TargetRow {
             target: "controller step (KDC + reconstruction, saturated) ≤ 2 µs, paper arm".into(),
             measured: us(c.stats.median_ns),
             met: c.stats.median_ns <= 2000.0,
         });
     }
-    if let Some(c) = find_fn(&r.steps, "plant RK4 step") {
+    if let Some(c) = find_fn(&r.steps, PAPER_ARM, "plant RK4 step") {
         t.push(TargetRow {
             target: "plant RK4 step ≤ 1 µs, paper arm".into(),
             measured: us(c.stats.median_ns),
             met: c.stats.median_ns <= 1000.0,
+        });
+    }
+    // One RK4 step against the published figures of Pinocchio and MuJoCo (3R, 7-DOF).
+    for (arm, label, pinocchio, mujoco) in [
+        (PAPER_ARM, "paper arm", 1400.0, 3300.0),
+        (PANDA_POSE, "7-DOF arm", 3700.0, 6000.0),
+    ] {
+        if let Some(c) = find_fn(&r.steps, arm, "plant RK4 step") {
+            for (who, ns) in [("Pinocchio", pinocchio), ("MuJoCo", mujoco)] {
+                t.push(TargetRow {
+                    target: format!("plant RK4 step < {who}'s {:.1} µs, {label}", ns * 1e-3),
+                    measured: us(c.stats.median_ns),
+                    met: c.stats.median_ns < ns,
+                });
+            }
+        }
+    }
+    // The slowest KDC step of the 7-DOF arm (either task space, saturated or not).
+    if let Some(c) = r
+        .steps
+        .iter()
+        .filter(|x| {
+            x.arm.starts_with("panda-like")
+                && x.name.starts_with("controller ")
+                && x.name != "controller resolved-acceleration"
+        })
+        .max_by(|a, b| a.stats.median_ns.total_cmp(&b.stats.median_ns))
+    {
+        t.push(TargetRow {
+            target: "controller step ≤ 8 µs, 7-DOF arm (slowest KDC row)".into(),
+            measured: format!(
+                "{} ({}, {})",
+                us(c.stats.median_ns),
+                c.name.trim_start_matches("controller "),
+                c.arm
+            ),
+            met: c.stats.median_ns <= 8000.0,
         });
     }
     if let Some(p) = &r.paper {
@@ -1555,7 +1818,7 @@ fn run_bench(args: &BenchArgs) -> anyhow::Result<BenchReport> {
     }
     if has(Section::Steps) {
         eprintln!("cosim bench: per-step work …");
-        report.steps = step_rows(&cfg, budget)?;
+        report.steps = step_rows(&cfg, &work, budget)?;
     }
     if has(Section::Scaling) {
         eprintln!("cosim bench: scaling …");
@@ -1659,14 +1922,15 @@ pub fn render_markdown(r: &BenchReport) -> String {
     if !r.steps.is_empty() {
         let _ = writeln!(
             s,
-            "### Per-step work, paper arm (median and p99 of batch means)\n"
+            "### Per-step work per arm (median and p99 of batch means)\n"
         );
-        let _ = writeln!(s, "| step | median [µs] | p99 [µs] |");
-        let _ = writeln!(s, "|---|---:|---:|");
+        let _ = writeln!(s, "| arm | step | median [µs] | p99 [µs] |");
+        let _ = writeln!(s, "|---|---|---:|---:|");
         for x in &r.steps {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} |",
+                "| {} | {} | {} | {} |",
+                x.arm,
                 x.name,
                 us(x.stats.median_ns),
                 us(x.stats.p99_ns)

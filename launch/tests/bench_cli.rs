@@ -55,11 +55,37 @@ fn bench_runs_and_writes_json_and_markdown() {
     assert_eq!(v["breakdown"].as_array().unwrap().len(), 3);
     assert_eq!(v["pingpong"].as_array().unwrap().len(), 3);
     assert_eq!(v["pingpong"][1]["stats"]["count"], 300);
-    assert!(v["steps"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .any(|r| r["name"] == "controller reconstruct, saturated"));
+    let steps = v["steps"].as_array().unwrap();
+    // Every arm has the dynamics, the RK4 step and the saturated reconstruction.
+    for arm in [
+        "paper-3r",
+        "panda-like, pose (m = 6, r = 1)",
+        "panda-like, position (m = 3, r = 4)",
+    ] {
+        for name in [
+            "RNEA (inverse dynamics)",
+            "M(q), CRBA",
+            "forward dynamics (prepare + solve)",
+            "plant RK4 step",
+            "controller nolimit",
+            "controller reconstruct, saturated",
+        ] {
+            assert!(
+                steps.iter().any(|r| r["arm"] == arm
+                    && r["name"] == name
+                    && r["stats"]["median_ns"].as_f64().unwrap() > 0.0),
+                "{arm}: {name}: {steps:?}"
+            );
+        }
+    }
+    assert!(stdout.contains("| panda-like, pose (m = 6, r = 1) | plant RK4 step |"));
+    let targets = v["targets"].as_array().unwrap();
+    assert!(
+        targets
+            .iter()
+            .any(|t| t["target"].as_str().unwrap().contains("7-DOF")),
+        "{targets:?}"
+    );
     assert!(v["machine"]["cpus"].as_u64().unwrap() >= 1);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,27 +1,53 @@
-//! cosim's planar recursions against dynibo's spatial ones on the paper arm: inverse dynamics
-//! and the inertia matrix at seeded random states (`cargo bench -p cosim-tests --bench dynibo`).
+//! cosim's spatial recursions against dynibo's on the paper arm and on the Panda-like 7-DOF arm
+//! (`models/panda_like.urdf`): inverse dynamics (RNEA), the inertia matrix (CRBA) and forward
+//! dynamics (cosim: CRBA + RNEA + Cholesky; dynibo: articulated-body algorithm) at seeded
+//! random states, in one criterion run (`cargo bench -p cosim-tests --bench dynibo`; medians in
+//! `target/criterion/<arm>/<quantity>/<library>/new/estimates.json`).
 
 use std::hint::black_box;
 
-use cosim_common::dynamics::{crba, rnea, RobotData};
-use cosim_common::model::RobotModel;
+use cosim_common::dynamics::{crba, forward_dynamics, rnea, RobotData};
+use cosim_common::model::{RobotModel, TaskSpace};
+use cosim_common::urdf::{load, UrdfChain};
 use cosim_tests::{random_vec, rng, workspace_file};
 use criterion::{criterion_group, criterion_main, Criterion};
+use nalgebra::Vector3;
 
-fn compare(c: &mut Criterion) {
-    let model = RobotModel::paper_3r();
-    let mut data = RobotData::new(&model);
-    let mut robot = dynibo::Robot::from_urdf(workspace_file("tests/data/paper_3r.urdf")).unwrap();
-    let mut r = rng(31);
+/// dynibo's gravity (fixed at standard gravity along −z).
+const DYNIBO_G: f64 = 9.80665;
+
+/// The paper arm's URDF (the shipped one, or the older copy under tests/data).
+fn paper_urdf() -> std::path::PathBuf {
+    let shipped = workspace_file("models/paper_3r.urdf");
+    if shipped.exists() {
+        shipped
+    } else {
+        workspace_file("tests/data/paper_3r.urdf")
+    }
+}
+
+fn compare_arm(
+    c: &mut Criterion,
+    group: &str,
+    model: &RobotModel,
+    urdf: &std::path::Path,
+    seed: u64,
+) {
+    let n = model.dof();
+    let mut data = RobotData::new(model);
+    let mut robot = dynibo::Robot::from_urdf(urdf).unwrap();
+    assert_eq!(robot.joint_count(), n);
+    let mut r = rng(seed);
     let (q, qd, qdd) = (
-        random_vec(&mut r, 3, 3.0),
-        random_vec(&mut r, 3, 3.0),
-        random_vec(&mut r, 3, 30.0),
+        random_vec(&mut r, n, 2.8),
+        random_vec(&mut r, n, 3.0),
+        random_vec(&mut r, n, 20.0),
     );
-    let mut out = vec![0.0; 9];
-    let mut g = c.benchmark_group("paper_arm");
+    let tau = random_vec(&mut r, n, 20.0);
+    let mut out = vec![0.0; n * n];
+    let mut g = c.benchmark_group(group);
     g.bench_function("inverse_dynamics/cosim", |b| {
-        b.iter(|| black_box(rnea(&model, &mut data, &q, &qd, &qdd)[0]))
+        b.iter(|| black_box(rnea(model, &mut data, &q, &qd, &qdd)[0]))
     });
     g.bench_function("inverse_dynamics/dynibo", |b| {
         b.iter(|| {
@@ -31,14 +57,14 @@ fn compare(c: &mut Criterion) {
                     qd.as_slice(),
                     qdd.as_slice(),
                     &[],
-                    &mut out[..3],
+                    &mut out[..n],
                 )
                 .unwrap();
             black_box(out[0])
         })
     });
     g.bench_function("mass_matrix/cosim", |b| {
-        b.iter(|| black_box(crba(&model, &mut data, &q)[(0, 0)]))
+        b.iter(|| black_box(crba(model, &mut data, &q)[(0, 0)]))
     });
     g.bench_function("mass_matrix/dynibo", |b| {
         b.iter(|| {
@@ -46,7 +72,40 @@ fn compare(c: &mut Criterion) {
             black_box(out[0])
         })
     });
+    g.bench_function("forward_dynamics/cosim", |b| {
+        b.iter(|| black_box(forward_dynamics(model, &mut data, &q, &qd, &tau).unwrap()[0]))
+    });
+    g.bench_function("forward_dynamics/dynibo", |b| {
+        b.iter(|| {
+            robot
+                .forward_dynamics(
+                    q.as_slice(),
+                    qd.as_slice(),
+                    tau.as_slice(),
+                    &[],
+                    &mut out[..n],
+                )
+                .unwrap();
+            black_box(out[0])
+        })
+    });
     g.finish();
+}
+
+fn compare(c: &mut Criterion) {
+    compare_arm(c, "paper_arm", &RobotModel::paper_3r(), &paper_urdf(), 31);
+    let urdf = workspace_file("models/panda_like.urdf");
+    let panda = load(
+        &urdf,
+        &UrdfChain {
+            base: "panda_link0",
+            tip: "panda_hand_tcp",
+            task: TaskSpace::Pose,
+            gravity: Vector3::new(0.0, 0.0, -DYNIBO_G),
+        },
+    )
+    .unwrap();
+    compare_arm(c, "panda_like", &panda, &urdf, 33);
 }
 
 criterion_group! {
