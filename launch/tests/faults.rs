@@ -185,6 +185,71 @@ fn realtime_plant_takes_back_a_restarted_controller() {
     assert_eq!(log_rows(&out), 3000);
 }
 
+/// With two null coordinates (planar 4R, r = 2, gravity) a controller killed in real-time mode
+/// and restarted picks the arm up again after it sagged under the damping fallback: once the
+/// recovery has passed, the logged null velocity tracks the restarted controller's desired one
+/// (both sides start their null basis afresh at the same state, see
+/// `plant::tests::restarting_the_null_basis_matches_a_fresh_tracker`).
+#[test]
+fn realtime_restart_with_two_null_coordinates_recovers_null_tracking() {
+    let (dir, id) = scratch("rtnull");
+    let text = std::fs::read_to_string(workspace().join("configs/planar-4r.toml"))
+        .unwrap()
+        .replace("../models/", &format!("{}/models/", workspace().display()))
+        .replace("duration = 2.0\n", "duration = 3.0\n")
+        .replace(
+            "type = \"circle\"\ncenter = [0.24, 0.47]   # m\nradius = 0.1            # m\nturns = 2.0\nstart_angle = 0.0       # rad: the start point is (0.34, 0.47)\nduration = 2.0          # s",
+            "type = \"hold\"\npoint = [0.34, 0.47]",
+        );
+    assert!(text.contains("type = \"hold\"") && text.contains("duration = 3.0"));
+    let cfg = dir.join("4r-hold.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let cfgs = cfg.to_str().unwrap();
+    let out = dir.join("out");
+    let mut pargs = plant_args(&id, cfgs, out.to_str().unwrap());
+    pargs.extend(["--mode", "realtime"]);
+    let plant = spawn(&pargs);
+    let mut ctrl = spawn(&ctrl_args(&id, cfgs, "reconstruct"));
+    std::thread::sleep(Duration::from_millis(900));
+    ctrl.kill().unwrap();
+    let _ = ctrl.wait();
+    std::thread::sleep(Duration::from_millis(300));
+    let ctrl2 = spawn(&ctrl_args(&id, cfgs, "reconstruct"));
+    let (o, _) = wait_bounded(plant, Duration::from_secs(30));
+    let (oc, _) = wait_bounded(ctrl2, Duration::from_secs(30));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(oc.status.success(), "{}", stderr(&oc));
+    let s = summary(&out);
+    let lost = s["realtime"]["controller_lost_at"][0].as_u64().unwrap() as usize;
+    let back = s["realtime"]["controller_back_at"][0].as_u64().unwrap() as usize;
+    assert!(
+        back > lost && back + 1200 < 3000,
+        "lost {lost}, back {back}"
+    );
+    let log = String::from_utf8(read(&out.join("log.csv"))).unwrap();
+    let mut lines = log.lines();
+    let cols: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let at = |name: &str| cols.iter().position(|c| *c == name).unwrap();
+    let (v1, v2, d1, d2) = (at("vnull1"), at("vnull2"), at("vnull_d1"), at("vnull_d2"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| {
+            l.split(',')
+                .map(|x| x.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    let err = |r: &Vec<f64>| ((r[v1] - r[d1]).powi(2) + (r[v2] - r[d2]).powi(2)).sqrt();
+    let worst = |range: std::ops::Range<usize>| rows[range].iter().map(err).fold(0.0f64, f64::max);
+    let before = worst(300..lost.min(900));
+    // The arm sagged while the controller was away; skip the recovery transient.
+    let after = worst(back + 900..3000);
+    eprintln!("null tracking error before the loss {before:e}, after the return {after:e}");
+    assert!(
+        before < 1e-3 && after < 5e-3,
+        "null tracking error before the loss {before:e}, after the return {after:e}"
+    );
+}
+
 /// Ctrl-C (SIGINT) to the launcher stops both children cleanly: the plant flushes its log and
 /// writes a failed summary, nothing is left running.
 #[test]

@@ -343,6 +343,13 @@ impl Plant {
         (x, xd, vnull)
     }
 
+    /// Starts the logged null-space basis afresh at the next [`Plant::task_state`], as a
+    /// controller does when it (re)starts: called when a restarted controller rejoins a
+    /// real-time run, so that both sides build the same basis from the same state again.
+    pub fn restart_null_basis(&mut self) {
+        self.null.reset();
+    }
+
     /// Bit masks of the joints outside their position (first) and velocity (second) limits at
     /// the current state.
     pub fn state_limit_violations(&self) -> (u32, u32) {
@@ -381,6 +388,37 @@ mod tests {
             c.step += 1;
         }
         assert_eq!(c.time(), 3000.0, "no drift from accumulating dt");
+    }
+
+    /// After `restart_null_basis` the logged null velocity uses the basis a freshly started
+    /// tracker (a restarted controller) builds from the same state, not the propagated one.
+    #[test]
+    fn restarting_the_null_basis_matches_a_fresh_tracker() {
+        let model = RobotModel::uniform_chain(4).unwrap(); // planar, r = 2
+        let q0 = DVector::from_vec(vec![0.3, 0.8, -0.6, 0.9]);
+        let qd0 = DVector::from_vec(vec![1.0, -2.0, 3.0, -1.5]);
+        let mut p = Plant::new(model.clone(), q0, qd0, 1_000_000, 1);
+        for _ in 0..1500 {
+            let _ = p.task_state();
+            p.advance(&[0.0; 4]).unwrap();
+        }
+        let fresh = |p: &Plant| {
+            let mut d = RobotData::new(&model);
+            task_kinematics(&model, &mut d, p.q(), p.qd());
+            task_pinv(&model, &mut d).unwrap();
+            NullSpace::new(&model).update(&model, &mut d).unwrap();
+            let v = d.null.transpose() * p.qd();
+            [v[0], v[1]]
+        };
+        let expect = fresh(&p);
+        let propagated = p.clone().task_state().2;
+        assert!(
+            (propagated[0] - expect[0]).abs() + (propagated[1] - expect[1]).abs() > 1e-6,
+            "the free motion must have turned the propagated basis: {propagated:?} vs {expect:?}"
+        );
+        p.restart_null_basis();
+        let restarted = p.task_state().2;
+        assert_eq!(restarted[..2], expect);
     }
 
     #[test]

@@ -124,6 +124,7 @@ pub fn run_realtime(
             let mut reason = String::from("no command in time");
             let mut peer_gone = false;
             let mut applied = false;
+            let mut restart_basis = false;
             if lost_at.is_none() {
                 let sent = Instant::now();
                 if let Err(e) = link.send_state(&state) {
@@ -160,6 +161,7 @@ pub fn run_realtime(
                             Ok(()) => {
                                 lost_at = None;
                                 misses = 0;
+                                restart_basis = true;
                                 rec.event(&Event::ControllerBack { step: k + 1 })?;
                             }
                             Err(e) => rec.event(&Event::Warning(&format!(
@@ -202,6 +204,11 @@ pub fn run_realtime(
                     on_miss
                 };
                 s.apply_fallback(&state, policy, &reason, rec)?;
+            }
+            if restart_basis {
+                // The rejoining controller builds its null basis from the next state (k + 1);
+                // the logged one starts afresh there too, after this step's row.
+                s.plant.restart_null_basis();
             }
             rec.timing(&Timing {
                 step: k,
