@@ -229,6 +229,7 @@ pub fn max_manipulability_from_seed(
     };
     let fail = |why: &str| IkError::NoConvergence(p[0], p[1], p[2], why.into());
     let mut w = score(&q, &mut data).ok_or_else(|| fail("the start is singular"))?;
+    let mut trial_data = RobotData::new(model);
     let mut step = 0.05;
     for _ in 0..20_000 {
         // Null-space part of ∇m.
@@ -239,19 +240,22 @@ pub fn max_manipulability_from_seed(
             return Ok(q);
         }
         let trial = &q + &pg * (step / norm);
+        // The trial is scored into `trial_data`; on acceptance the buffers swap, so `data`
+        // holds the kinematics of the current q without a second evaluation.
         let accepted = solve_towards(model, p, &r_target, &trial)
             .ok()
             .filter(within)
             .and_then(|c| {
-                let mut d = RobotData::new(model);
-                score(&c, &mut d).filter(|wc| *wc > w).map(|wc| (c, wc))
+                score(&c, &mut trial_data)
+                    .filter(|wc| *wc > w)
+                    .map(|wc| (c, wc))
             });
         match accepted {
             Some((c, wc)) => {
                 q = c;
                 w = wc;
                 step = (step * 1.5).min(0.2);
-                score(&q, &mut data);
+                std::mem::swap(&mut data, &mut trial_data);
             }
             None => step *= 0.5,
         }

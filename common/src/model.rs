@@ -578,16 +578,29 @@ impl RobotModel {
 
     /// The same arm with another task space (validated like [`RobotModel::from_parts`]).
     pub fn with_task_space(&self, task: TaskSpace) -> Result<Self, ModelError> {
-        let mut m = Self::from_parts(ModelParts {
+        self.rebuilt(ModelParts {
+            task,
+            ..self.parts()
+        })
+    }
+
+    /// Everything the model was built from.
+    fn parts(&self) -> ModelParts {
+        ModelParts {
             name: self.name.clone(),
             joints: self.joints.clone(),
             bodies: self.bodies.clone(),
             tip_rotation: self.tip_rotation,
             tip_translation: self.tip_translation,
             gravity: self.gravity,
-            task,
+            task: self.task,
             torque_limits: self.torque_limits.clone(),
-        })?;
+        }
+    }
+
+    /// [`RobotModel::from_parts`] on changed parts, keeping the planar link list.
+    fn rebuilt(&self, parts: ModelParts) -> Result<Self, ModelError> {
+        let mut m = Self::from_parts(parts)?;
         m.planar_links = self.planar_links.clone();
         Ok(m)
     }
@@ -648,27 +661,10 @@ impl RobotModel {
 
     /// The same arm with these actuator limits (one per joint, validated).
     pub fn with_torque_limits(&self, limits: Vec<Option<TorqueLimit>>) -> Result<Self, ModelError> {
-        let mut m = self.with_task_space(self.task)?;
-        if limits.len() != self.dof() {
-            return Err(ModelError::Count {
-                what: "torque limits",
-                got: limits.len(),
-                dof: self.dof(),
-            });
-        }
-        for (j, lim) in limits.iter().enumerate() {
-            if let Some(lim) = lim {
-                if !(lim.lower.is_finite() && lim.upper.is_finite() && lim.lower < lim.upper) {
-                    return Err(ModelError::BadLimit {
-                        joint: j + 1,
-                        lower: lim.lower,
-                        upper: lim.upper,
-                    });
-                }
-            }
-        }
-        m.torque_limits = limits;
-        Ok(m)
+        self.rebuilt(ModelParts {
+            torque_limits: limits,
+            ..self.parts()
+        })
     }
 
     /// Clamps `tau` (length n) in place to the actuator limits; returns the bit mask of the
@@ -849,16 +845,7 @@ mod tests {
     }
 
     fn parts_of(m: &RobotModel) -> ModelParts {
-        ModelParts {
-            name: m.name().into(),
-            joints: m.joints().to_vec(),
-            bodies: m.bodies().to_vec(),
-            tip_rotation: *m.tip_rotation(),
-            tip_translation: *m.tip_translation(),
-            gravity: m.gravity(),
-            task: m.task_space(),
-            torque_limits: m.torque_limits().to_vec(),
-        }
+        m.parts()
     }
 
     #[test]
