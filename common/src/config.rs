@@ -42,6 +42,44 @@ pub enum ConfigError {
     },
 }
 
+/// Largest configuration file read, bytes.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Shortest accepted `transport.step_timeout` and `connect_timeout`, s: the links wait in
+/// slices of at least 1 ms, so a shorter timeout could not be honoured.
+pub const MIN_TIMEOUT_S: f64 = 1e-3;
+
+/// Reads a text file that must be a regular file of at most `max_bytes` bytes: a FIFO, a
+/// device (e.g. `/dev/zero`) or a directory is refused before anything is read, so that a
+/// wrong path neither hangs nor fills the memory.
+pub fn read_text_file(path: &Path, max_bytes: u64) -> std::io::Result<String> {
+    use std::io::Read;
+    let md = std::fs::metadata(path)?;
+    if !md.is_file() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file (a directory, FIFO or device cannot be read as one)",
+        ));
+    }
+    if md.len() > max_bytes {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("{} bytes; at most {max_bytes} are read", md.len()),
+        ));
+    }
+    let mut text = String::new();
+    std::fs::File::open(path)?
+        .take(max_bytes + 1)
+        .read_to_string(&mut text)?;
+    if text.len() as u64 > max_bytes {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("grew past {max_bytes} bytes while being read"),
+        ));
+    }
+    Ok(text)
+}
+
 /// The whole run: robot, simulation timing, task, controller gains, initial state, transport.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -400,7 +438,7 @@ pub const START_TOLERANCE: f64 = 1e-6;
 impl RunConfig {
     /// Reads and validates a configuration file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let text = read_text_file(path, MAX_CONFIG_BYTES).map_err(|source| ConfigError::Read {
             path: path.to_owned(),
             source,
         })?;
@@ -534,8 +572,14 @@ impl RunConfig {
             ("transport.step_timeout", t.step_timeout),
             ("transport.connect_timeout", t.connect_timeout),
         ] {
-            if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
-                return Err(self.invalid(name, format!("{v} s must be in (0, 86400]")));
+            if !(v.is_finite() && (MIN_TIMEOUT_S..=86_400.0).contains(&v)) {
+                return Err(self.invalid(
+                    name,
+                    format!(
+                        "{v} s must be in [{MIN_TIMEOUT_S}, 86400] (below 1 ms a wait cannot be \
+                         resolved)"
+                    ),
+                ));
             }
         }
         if let Some(seed) = &self.initial.seed {

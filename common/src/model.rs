@@ -314,32 +314,10 @@ impl RobotModel {
                     return Err(bad(format!("velocity limit {v} must be finite and > 0")));
                 }
             }
-            if !(b.mass.is_finite() && b.mass >= 0.0) {
-                return Err(bad(format!("body mass {} must be finite and ≥ 0", b.mass)));
+            if !finite3(&b.com) {
+                return Err(bad("body centre of mass must be finite".into()));
             }
-            if !(finite3(&b.com) && b.inertia.iter().all(|x| x.is_finite())) {
-                return Err(bad("body centre of mass and inertia must be finite".into()));
-            }
-            let i3 = &b.inertia;
-            let asym = (i3 - i3.transpose()).abs().max();
-            let scale = i3.abs().max().max(f64::MIN_POSITIVE);
-            if asym > 1e-12 * scale {
-                return Err(bad("body inertia tensor must be symmetric".into()));
-            }
-            let eig = i3.symmetric_eigenvalues();
-            let (e0, e1, e2) = (eig[0], eig[1], eig[2]);
-            let tol = 1e-9 * scale;
-            if e0 < -tol
-                || e1 < -tol
-                || e2 < -tol
-                || e0 > e1 + e2 + tol
-                || e1 > e0 + e2 + tol
-                || e2 > e0 + e1 + tol
-            {
-                return Err(bad(format!(
-                    "body inertia tensor (principal moments {e0}, {e1}, {e2}) must be positive semi-definite and satisfy the triangle inequality"
-                )));
-            }
+            check_inertia(b.mass, &b.inertia).map_err(|p| bad(format!("body {p}")))?;
         }
         if parts.bodies.last().is_some_and(|b| b.mass == 0.0) {
             let outboard: f64 = parts.bodies.iter().map(|b| b.mass).sum();
@@ -770,6 +748,48 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
         h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     h
+}
+
+/// Checks that a rigid body's mass and rotational inertia about its centre of mass are
+/// physical: mass finite and ≥ 0; inertia finite, symmetric, positive semi-definite and
+/// satisfying the triangle inequality of its principal moments; and no inertia without mass.
+/// The error says which rule fails, with the values.
+pub fn check_inertia(mass: f64, inertia: &Matrix3<f64>) -> Result<(), String> {
+    if !(mass.is_finite() && mass >= 0.0) {
+        return Err(format!("mass {mass} must be finite and ≥ 0"));
+    }
+    if !inertia.iter().all(|x| x.is_finite()) {
+        return Err("inertia tensor must be finite".into());
+    }
+    let i3 = inertia;
+    if mass == 0.0 && i3.iter().any(|&x| x != 0.0) {
+        return Err(
+            "mass 0 with a non-zero inertia tensor is not physical (give the mass, or zero the \
+             inertia of a massless link)"
+                .into(),
+        );
+    }
+    let asym = (i3 - i3.transpose()).abs().max();
+    let scale = i3.abs().max().max(f64::MIN_POSITIVE);
+    if asym > 1e-12 * scale {
+        return Err("inertia tensor must be symmetric".into());
+    }
+    let eig = i3.symmetric_eigenvalues();
+    let (e0, e1, e2) = (eig[0], eig[1], eig[2]);
+    let tol = 1e-9 * scale;
+    if e0 < -tol
+        || e1 < -tol
+        || e2 < -tol
+        || e0 > e1 + e2 + tol
+        || e1 > e0 + e2 + tol
+        || e2 > e0 + e1 + tol
+    {
+        return Err(format!(
+            "inertia tensor (principal moments {e0}, {e1}, {e2}) must be positive \
+             semi-definite and satisfy the triangle inequality"
+        ));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -177,12 +177,17 @@ fn combine(pieces: &[Piece]) -> Body {
     }
 }
 
-/// Reads `path` and builds the chain `chain` from it.
+/// Largest URDF file read, bytes (meshes live in files of their own).
+pub const MAX_URDF_BYTES: u64 = 64 << 20;
+
+/// Reads and builds the chain `chain` from the URDF file `path` (a regular file of at most
+/// [`MAX_URDF_BYTES`]).
 pub fn load(path: &Path, chain: &UrdfChain<'_>) -> Result<RobotModel, UrdfError> {
-    let text = std::fs::read_to_string(path).map_err(|e| UrdfError::Parse {
-        path: path.to_owned(),
-        message: format!("cannot read: {e}"),
-    })?;
+    let text =
+        crate::config::read_text_file(path, MAX_URDF_BYTES).map_err(|e| UrdfError::Parse {
+            path: path.to_owned(),
+            message: format!("cannot read: {e}"),
+        })?;
     from_str(&text, path, chain)
 }
 
@@ -197,6 +202,34 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
         element,
         problem,
     };
+    // Names are keys: a second link or joint of one name would silently replace the first
+    // (and drop its inertia).
+    let mut seen = std::collections::HashSet::new();
+    for l in &robot.links {
+        if !seen.insert(l.name.as_str()) {
+            return Err(unsupported(
+                format!("link {:?}", l.name),
+                "appears twice; every link needs a name of its own".into(),
+            ));
+        }
+    }
+    let mut seen = std::collections::HashSet::new();
+    for j in &robot.joints {
+        if !seen.insert(j.name.as_str()) {
+            return Err(unsupported(
+                format!("joint {:?}", j.name),
+                "appears twice; every joint needs a name of its own".into(),
+            ));
+        }
+    }
+    for l in &robot.links {
+        let i = &l.inertial.inertia;
+        let tensor = Matrix3::new(
+            i.ixx, i.ixy, i.ixz, i.ixy, i.iyy, i.iyz, i.ixz, i.iyz, i.izz,
+        );
+        crate::model::check_inertia(l.inertial.mass.value, &tensor)
+            .map_err(|problem| unsupported(format!("link {:?} <inertial>", l.name), problem))?;
+    }
     let links: HashMap<&str, &urdf_rs::Link> =
         robot.links.iter().map(|l| (l.name.as_str(), l)).collect();
     for name in [chain.base, chain.tip] {
@@ -308,6 +341,24 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
         };
         let lim = &j.limit;
         let continuous = matches!(j.joint_type, urdf_rs::JointType::Continuous);
+        for (what, v) in [("effort", lim.effort), ("velocity", lim.velocity)] {
+            // NaN fails this too: it must not read as "unlimited".
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(unsupported(
+                    element,
+                    format!("<limit {what}=\"{v}\"> must be a finite number ≥ 0 (0: unlimited)"),
+                ));
+            }
+        }
+        if !(lim.lower.is_finite() && lim.upper.is_finite()) {
+            return Err(unsupported(
+                element,
+                format!(
+                    "<limit lower=\"{}\" upper=\"{}\"> must be finite",
+                    lim.lower, lim.upper
+                ),
+            ));
+        }
         let position_limit = if continuous || lim.lower == lim.upper {
             None
         } else if lim.lower < lim.upper {
@@ -318,12 +369,7 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
                 format!("limit lower {} > upper {}", lim.lower, lim.upper),
             ));
         };
-        if lim.effort < 0.0 || lim.velocity < 0.0 {
-            return Err(unsupported(
-                element,
-                "effort and velocity limits must be ≥ 0".into(),
-            ));
-        }
+
         joints.push(Joint {
             name: j.name.clone(),
             kind,
@@ -496,6 +542,60 @@ mod tests {
         // Parallel axis: izz = 0.02 + 2·0.1² + 1·0.2² = 0.08; ixx unchanged (all on the x axis).
         assert!((b.inertia[(2, 2)] - 0.08).abs() < 1e-15);
         assert!((b.inertia[(0, 0)] - 0.01).abs() < 1e-15);
+    }
+
+    fn refusal(text: &str) -> String {
+        from_str(text, Path::new("t.urdf"), &chain())
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn duplicate_link_and_joint_names_are_refused_by_name() {
+        // A second link "b" would otherwise replace the first and drop its inertia.
+        let dup_link = two_link(r#"<link name="b"/>"#);
+        let e = refusal(&dup_link);
+        assert!(
+            e.contains("t.urdf") && e.contains("link \"b\"") && e.contains("twice"),
+            "{e}"
+        );
+        let dup_joint = two_link(
+            r#"<link name="x"/><joint name="j1" type="fixed"><parent link="tip"/><child link="x"/></joint>"#,
+        );
+        let e = refusal(&dup_joint);
+        assert!(e.contains("joint \"j1\"") && e.contains("twice"), "{e}");
+    }
+
+    #[test]
+    fn non_finite_or_negative_efforts_are_refused_not_unlimited() {
+        for bad in ["NaN", "-5", "inf"] {
+            let text = two_link("").replace(r#"effort="10""#, &format!(r#"effort="{bad}""#));
+            let e = refusal(&text);
+            assert!(
+                e.contains("joint \"j1\"") && e.contains("effort"),
+                "{bad}: {e}"
+            );
+        }
+        let text = two_link("").replace(r#"velocity="2""#, r#"velocity="NaN""#);
+        assert!(refusal(&text).contains("velocity"));
+    }
+
+    #[test]
+    fn unphysical_masses_and_inertias_are_refused_with_the_link() {
+        // Mass 0 with an inertia.
+        let text = two_link("").replace(r#"<mass value="1"/>"#, r#"<mass value="0"/>"#);
+        let e = refusal(&text);
+        assert!(e.contains("link \"b\"") && e.contains("mass 0"), "{e}");
+        // Negative mass.
+        let text = two_link("").replace(r#"<mass value="1"/>"#, r#"<mass value="-1"/>"#);
+        assert!(refusal(&text).contains("link \"b\""));
+        // Principal moments 0.01, 0.01, 0.05 break the triangle inequality.
+        let text = two_link("").replace(r#"izz="0.005""#, r#"izz="0.05""#);
+        let e = refusal(&text);
+        assert!(e.contains("link \"b\"") && e.contains("triangle"), "{e}");
+        // A negative moment is not positive semi-definite.
+        let text = two_link("").replace(r#"izz="0.005""#, r#"izz="-0.005""#);
+        assert!(refusal(&text).contains("semi-definite"));
     }
 
     #[test]

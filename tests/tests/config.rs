@@ -112,6 +112,16 @@ fn bad_values_are_refused_naming_file_field_and_rule() {
             "transport.step_timeout",
         ),
         (
+            "step_timeout = 10.0",
+            "step_timeout = 1e-9",
+            "transport.step_timeout",
+        ),
+        (
+            "connect_timeout = 30.0",
+            "connect_timeout = 0.0005",
+            "below 1 ms",
+        ),
+        (
             "gravity = [0.0, 0.0]",
             "gravity = [0.0, 0.0]\ncolour = \"red\"",
             "unknown field",
@@ -127,6 +137,41 @@ fn bad_values_are_refused_naming_file_field_and_rule() {
             "{to}: {err} does not mention {expect}"
         );
     }
+}
+
+/// A FIFO, a device or an oversized file as the configuration is refused before it is read
+/// (no hang waiting for a writer, no reading /dev/zero until the memory is gone).
+#[test]
+fn configurations_that_are_not_small_regular_files_are_refused_at_once() {
+    let dir = std::env::temp_dir().join(format!("cosim-cfg-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let fifo = dir.join("fifo.toml");
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success());
+    let big = dir.join("big.toml");
+    std::fs::write(
+        &big,
+        vec![b'#'; (cosim_common::config::MAX_CONFIG_BYTES + 1) as usize],
+    )
+    .unwrap();
+    for (path, expect) in [
+        (fifo.as_path(), "not a regular file"),
+        (Path::new("/dev/zero"), "not a regular file"),
+        (dir.as_path(), "not a regular file"),
+        (big.as_path(), "at most"),
+    ] {
+        let err = RunConfig::from_file(path).unwrap_err().to_string();
+        assert!(
+            err.contains(&path.display().to_string()) && err.contains(expect),
+            "{}: {err}",
+            path.display()
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
