@@ -11,8 +11,10 @@ use iceoryx2::prelude::ZeroCopySend;
 pub const MAX_DOF: usize = 16;
 /// Largest task-space dimension a message can carry.
 pub const MAX_TASK: usize = 6;
+/// Size of [`Header`] on the wire, bytes.
+pub const HEADER_SIZE: usize = 56;
 /// Version of the wire protocol; both sides must agree at the handshake.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// What a [`PlantState`] or [`JointCommand`] message means.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,7 +45,7 @@ impl MsgKind {
 
 /// Fields every message starts with; the handshake compares them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("CosimHeaderV2")]
+#[type_name("CosimHeaderV3")]
 #[repr(C)]
 pub struct Header {
     /// [`PROTOCOL_VERSION`] of the sender.
@@ -60,6 +62,48 @@ pub struct Header {
     pub dt_ns: u64,
     /// Hash of the robot model and its actuator limits (see `RobotModel::hash`).
     pub model_hash: u64,
+    /// The run token P: a random non-zero number the plant draws when it starts. Every
+    /// message of the plant carries it, and a controller echoes it in every message it sends,
+    /// beginning with its reply to the plant's `Hello`.
+    pub run_token: u64,
+    /// In a controller's message: its own random non-zero token C, the same in every message
+    /// it sends. In the plant's messages: [`controller_tag`]`(C)` of the controller it is bound
+    /// to, or 0 in a `Hello` that invites any controller. The plant never sends C itself, so a
+    /// copy of a state's header cannot pass for a command.
+    pub controller_token: u64,
+}
+
+/// A fresh random non-zero token (run token or controller token) from the operating system's
+/// random source.
+pub fn new_token() -> u64 {
+    loop {
+        // getrandom fails only where the OS has no random source at all; fall back to the
+        // address-space randomisation and the clock mixed together rather than stop a run.
+        let t = getrandom::u64().unwrap_or_else(|_| fallback_entropy());
+        if t != 0 {
+            return t;
+        }
+    }
+}
+
+fn fallback_entropy() -> u64 {
+    use std::hash::{BuildHasher, RandomState};
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    RandomState::new().hash_one((nanos, std::process::id()))
+}
+
+/// What the plant puts in `controller_token` for the controller whose token is `c`: the first
+/// 8 bytes, read little-endian, of SHA-1 over the 8 little-endian bytes of `c` (in Python:
+/// `int.from_bytes(hashlib.sha1(c.to_bytes(8, "little")).digest()[:8], "little")`). A
+/// controller recognises states meant for it by this tag; it cannot be turned back into `c`.
+pub fn controller_tag(c: u64) -> u64 {
+    let d = sha1_smol::Sha1::from(c.to_le_bytes()).digest().bytes();
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&d[..8]);
+    u64::from_le_bytes(b)
 }
 
 impl Header {
@@ -73,6 +117,8 @@ impl Header {
             task_dim: model.task_dim() as u32,
             dt_ns,
             model_hash: model.hash(),
+            run_token: 0,
+            controller_token: 0,
         }
     }
 
@@ -157,7 +203,7 @@ impl Header {
 
 /// State published by the plant at the start of control step k.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("CosimPlantStateV2")]
+#[type_name("CosimPlantStateV3")]
 #[repr(C)]
 pub struct PlantState {
     /// Common header; `header.step` is k.
@@ -187,7 +233,7 @@ impl PlantState {
 /// Besides the torque it carries the controller's diagnostics so that the plant can record a
 /// complete log: the torque before any limit handling, and the desired task and null motion.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("CosimJointCommandV2")]
+#[type_name("CosimJointCommandV3")]
 #[repr(C)]
 pub struct JointCommand {
     /// Common header; `header.step` must equal the answered state's step.
@@ -240,27 +286,32 @@ mod tests {
     /// The documented wire layout (docs/protocol.md) must not drift.
     #[test]
     fn layout_matches_protocol_doc() {
-        assert_eq!(size_of::<Header>(), 40);
+        assert_eq!(size_of::<Header>(), HEADER_SIZE);
         assert_eq!(offset_of!(Header, step), 8);
         assert_eq!(offset_of!(Header, dof), 16);
         assert_eq!(offset_of!(Header, dt_ns), 24);
         assert_eq!(offset_of!(Header, model_hash), 32);
-        assert_eq!(size_of::<PlantState>(), 40 + 3 * 8 * MAX_DOF);
-        assert_eq!(offset_of!(PlantState, q), 40);
-        assert_eq!(offset_of!(JointCommand, saturated), 40);
-        assert_eq!(offset_of!(JointCommand, tau), 48);
+        assert_eq!(offset_of!(Header, run_token), 40);
+        assert_eq!(offset_of!(Header, controller_token), 48);
+        assert_eq!(HEADER_SIZE, 56);
+        assert_eq!(size_of::<PlantState>(), 56 + 3 * 8 * MAX_DOF);
+        assert_eq!(size_of::<PlantState>(), 440);
+        assert_eq!(offset_of!(PlantState, q), 56);
+        assert_eq!(offset_of!(JointCommand, saturated), 56);
+        assert_eq!(offset_of!(JointCommand, tau), 64);
         assert_eq!(
             offset_of!(JointCommand, vnull_d),
-            48 + 2 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
+            64 + 2 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
         );
         assert_eq!(
             offset_of!(JointCommand, task_residual),
-            48 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
+            64 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
         );
         assert_eq!(
             size_of::<JointCommand>(),
-            48 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK + 8
+            64 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK + 8
         );
+        assert_eq!(size_of::<JointCommand>(), 552);
         assert_eq!(align_of::<JointCommand>(), 8);
     }
 
@@ -292,6 +343,26 @@ mod tests {
             .contains("0x0000000000000008"));
         let d = Header { dt_ns: 2, ..a };
         assert!(a.check_peer(&d, "p", "c").unwrap_err().field == "dt_ns");
+    }
+
+    /// The tag is SHA-1's first 8 bytes: SHA-1 of eight zero bytes is
+    /// 05fe405753166f125559e7c9ac558654f107c7e9 (Python: `hashlib.sha1(bytes(8)).hexdigest()`).
+    #[test]
+    fn controller_tag_is_the_documented_sha1_prefix() {
+        assert_eq!(
+            controller_tag(0),
+            u64::from_le_bytes([0x05, 0xfe, 0x40, 0x57, 0x53, 0x16, 0x6f, 0x12])
+        );
+        assert_ne!(controller_tag(1), controller_tag(2));
+        assert_ne!(controller_tag(7), 7);
+    }
+
+    #[test]
+    fn tokens_are_non_zero_and_differ() {
+        let a: Vec<u64> = (0..64).map(|_| new_token()).collect();
+        assert!(a.iter().all(|&t| t != 0));
+        let distinct: std::collections::BTreeSet<_> = a.iter().collect();
+        assert_eq!(distinct.len(), a.len());
     }
 
     #[test]

@@ -35,6 +35,8 @@ fn plant_hello() -> Header {
         task_dim: 3,
         dt_ns: 1_000_000,
         model_hash: 0x1234_5678_9abc_def0,
+        run_token: 0x5eed_0003,
+        controller_token: 0,
     }
 }
 
@@ -42,6 +44,8 @@ fn controller_hello() -> Header {
     // Different from the plant's in one field, to see that each side gets the other's header.
     Header {
         model_hash: 0x0fed_cba9_8765_4321,
+        run_token: 0,
+        controller_token: 0xc0de_0003,
         ..plant_hello()
     }
 }
@@ -63,7 +67,14 @@ fn plant_session<S: Service>(
     let mut link = Iox2PlantLink::<S>::open(run)?;
     let peer = link.connect(&hello, deadline)?;
     assert_eq!(kind(&peer), Some(MsgKind::Hello));
-    assert_eq!(peer, controller_hello());
+    // The controller's Hello, answering this plant's run token.
+    assert_eq!(
+        peer,
+        Header {
+            run_token: hello.run_token,
+            ..controller_hello()
+        }
+    );
 
     let t0 = Instant::now();
     for k in 0..steps {
@@ -601,7 +612,7 @@ fn ipc_run_id_reusable_after_unnoticed_sigkill() {
 #[test]
 fn wire_layout_matches_protocol_doc() {
     use core::mem::{align_of, offset_of, size_of};
-    assert_eq!((size_of::<Header>(), align_of::<Header>()), (40, 8));
+    assert_eq!((size_of::<Header>(), align_of::<Header>()), (56, 8));
     let header = [
         offset_of!(Header, protocol),
         offset_of!(Header, kind),
@@ -610,12 +621,14 @@ fn wire_layout_matches_protocol_doc() {
         offset_of!(Header, task_dim),
         offset_of!(Header, dt_ns),
         offset_of!(Header, model_hash),
+        offset_of!(Header, run_token),
+        offset_of!(Header, controller_token),
     ];
-    assert_eq!(header, [0, 4, 8, 16, 20, 24, 32]);
+    assert_eq!(header, [0, 4, 8, 16, 20, 24, 32, 40, 48]);
 
     assert_eq!(
         (size_of::<PlantState>(), align_of::<PlantState>()),
-        (424, 8)
+        (440, 8)
     );
     let state = [
         offset_of!(PlantState, header),
@@ -623,11 +636,11 @@ fn wire_layout_matches_protocol_doc() {
         offset_of!(PlantState, qd),
         offset_of!(PlantState, tau_applied),
     ];
-    assert_eq!(state, [0, 40, 168, 296]);
+    assert_eq!(state, [0, 56, 184, 312]);
 
     assert_eq!(
         (size_of::<JointCommand>(), align_of::<JointCommand>()),
-        (536, 8)
+        (552, 8)
     );
     let command = [
         offset_of!(JointCommand, header),
@@ -640,7 +653,7 @@ fn wire_layout_matches_protocol_doc() {
         offset_of!(JointCommand, vnull_d),
         offset_of!(JointCommand, task_residual),
     ];
-    assert_eq!(command, [0, 40, 44, 48, 176, 304, 352, 400, 528]);
+    assert_eq!(command, [0, 56, 60, 64, 192, 320, 368, 416, 544]);
     assert_eq!(
         [
             MsgKind::Hello as u32,

@@ -83,7 +83,14 @@ pub fn main_with(args: &ControllerArgs) -> anyhow::Result<u64> {
     )
     .with_context(|| format!("controller of run {run_id}"))?;
     // The error's Display already tells the whole story; keep anyhow from repeating its sources.
-    let steps = run(&mut runtime, &mut link, Timeouts::from_config(&cfg))
-        .map_err(|e| anyhow::anyhow!("controller of run {run_id}: {e}"))?;
+    let result = run(&mut runtime, &mut link, Timeouts::from_config(&cfg));
+    if runtime.foreign() > 0 {
+        eprintln!(
+            "cosim-controller: warning: run {run_id}: ignored {} messages on its state service \
+             that were not from the run's plant (another run token)",
+            runtime.foreign()
+        );
+    }
+    let steps = result.map_err(|e| anyhow::anyhow!("controller of run {run_id}: {e}"))?;
     Ok(steps)
 }

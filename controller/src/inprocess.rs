@@ -31,8 +31,12 @@ impl InProcessLink {
 }
 
 impl PlantLink for InProcessLink {
-    fn connect(&mut self, _hello: &Header, _deadline: Instant) -> Result<Header, TransportError> {
-        Ok(self.runtime.hello())
+    fn connect(&mut self, hello: &Header, _deadline: Instant) -> Result<Header, TransportError> {
+        self.runtime.bind(hello);
+        Ok(Header {
+            kind: MsgKind::Hello as u32,
+            ..self.runtime.hello()
+        })
     }
 
     fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {

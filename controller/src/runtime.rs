@@ -6,7 +6,8 @@ use std::time::{Duration, Instant};
 use cosim_common::config::RunConfig;
 use cosim_common::model::RobotModel;
 use cosim_common::msg::{
-    HandshakeMismatch, Header, JointCommand, MsgKind, PlantState, FLAG_TASK_NOT_HELD, MAX_DOF,
+    controller_tag, new_token, HandshakeMismatch, Header, JointCommand, MsgKind, PlantState,
+    FLAG_TASK_NOT_HELD, MAX_DOF,
 };
 use cosim_common::transport::{ControllerLink, TransportError};
 use nalgebra::DVector;
@@ -44,6 +45,26 @@ pub enum ControllerError {
     /// The control law failed.
     #[error(transparent)]
     Control(#[from] ControlError),
+    /// The plant of the run took another controller: this one is not part of the run.
+    #[error(
+        "step {step}: the plant drives this run with another controller; this one stops \
+         (start each controller with a run id of its own)"
+    )]
+    Superseded {
+        /// Step of the state that showed it.
+        step: u64,
+    },
+}
+
+/// Who a received state is from, as far as this controller can tell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Origin {
+    /// The plant this controller is bound to, addressing it.
+    Own,
+    /// Another run token: not the plant of this run (stale, replayed or forged).
+    Foreign,
+    /// The run's plant, bound to another controller.
+    OtherController,
 }
 
 /// A controller wrapped for the wire: turns [`PlantState`]s into [`JointCommand`]s.
@@ -55,6 +76,7 @@ pub struct ControllerRuntime {
     qd: DVector<f64>,
     out: ControlOutput,
     answered: u64,
+    foreign: u64,
 }
 
 impl std::fmt::Debug for ControllerRuntime {
@@ -85,18 +107,47 @@ impl ControllerRuntime {
         controller.reset();
         Self {
             controller,
-            hello: Header::for_run(model, cfg.dt_ns()),
+            hello: Header {
+                controller_token: new_token(),
+                ..Header::for_run(model, cfg.dt_ns())
+            },
             dt: cfg.dt_ns() as f64 * 1e-9,
             q: DVector::zeros(model.dof()),
             qd: DVector::zeros(model.dof()),
             out: ControlOutput::new(model),
             answered: 0,
+            foreign: 0,
         }
     }
 
-    /// The handshake header of this side.
+    /// The handshake header of this side: its controller token, and the run token once bound.
     pub fn hello(&self) -> Header {
         self.hello
+    }
+
+    /// Joins the run of the plant whose `Hello` is `plant`: every command carries its run token
+    /// from now on.
+    pub fn bind(&mut self, plant: &Header) {
+        self.hello.run_token = plant.run_token;
+    }
+
+    /// Whether `state` comes from the bound plant and addresses this controller. A `Hello` of
+    /// the bound plant is `Own` (it invites any controller).
+    pub fn origin(&self, state: &Header) -> Origin {
+        if state.run_token != self.hello.run_token {
+            Origin::Foreign
+        } else if state.msg_kind() == Some(MsgKind::Hello)
+            || state.controller_token == controller_tag(self.hello.controller_token)
+        {
+            Origin::Own
+        } else {
+            Origin::OtherController
+        }
+    }
+
+    /// States ignored because they carried another run token.
+    pub fn foreign(&self) -> u64 {
+        self.foreign
     }
 
     /// Name of the wrapped controller.
@@ -182,9 +233,11 @@ impl Timeouts {
 const LINGER: Duration = Duration::from_secs(2);
 
 /// Waits until the plant answers with `Abort`/`End` or disappears, or until `deadline`.
-fn linger(link: &mut dyn ControllerLink, deadline: Instant) {
+fn linger(link: &mut dyn ControllerLink, run_token: u64, deadline: Instant) {
     while let Ok(s) = link.recv_state(deadline) {
-        if matches!(s.header.msg_kind(), Some(MsgKind::Abort | MsgKind::End)) {
+        if s.header.run_token == run_token
+            && matches!(s.header.msg_kind(), Some(MsgKind::Abort | MsgKind::End))
+        {
             return;
         }
     }
@@ -198,11 +251,12 @@ pub fn run(
     link: &mut dyn ControllerLink,
     timeouts: Timeouts,
 ) -> Result<u64, ControllerError> {
-    let hello = runtime.hello();
     let transport = |step| move |source| ControllerError::Transport { step, source };
     let peer = link
-        .connect(&hello, Instant::now() + timeouts.connect)
+        .connect(&runtime.hello(), Instant::now() + timeouts.connect)
         .map_err(transport(0))?;
+    runtime.bind(&peer);
+    let hello = runtime.hello();
     let abort = |link: &mut dyn ControllerLink, step| {
         // Best effort: the plant may already be gone.
         let _ = link.send_command(&JointCommand::zeroed(Header::with(
@@ -215,7 +269,7 @@ pub fn run(
         abort(link, 0);
         // Stay until the plant has read the Hello reply and answered with its own Abort (or
         // left): samples of a publisher that is gone can no longer be read.
-        linger(link, Instant::now() + LINGER);
+        linger(link, hello.run_token, Instant::now() + LINGER);
         return Err(e.into());
     }
     loop {
@@ -223,6 +277,18 @@ pub fn run(
         let state = link
             .recv_state(Instant::now() + timeouts.step)
             .map_err(transport(next))?;
+        match runtime.origin(&state.header) {
+            Origin::Own => {}
+            Origin::Foreign => {
+                runtime.foreign += 1;
+                continue;
+            }
+            Origin::OtherController => {
+                return Err(ControllerError::Superseded {
+                    step: state.header.step,
+                })
+            }
+        }
         match state.header.msg_kind() {
             Some(MsgKind::Step) => match runtime.respond(&state) {
                 Ok(cmd) => link
@@ -293,12 +359,18 @@ mod tests {
         }
     }
 
+    /// A runtime and the header of a plant bound to it (run token P, tag of its token).
     fn setup() -> (ControllerRuntime, Header) {
         let text = include_str!("../../configs/paper.toml");
         let cfg = RunConfig::from_toml_str(text, std::path::Path::new("paper.toml")).unwrap();
         let model = cfg.model().unwrap();
         let rt = ControllerRuntime::new(&cfg, &model, ControllerKind::Clip).unwrap();
-        let h = rt.hello();
+        let mine = rt.hello();
+        let h = Header {
+            run_token: 0x5eed_0002,
+            controller_token: controller_tag(mine.controller_token),
+            ..mine
+        };
         (rt, h)
     }
 
@@ -345,6 +417,33 @@ mod tests {
             matches!(e, ControllerError::PlantAborted { step: 7 }),
             "{e}"
         );
+    }
+
+    /// States of another run are skipped; a state of the run's plant addressed to another
+    /// controller stops this one with an error that says so; commands carry both tokens.
+    #[test]
+    fn foreign_states_are_ignored_and_another_controllers_run_is_left() {
+        let (mut rt, h) = setup();
+        let mut forged_end = PlantState::zeroed(Header::with(&h, MsgKind::End, 3));
+        forged_end.header.run_token ^= 1;
+        let mut step0 = PlantState::zeroed(Header::with(&h, MsgKind::Step, 0));
+        // A bent arm (q = 0 is a singular, stretched pose).
+        step0.q[..3].copy_from_slice(&[0.3, 0.9, 0.6]);
+        let mut for_other = PlantState::zeroed(Header::with(&h, MsgKind::Step, 1));
+        for_other.header.controller_token ^= 1;
+        let mut link = Script {
+            hello: h,
+            states: VecDeque::from([forged_end, step0, for_other]),
+            sent: vec![],
+        };
+        let e = run(&mut rt, &mut link, timeouts()).unwrap_err();
+        assert!(matches!(e, ControllerError::Superseded { step: 1 }), "{e}");
+        assert!(e.to_string().contains("another controller"), "{e}");
+        assert_eq!(rt.foreign(), 1);
+        assert_eq!(link.sent.len(), 1, "step 0 answered, nothing else");
+        let c = link.sent[0].header;
+        assert_eq!(c.run_token, h.run_token);
+        assert_eq!(controller_tag(c.controller_token), h.controller_token);
     }
 
     #[test]

@@ -568,7 +568,11 @@ fn echo_plant(link: &mut dyn PlantLink, trips: u64) -> Result<Vec<f64>, Transpor
 
 /// Controller-like side: answers every state at once with an empty command.
 fn echo_controller(link: &mut dyn ControllerLink) -> Result<u64, TransportError> {
-    let hello = echo_hello();
+    // A controller's token is never 0 (the plant's link skips such replies).
+    let hello = Header {
+        controller_token: 1,
+        ..echo_hello()
+    };
     link.connect(&hello, Instant::now() + ECHO_TIMEOUT)?;
     let mut answered = 0;
     loop {

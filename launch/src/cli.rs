@@ -56,6 +56,10 @@ pub struct PaperArgs {
     /// Transport of the three runs.
     #[arg(long, value_enum, default_value = "ipc")]
     pub transport: Transport,
+    /// Replace the outputs of an earlier `cosim paper` in the output directory (refused
+    /// otherwise).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Arguments of `cosim run`.
@@ -85,4 +89,7 @@ pub struct RunArgs {
     /// How both processes wait for each other: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = cosim_plant::cli::parse_wait)]
     pub wait: cosim_common::transport::iox2::WaitStrategy,
+    /// Replace the outputs of an earlier run in the output directory (refused otherwise).
+    #[arg(long)]
+    pub force: bool,
 }

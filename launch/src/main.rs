@@ -50,6 +50,7 @@ fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
         transport: a.transport,
         mode: a.mode,
         wait: a.wait,
+        force: a.force,
     };
     let s = supervisor::run(&spec).with_context(|| format!("run {run_id}"))?;
     println!(

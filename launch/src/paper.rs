@@ -1,5 +1,6 @@
 //! `cosim paper`: the paper's three scenarios, their figures and a comparison table.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -7,10 +8,14 @@ use anyhow::Context;
 use cosim_common::config::RunConfig;
 use cosim_controller::ControllerKind;
 use cosim_plant::figures::plot_comparison;
+use cosim_plant::out_dir;
 use cosim_plant::output::{figure_data_from_log, Summary};
 
 use crate::cli::{PaperArgs, Transport};
 use crate::supervisor::{self, fresh_run_id, RunSpec};
+
+/// Files `cosim paper` writes at the top of its output directory.
+pub const PAPER_FILES: [&str; 3] = ["config.toml", "summary.md", "comparison.png"];
 
 /// The shipped paper configuration, used when `--config` is not given.
 pub const PAPER_TOML: &str = include_str!("../../configs/paper.toml");
@@ -70,7 +75,6 @@ pub struct PaperReport {
 pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
     let start = Instant::now();
     let out = &args.out;
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     // Keep the exact configuration with the results.
     let text = match &args.config {
         Some(p) => {
@@ -97,7 +101,15 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
         }
         None => text,
     };
-    std::fs::write(&config, &text).with_context(|| format!("cannot write {}", config.display()))?;
+    // Every output directory is checked before the first run starts, so that a refusal
+    // (earlier outputs without --force, another live run) leaves nothing half done.
+    let _claim = out_dir::claim(out, &PAPER_FILES, args.force)?;
+    for sc in SCENARIOS {
+        out_dir::check(&out.join(sc.name), &out_dir::RUN_FILES, args.force)?;
+    }
+    out_dir::create_file(&config)
+        .and_then(|mut f| f.write_all(text.as_bytes()))
+        .with_context(|| format!("cannot write {}", config.display()))?;
     let cfg = RunConfig::from_file(&config)?;
     let model = cfg.model()?;
     let limits_text = limits_phrase(&model);
@@ -114,6 +126,7 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
             transport: args.transport,
             mode: cosim_plant::cli::Mode::Lockstep,
             wait: Default::default(),
+            force: args.force,
         };
         let summary = supervisor::run(&spec).with_context(|| format!("scenario {}", sc.name))?;
         summaries.push((sc, summary));
@@ -149,7 +162,8 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
         args.transport,
         wall_time_s,
     );
-    std::fs::write(out.join("summary.md"), &table)
+    out_dir::create_file(&out.join("summary.md"))
+        .and_then(|mut f| f.write_all(table.as_bytes()))
         .with_context(|| format!("cannot write {}", out.join("summary.md").display()))?;
     Ok(PaperReport {
         summaries,

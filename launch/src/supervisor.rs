@@ -36,6 +36,8 @@ pub struct RunSpec {
     pub mode: Mode,
     /// How the two processes wait for each other.
     pub wait: cosim_common::transport::iox2::WaitStrategy,
+    /// Replace the outputs of an earlier run in `out`.
+    pub force: bool,
 }
 
 /// A run id unique to this invocation: process id and wall-clock nanoseconds.
@@ -61,7 +63,14 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
             let model = cfg.model()?;
             let runtime = ControllerRuntime::new(&cfg, &model, spec.controller)?;
             let mut link = InProcessLink::new(runtime, spec.run_id.clone());
-            cosim_plant::cli::run_with_outputs(&spec.run_id, cfg, &spec.label, &spec.out, &mut link)
+            cosim_plant::cli::run_with_outputs(
+                &spec.run_id,
+                cfg,
+                &spec.label,
+                &spec.out,
+                spec.force,
+                &mut link,
+            )
         }
         Transport::Ipc => run_processes(spec, &cfg),
     }
@@ -79,6 +88,9 @@ fn child(exe: &Path, args: &[String]) -> anyhow::Result<Child> {
 /// the other is given the configured step timeout to notice and stop by itself, then killed,
 /// so no child outlives the launcher.
 fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
+    // Refuse outputs that cannot be written before any process starts (the plant claims the
+    // directory itself, again before its link opens).
+    cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;
     let exe = std::env::current_exe().context("cannot locate the cosim executable")?;
     let config = spec.config.display().to_string();
     let mut plant_args = vec![
@@ -107,6 +119,9 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
     }
     if spec.mode == Mode::Realtime {
         plant_args.extend(["--mode".into(), "realtime".into()]);
+    }
+    if spec.force {
+        plant_args.push("--force".into());
     }
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
     for args in [&mut plant_args, &mut ctrl_args] {

@@ -429,9 +429,15 @@ fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
         .unwrap()
         .model()
         .unwrap();
-    let hello = Header::for_run(&model, 1_000_000);
-    link.connect(&hello, Instant::now() + Duration::from_secs(10))
+    let mut hello = Header {
+        controller_token: cosim_common::msg::new_token(),
+        ..Header::for_run(&model, 1_000_000)
+    };
+    let plant_hello = link
+        .connect(&hello, Instant::now() + Duration::from_secs(10))
         .unwrap();
+    // Commands carry the run token of the plant's Hello and this controller's own token.
+    hello.run_token = plant_hello.run_token;
     let mut answered = 0;
     loop {
         let s = link

@@ -10,6 +10,7 @@ use cosim_common::transport::iox2::{Iox2Options, Iox2PlantLink, WaitStrategy};
 use cosim_common::transport::PlantLink;
 use iceoryx2::prelude::ipc;
 
+use crate::out_dir::{self, OutDirClaim};
 use crate::output::{RunOutputs, Summary};
 use crate::realtime::run_realtime;
 use crate::session::{run, PlantSpec, STOP};
@@ -48,6 +49,9 @@ pub struct PlantArgs {
     /// How the plant waits for each command: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = parse_wait)]
     pub wait: WaitStrategy,
+    /// Replace the outputs of an earlier run in the output directory (refused otherwise).
+    #[arg(long)]
+    pub force: bool,
     /// Stop when the process with this pid is no longer the parent (set by the launcher, so
     /// that no plant outlives it).
     #[arg(long, value_name = "PID", hide = true)]
@@ -84,21 +88,31 @@ pub fn run_with_outputs(
     cfg: RunConfig,
     label: &str,
     out: &Path,
+    replace: bool,
     link: &mut dyn PlantLink,
 ) -> anyhow::Result<Summary> {
     let spec = PlantSpec::new(run_id, cfg);
-    with_outputs(&spec, label, out, |spec, outputs| {
+    let claim = claim_out(out, replace)?;
+    with_outputs(&spec, label, &claim, |spec, outputs| {
         run(spec, link, outputs).map(|_| ())
     })
 }
 
-/// Creates the outputs, runs `body`, and finishes the outputs whatever happened.
+/// Claims the output directory of a run (see [`crate::out_dir`]); done before any link opens,
+/// so that a run whose outputs cannot be written never starts.
+pub fn claim_out(out: &Path, replace: bool) -> anyhow::Result<OutDirClaim> {
+    Ok(out_dir::claim(out, &out_dir::RUN_FILES, replace)?)
+}
+
+/// Creates the outputs in the claimed directory, runs `body`, and finishes the outputs
+/// whatever happened.
 fn with_outputs(
     spec: &PlantSpec,
     label: &str,
-    out: &Path,
+    claim: &OutDirClaim,
     body: impl FnOnce(&PlantSpec, &mut RunOutputs) -> Result<(), crate::PlantError>,
 ) -> anyhow::Result<Summary> {
+    let out = claim.dir();
     let run_id = &spec.run_id;
     let model = spec.cfg.model()?;
     let mut outputs = RunOutputs::create(out, run_id, label, &model, spec.cfg.sim.dt)
@@ -138,6 +152,9 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
     let mut spec = PlantSpec::new(&args.run, cfg);
     spec.parent = args.exit_with_parent;
     let run_id = args.run.clone();
+    // The outputs first: a run whose outputs cannot be written never opens its link.
+    let claim = claim_out(&args.out_dir(), args.force)
+        .with_context(|| format!("plant of run {}", args.run))?;
     let options = Iox2Options::with_wait(args.wait);
     let open = || {
         Iox2PlantLink::<ipc::Service>::open_with(&run_id, &options)
@@ -146,13 +163,13 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
     match args.mode {
         Mode::Lockstep => {
             let mut link = open().with_context(|| format!("plant of run {}", args.run))?;
-            with_outputs(&spec, &label, &args.out_dir(), |spec, outputs| {
+            with_outputs(&spec, &label, &claim, |spec, outputs| {
                 run(spec, link.as_mut(), outputs).map(|_| ())
             })
         }
         Mode::Realtime => {
             let mut open = open;
-            with_outputs(&spec, &label, &args.out_dir(), |spec, outputs| {
+            with_outputs(&spec, &label, &claim, |spec, outputs| {
                 run_realtime(spec, &mut open, outputs).map(|_| ())
             })
         }

@@ -10,6 +10,7 @@
 
 pub mod cli;
 pub mod figures;
+pub mod out_dir;
 pub mod output;
 pub mod realtime;
 pub mod session;
@@ -102,6 +103,17 @@ pub enum PlantError {
     /// Writing the outputs failed.
     #[error("writing outputs: {0}")]
     Output(#[from] std::io::Error),
+}
+
+impl PlantError {
+    /// The error for a failed link while step `step` was pending: a stop request that ended
+    /// the wait is [`PlantError::Interrupted`], anything else [`PlantError::Transport`].
+    pub fn from_link(step: u64, source: TransportError) -> Self {
+        match source {
+            TransportError::Interrupted { .. } => PlantError::Interrupted { step },
+            source => PlantError::Transport { step, source },
+        }
+    }
 }
 
 /// Classical fourth-order Runge–Kutta for (q, q̇) with the torque held over the step.

@@ -13,6 +13,7 @@ use cosim_common::msg::{JointCommand, PlantState, MAX_DOF, MAX_TASK};
 use serde::{Deserialize, Serialize};
 
 use crate::figures::{plot_run, FigureData};
+use crate::out_dir::create_file;
 
 /// Everything recorded about one control step.
 #[derive(Debug, Clone, PartialEq)]
@@ -161,9 +162,30 @@ pub enum Event<'a> {
         /// Step.
         step: u64,
     },
+    /// A message that is not from the run's controller (another run token or controller
+    /// token: a stale, duplicated, replayed or forged message) was ignored while waiting.
+    Foreign {
+        /// Pending step.
+        step: u64,
+        /// Its kind, step and tokens.
+        detail: &'a str,
+    },
+    /// The plant fell behind the wall clock (e.g. it was stopped or starved of CPU) and ran
+    /// the overdue steps back to back until it caught up.
+    CaughtUp {
+        /// First step that started late by more than `realtime::STALL_AFTER`.
+        from: u64,
+        /// First step that started on time again.
+        to: u64,
+        /// Largest lateness of a step in between, s.
+        max_late_s: f64,
+    },
     /// A warning (e.g. a real-time knob that could not be applied).
     Warning(&'a str),
 }
+
+/// Foreign messages written to events.log per run; further ones are only counted.
+pub const FOREIGN_EVENTS_LOGGED: u64 = 100;
 
 /// Wall-clock timing of one real-time step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -342,6 +364,10 @@ pub struct RealtimeSummary {
     pub controller_lost_at: Vec<u64>,
     /// Steps at which a controller (re)connected after being lost.
     pub controller_back_at: Vec<u64>,
+    /// Stretches `[from, to)` of steps that started late (from `realtime::STALL_AFTER` on) and
+    /// ran back to back to catch up with the wall clock.
+    #[serde(default)]
+    pub stalls: Vec<[u64; 2]>,
 }
 
 /// The `log.csv` column names for n joints, m task coordinates and r null coordinates.
@@ -418,6 +444,10 @@ pub struct Summary {
     pub rejected: std::collections::BTreeMap<String, u64>,
     /// Commands for an earlier step that were skipped.
     pub stale_commands: u64,
+    /// Messages that were not from the run's controller (wrong run or controller token) and
+    /// were ignored (see docs/protocol.md, "Run token").
+    #[serde(default)]
+    pub foreign_messages: u64,
     /// Steps integrated with a fallback torque instead of a valid command.
     pub fallback_steps: u64,
     /// Real-time figures (`--mode realtime` only).
@@ -535,6 +565,7 @@ pub struct RunOutputs {
     timing: Option<BufWriter<File>>,
     rejected: std::collections::BTreeMap<String, u64>,
     stale: u64,
+    foreign: u64,
     fallback: u64,
     realtime: Option<RealtimeAcc>,
     rss_start: u64,
@@ -549,10 +580,13 @@ struct RealtimeAcc {
     missed: u64,
     lost_at: Vec<u64>,
     back_at: Vec<u64>,
+    stalls: Vec<[u64; 2]>,
 }
 
 impl RunOutputs {
-    /// Creates `dir` and `dir/log.csv` for a run of `model`.
+    /// Creates `dir` and `dir/log.csv` for a run of `model`. Every output file is created
+    /// anew ([`create_file`]): a file already there is an error, so claim the directory first
+    /// ([`crate::out_dir::claim`]).
     pub fn create(
         dir: &Path,
         run: &str,
@@ -561,11 +595,7 @@ impl RunOutputs {
         dt: f64,
     ) -> std::io::Result<Self> {
         std::fs::create_dir_all(dir)?;
-        let path = dir.join("log.csv");
-        let mut log = BufWriter::new(
-            File::create(&path)
-                .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?,
-        );
+        let mut log = BufWriter::new(create_file(&dir.join("log.csv"))?);
         let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
         writeln!(log, "{}", csv_header(n, m, r))?;
         Ok(Self {
@@ -602,6 +632,7 @@ impl RunOutputs {
             timing: None,
             rejected: Default::default(),
             stale: 0,
+            foreign: 0,
             fallback: 0,
             realtime: None,
             rss_start: 0,
@@ -609,11 +640,7 @@ impl RunOutputs {
     }
 
     fn open_side_file(&self, name: &str, header: Option<&str>) -> std::io::Result<BufWriter<File>> {
-        let path = self.dir.join(name);
-        let mut w = BufWriter::new(
-            File::create(&path)
-                .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?,
-        );
+        let mut w = BufWriter::new(create_file(&self.dir.join(name))?);
         if let Some(h) = header {
             writeln!(w, "{h}")?;
         }
@@ -646,6 +673,7 @@ impl RunOutputs {
             late_commands: self.stale,
             controller_lost_at: a.lost_at.clone(),
             controller_back_at: a.back_at.clone(),
+            stalls: a.stalls.clone(),
         });
         let summary = Summary {
             run: self.run.clone(),
@@ -679,13 +707,14 @@ impl RunOutputs {
             null_velocity_error: self.null.stats(),
             rejected: self.rejected.clone(),
             stale_commands: self.stale,
+            foreign_messages: self.foreign,
             fallback_steps: self.fallback,
             realtime,
             rss_kib: [self.rss_start, rss_kib()],
             wall_time_s,
         };
         let json = serde_json::to_string_pretty(&summary).map_err(std::io::Error::other)?;
-        std::fs::write(self.dir.join("summary.json"), json + "\n")?;
+        create_file(&self.dir.join("summary.json"))?.write_all((json + "\n").as_bytes())?;
         let fig_err = if self.steps > 0 {
             figure_data_from_log(&self.dir.join("log.csv"), &self.label, &self.limits)
                 .and_then(|fig| {
@@ -819,6 +848,35 @@ impl Recorder for RunOutputs {
                     .back_at
                     .push(*step);
                 format!("step {step}: controller connected; its commands apply again")
+            }
+            Event::Foreign { step, detail } => {
+                self.foreign += 1;
+                match self.foreign.cmp(&FOREIGN_EVENTS_LOGGED) {
+                    std::cmp::Ordering::Less | std::cmp::Ordering::Equal => {
+                        format!("step {step}: ignored a message not from this run's controller: {detail}")
+                    }
+                    std::cmp::Ordering::Greater if self.foreign == FOREIGN_EVENTS_LOGGED + 1 => {
+                        format!(
+                            "step {step}: more than {FOREIGN_EVENTS_LOGGED} foreign messages; \
+                             further ones are only counted (summary.json: foreign_messages)"
+                        )
+                    }
+                    std::cmp::Ordering::Greater => return Ok(()),
+                }
+            }
+            Event::CaughtUp {
+                from,
+                to,
+                max_late_s,
+            } => {
+                let rt = self.realtime.get_or_insert_with(Default::default);
+                rt.stalls.push([*from, *to]);
+                format!(
+                    "step {from}: fell behind the wall clock by up to {:.1} ms; {} overdue steps \
+                     ran back to back until step {to} started on time",
+                    max_late_s * 1e3,
+                    to - from
+                )
             }
             Event::Warning(w) => format!("warning: {w}"),
         };

@@ -12,7 +12,7 @@
 use std::time::{Duration, Instant};
 
 use cosim_common::config::{MissPolicy, RealtimeConfig, RtWait};
-use cosim_common::msg::{Header, MsgKind, PlantState};
+use cosim_common::msg::{MsgKind, PlantState};
 use cosim_common::transport::{PlantLink, TransportError};
 
 use crate::output::{Event, Recorder, Timing};
@@ -21,6 +21,42 @@ use crate::PlantError;
 
 /// Opens a (new) link to the controller; called at start and after a dead peer.
 pub type LinkOpener<'a> = dyn FnMut() -> Result<Box<dyn PlantLink>, TransportError> + 'a;
+
+/// Lateness of a step's start from which the plant counts as stalled (or 10 periods, if
+/// longer); the stall is logged as one event with its length once the plant caught up.
+pub const STALL_AFTER: Duration = Duration::from_millis(10);
+
+/// Stands in for the link between closing a dead controller's link and opening the next one.
+struct Closed;
+
+impl PlantLink for Closed {
+    fn connect(
+        &mut self,
+        _: &cosim_common::msg::Header,
+        _: Instant,
+    ) -> Result<cosim_common::msg::Header, TransportError> {
+        Err(Closed::gone())
+    }
+    fn send_state(&mut self, _: &PlantState) -> Result<(), TransportError> {
+        Err(Closed::gone())
+    }
+    fn recv_command(
+        &mut self,
+        _: Instant,
+    ) -> Result<cosim_common::msg::JointCommand, TransportError> {
+        Err(Closed::gone())
+    }
+}
+
+impl Closed {
+    fn gone() -> TransportError {
+        TransportError::PeerGone {
+            run: String::new(),
+            peer: cosim_common::transport::Role::Controller,
+            detail: "the link is being re-opened".into(),
+        }
+    }
+}
 
 /// Waits until `deadline` with the configured strategy.
 pub fn wait_until(deadline: Instant, wait: RtWait, spin_margin: Duration) {
@@ -102,15 +138,18 @@ pub fn run_realtime(
         rec.event(&Event::Warning(&w))?;
     }
     let mut s = Session::new(spec)?;
-    let mut link = open().map_err(|source| PlantError::Transport { step: 0, source })?;
+    let mut link = open().map_err(|e| PlantError::from_link(0, e))?;
     s.handshake(link.as_mut(), Instant::now() + spec.connect_timeout)?;
     let dt_ns = spec.cfg.dt_ns();
     let budget = Duration::from_nanos((dt_ns as f64 * rt.command_budget) as u64);
     let margin = Duration::from_secs_f64(rt.spin_margin);
     let on_miss = spec.cfg.plant.on_miss;
-    let hello_state = PlantState::zeroed(Header::with(&s.hello, MsgKind::Hello, 0));
+    let hello_state = PlantState::zeroed(s.invitation());
     let mut misses: u32 = 0;
     let mut lost_at: Option<u64> = None;
+    let mut stall: Option<(u64, Duration)> = None;
+    let dt = Duration::from_nanos(dt_ns);
+    let stall_after = STALL_AFTER.max(dt * 10);
     let start = Instant::now();
     let result = (|| {
         for k in 0..spec.cfg.steps() {
@@ -118,6 +157,19 @@ pub fn run_realtime(
             let deadline = start + Duration::from_nanos(dt_ns.saturating_mul(k));
             wait_until(deadline, rt.wait, margin);
             let woke = Instant::now();
+            // A step that starts more than STALL_AFTER late opens a stall: the overdue steps
+            // run back to back until one starts within a period of its time, which ends it.
+            let late = woke.saturating_duration_since(deadline);
+            if late > stall_after || (stall.is_some() && late > dt) {
+                let st = stall.get_or_insert((k, Duration::ZERO));
+                st.1 = st.1.max(late);
+            } else if let Some((from, max_late)) = stall.take() {
+                rec.event(&Event::CaughtUp {
+                    from,
+                    to: k,
+                    max_late_s: max_late.as_secs_f64(),
+                })?;
+            }
             let until = deadline + budget;
             let state = s.plant.observe(&s.hello);
             let mut latency = f64::NAN;
@@ -146,6 +198,9 @@ pub fn run_realtime(
                         Received::Link(TransportError::Timeout { .. }) => {
                             rec.event(&Event::Missed { step: k })?;
                         }
+                        Received::Link(TransportError::Interrupted { .. }) => {
+                            return Err(PlantError::Interrupted { step: k });
+                        }
                         Received::Link(e) => {
                             reason = e.to_string();
                             peer_gone = true;
@@ -155,10 +210,31 @@ pub fn run_realtime(
             } else {
                 // Invite a controller: every period a Hello; its Hello reply brings it back.
                 let _ = link.send_state(&hello_state);
-                while let Ok(cmd) = link.recv_command(until) {
-                    if cmd.header.msg_kind() == Some(MsgKind::Hello) {
-                        match s.hello.check_peer(&cmd.header, "plant", "controller") {
+                loop {
+                    let cmd = match link.recv_command(until) {
+                        Ok(cmd) => cmd,
+                        Err(TransportError::Interrupted { .. }) => {
+                            return Err(PlantError::Interrupted { step: k });
+                        }
+                        Err(TransportError::PeerGone { .. }) => {
+                            // The lost controller is now known dead: a fresh link cleans it up
+                            // and can see the next one (closed first: no spare slot needed).
+                            drop(std::mem::replace(&mut link, Box::new(Closed)));
+                            link = open().map_err(|e| PlantError::from_link(k, e))?;
+                            break;
+                        }
+                        Err(_) => break,
+                    };
+                    let h = cmd.header;
+                    // A controller's token is never 0, and never the tag the plant has been
+                    // sending (that would be a copy of one of its own headers).
+                    let ours = h.run_token == s.hello.run_token
+                        && h.controller_token != 0
+                        && h.controller_token != s.hello.controller_token;
+                    if ours && h.msg_kind() == Some(MsgKind::Hello) {
+                        match s.hello.check_peer(&h, "plant", "controller") {
                             Ok(()) => {
+                                s.bind(h.controller_token);
                                 lost_at = None;
                                 misses = 0;
                                 restart_basis = true;
@@ -169,6 +245,15 @@ pub fn run_realtime(
                             )))?,
                         }
                         break;
+                    }
+                    // Late answers of the lost controller are dropped; anything else is not
+                    // from a controller of this run.
+                    if !(ours && h.controller_token == s.controller) {
+                        s.stats.foreign_messages += 1;
+                        rec.event(&Event::Foreign {
+                            step: k,
+                            detail: &crate::session::foreign_detail(&h),
+                        })?;
                     }
                 }
             }
@@ -191,11 +276,11 @@ pub fn run_realtime(
                         return Err(PlantError::ControllerLost { step: k, detail });
                     }
                     if peer_gone {
-                        // The old link's peer is dead; a fresh one cleans it up and waits for a new one.
-                        drop(std::mem::replace(
-                            &mut link,
-                            open().map_err(|source| PlantError::Transport { step: k, source })?,
-                        ));
+                        // The old link's peer is dead; a fresh one cleans it up and waits for a
+                        // new one. The old link is closed first, so that the new one needs no
+                        // spare publisher or subscriber slot.
+                        drop(std::mem::replace(&mut link, Box::new(Closed)));
+                        link = open().map_err(|e| PlantError::from_link(k, e))?;
                     }
                 }
                 let policy = if lost_at.is_some() {
@@ -219,7 +304,19 @@ pub fn run_realtime(
         }
         Ok::<(), PlantError>(())
     })();
-    s.close(link.as_mut(), result.is_ok() && lost_at.is_none());
+    // A lost controller acknowledges nothing: tell whoever listens, but do not wait.
+    s.close(
+        link.as_mut(),
+        result.is_ok() && lost_at.is_none(),
+        lost_at.is_none(),
+    );
+    if let Some((from, max_late)) = stall {
+        let _ = rec.event(&Event::CaughtUp {
+            from,
+            to: s.plant.step(),
+            max_late_s: max_late.as_secs_f64(),
+        });
+    }
     match (result, lost_at) {
         (Ok(()), Some(step)) => Err(PlantError::ControllerLost {
             step,

@@ -1,19 +1,21 @@
 //! The plant side of a run in lockstep: handshake, the step loop, command validation and the
 //! fallback policies, and the end of the run.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use cosim_common::config::{MissPolicy, RunConfig};
-use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState, MAX_DOF, PROTOCOL_VERSION};
+use cosim_common::msg::{
+    controller_tag, new_token, Header, JointCommand, MsgKind, PlantState, MAX_DOF, PROTOCOL_VERSION,
+};
 use cosim_common::transport::{PlantLink, TransportError};
 
 use crate::output::{Event, Recorder, StepRecord};
 use crate::{Plant, PlantError};
 
-/// Set by a SIGINT/SIGTERM handler (see `cli`): the plant stops at the next step, keeping its
-/// outputs.
-pub static STOP: AtomicBool = AtomicBool::new(false);
+/// Set by a SIGINT/SIGTERM handler (see `cli`): the plant stops at the next step, or within
+/// one wait slice of a blocking wait, keeping its outputs.
+pub use cosim_common::transport::STOP;
 
 /// Everything a plant run needs besides the link and the recorder.
 #[derive(Debug, Clone)]
@@ -52,6 +54,8 @@ pub struct RunStats {
     pub stale_commands: u64,
     /// Steps integrated with a fallback torque.
     pub fallback_steps: u64,
+    /// Messages not from the run's controller that were ignored.
+    pub foreign_messages: u64,
 }
 
 /// Why a command was rejected.
@@ -108,12 +112,21 @@ pub enum Verdict {
     Reject(Rejection, String),
     /// The controller gave up.
     Abort(u64),
+    /// Not from this run's controller (another run token or controller token): ignore, count
+    /// and log, and go on waiting for the real command.
+    Foreign(String),
 }
 
 /// Decides what a command received while step `k` is pending means, against the run's
-/// handshake header `hello`. Never panics, whatever the bytes.
-pub fn classify(cmd: &JointCommand, k: u64, hello: &Header) -> Verdict {
+/// handshake header `hello` and the token `controller` of the controller bound at the
+/// handshake. A message without both tokens is [`Verdict::Foreign`] whatever its kind, so
+/// neither a stray command nor an `Abort` of another process acts on the run. Never panics,
+/// whatever the bytes.
+pub fn classify(cmd: &JointCommand, k: u64, hello: &Header, controller: u64) -> Verdict {
     let h = &cmd.header;
+    if h.run_token != hello.run_token || h.controller_token != controller {
+        return Verdict::Foreign(foreign_detail(h));
+    }
     match h.msg_kind() {
         Some(MsgKind::Step) => {}
         Some(MsgKind::Hello) => return Verdict::Skip,
@@ -163,6 +176,14 @@ pub fn classify(cmd: &JointCommand, k: u64, hello: &Header) -> Verdict {
     Verdict::Apply
 }
 
+/// How a message that is not the peer's is described in events.log.
+pub fn foreign_detail(h: &Header) -> String {
+    format!(
+        "kind {}, step {}, run token {:#018x}, controller token {:#018x}",
+        h.kind, h.step, h.run_token, h.controller_token
+    )
+}
+
 /// What arrived for the pending step, after skipping repeated Hellos and stale commands.
 // The command travels by value on the stack; boxing it would allocate at every step.
 #[allow(clippy::large_enum_variant)]
@@ -188,6 +209,8 @@ pub(crate) struct Session {
     pub damping: f64,
     pub n: usize,
     pub log_every: u64,
+    /// Token of the controller bound at the handshake (or at its rejoin); 0 before.
+    pub controller: u64,
     parent: Option<u32>,
 }
 
@@ -200,7 +223,11 @@ impl Session {
         let model = plant.model();
         let (n, r) = (model.dof(), model.redundancy());
         Ok(Self {
-            hello: Header::for_run(model, spec.cfg.dt_ns()),
+            hello: Header {
+                run_token: new_token(),
+                ..Header::for_run(model, spec.cfg.dt_ns())
+            },
+            controller: 0,
             record: StepRecord::new(n, model.task_dim(), r),
             stats: RunStats::default(),
             fallback: [0.0; MAX_DOF],
@@ -212,25 +239,56 @@ impl Session {
         })
     }
 
-    /// Handshake: connects, checks the peer, and refuses a mismatch (after telling the peer).
-    pub fn handshake(&self, link: &mut dyn PlantLink, deadline: Instant) -> Result<(), PlantError> {
+    /// The `Hello` that invites a controller: the run token, no controller bound.
+    pub fn invitation(&self) -> Header {
+        Header {
+            controller_token: 0,
+            ..Header::with(&self.hello, MsgKind::Hello, 0)
+        }
+    }
+
+    /// Binds the run to the controller whose token is `c`: only its commands apply from now
+    /// on, and the plant's messages carry [`controller_tag`]`(c)`.
+    pub fn bind(&mut self, c: u64) {
+        self.controller = c;
+        self.hello.controller_token = controller_tag(c);
+    }
+
+    /// Handshake: connects, binds the controller that answered, checks it, and refuses a
+    /// mismatch (after telling the peer).
+    pub fn handshake(
+        &mut self,
+        link: &mut dyn PlantLink,
+        deadline: Instant,
+    ) -> Result<(), PlantError> {
+        let invitation = self.invitation();
         let peer = link
-            .connect(&self.hello, deadline)
-            .map_err(|source| PlantError::Transport {
-                step: self.plant.step(),
-                source,
-            })?;
+            .connect(&invitation, deadline)
+            .map_err(|e| PlantError::from_link(self.plant.step(), e))?;
+        self.bind(peer.controller_token);
         if peer.msg_kind() == Some(MsgKind::Abort) {
             return Err(PlantError::ControllerAborted { step: peer.step });
         }
-        if let Err(e) = self.hello.check_peer(&peer, "plant", "controller") {
+        let checked = if peer.controller_token == 0 {
+            Err(PlantError::BadCommand {
+                step: 0,
+                reason: "the controller's Hello carries controller token 0 (see \
+                         docs/protocol.md, \"Run token\")"
+                    .into(),
+            })
+        } else {
+            self.hello
+                .check_peer(&peer, "plant", "controller")
+                .map_err(PlantError::from)
+        };
+        if let Err(e) = checked {
             let _ = link.send_state(&PlantState::zeroed(Header::with(
                 &self.hello,
                 MsgKind::Abort,
                 0,
             )));
-            linger(link, Instant::now() + LINGER);
-            return Err(e.into());
+            self.linger(link, Instant::now() + LINGER);
+            return Err(e);
         }
         Ok(())
     }
@@ -263,9 +321,16 @@ impl Session {
                 Ok(cmd) => cmd,
                 Err(e) => return Ok(Received::Link(e)),
             };
-            match classify(&cmd, k, &self.hello) {
+            match classify(&cmd, k, &self.hello, self.controller) {
                 Verdict::Apply => return Ok(Received::Command(cmd)),
                 Verdict::Skip => {}
+                Verdict::Foreign(detail) => {
+                    self.stats.foreign_messages += 1;
+                    rec.event(&Event::Foreign {
+                        step: k,
+                        detail: &detail,
+                    })?;
+                }
                 Verdict::Stale => {
                     self.stats.stale_commands += 1;
                     rec.event(&Event::Stale {
@@ -345,9 +410,9 @@ impl Session {
         Ok(())
     }
 
-    /// Tells the controller the run is over (`End`, or `Abort` on failure) and waits for its
-    /// acknowledgement.
-    pub fn close(&self, link: &mut dyn PlantLink, ok: bool) {
+    /// Tells the controller the run is over (`End`, or `Abort` on failure) and, when
+    /// `wait_ack`, waits for its acknowledgement.
+    pub fn close(&self, link: &mut dyn PlantLink, ok: bool, wait_ack: bool) {
         let kind = if ok { MsgKind::End } else { MsgKind::Abort };
         if link
             .send_state(&PlantState::zeroed(Header::with(
@@ -356,25 +421,29 @@ impl Session {
                 self.plant.step(),
             )))
             .is_ok()
+            && wait_ack
         {
-            linger(link, Instant::now() + LINGER);
+            self.linger(link, Instant::now() + LINGER);
+        }
+    }
+
+    /// Waits until the bound controller answers with `End`/`Abort` or disappears, or until
+    /// `deadline`: samples of a publisher that has gone can no longer be read, so the plant
+    /// stays until its last message has been seen. Messages of other processes do not end
+    /// the wait.
+    fn linger(&self, link: &mut dyn PlantLink, deadline: Instant) {
+        while let Ok(c) = link.recv_command(deadline) {
+            let own = c.header.run_token == self.hello.run_token
+                && c.header.controller_token == self.controller;
+            if own && matches!(c.header.msg_kind(), Some(MsgKind::Abort | MsgKind::End)) {
+                return;
+            }
         }
     }
 }
 
 /// Longest wait for the controller to acknowledge `End` or `Abort`.
 const LINGER: Duration = Duration::from_secs(2);
-
-/// Waits until the controller answers with `End`/`Abort` or disappears, or until `deadline`:
-/// samples of a publisher that has gone can no longer be read, so the plant stays until its
-/// last message has been seen.
-fn linger(link: &mut dyn PlantLink, deadline: Instant) {
-    while let Ok(c) = link.recv_command(deadline) {
-        if matches!(c.header.msg_kind(), Some(MsgKind::Abort | MsgKind::End)) {
-            return;
-        }
-    }
-}
 
 /// Runs the plant side of a lockstep run: handshake, then for every step publish the state,
 /// wait for the command answering it, record, integrate; finally tell the controller the run
@@ -395,17 +464,17 @@ pub fn run(
             s.check_stop()?;
             let state = s.plant.observe(&s.hello);
             link.send_state(&state)
-                .map_err(|source| PlantError::Transport { step: k, source })?;
+                .map_err(|e| PlantError::from_link(k, e))?;
             match s.receive(link, k, Instant::now() + spec.step_timeout, rec)? {
                 Received::Command(cmd) => s.apply(&state, &cmd, rec)?,
                 Received::Rejected(detail) => s.apply_fallback(&state, on_miss, &detail, rec)?,
                 Received::Aborted(step) => return Err(PlantError::ControllerAborted { step }),
-                Received::Link(source) => return Err(PlantError::Transport { step: k, source }),
+                Received::Link(e) => return Err(PlantError::from_link(k, e)),
             }
         }
         Ok::<(), PlantError>(())
     })();
-    s.close(link, result.is_ok());
+    s.close(link, result.is_ok(), true);
     result.map(|()| s.stats)
 }
 
@@ -415,18 +484,34 @@ mod tests {
     use cosim_common::model::RobotModel;
     use proptest::prelude::*;
 
+    /// The bound controller's token.
+    const C: u64 = 0xc0de_0001;
+
+    /// The plant's header once bound to the controller whose token is [`C`].
     fn hello() -> Header {
-        Header::for_run(&RobotModel::paper_3r(), 1_000_000)
+        Header {
+            run_token: 0x5eed_0001,
+            controller_token: controller_tag(C),
+            ..Header::for_run(&RobotModel::paper_3r(), 1_000_000)
+        }
+    }
+
+    /// What the bound controller sends: the run token and its own token.
+    fn own(kind: MsgKind, k: u64) -> Header {
+        Header {
+            controller_token: C,
+            ..Header::with(&hello(), kind, k)
+        }
     }
 
     fn good(k: u64) -> JointCommand {
-        let mut c = JointCommand::zeroed(Header::with(&hello(), MsgKind::Step, k));
+        let mut c = JointCommand::zeroed(own(MsgKind::Step, k));
         c.tau[..3].copy_from_slice(&[1.0, -2.0, 3.0]);
         c
     }
 
     fn rejected(c: &JointCommand, k: u64) -> Rejection {
-        match classify(c, k, &hello()) {
+        match classify(c, k, &hello(), C) {
             Verdict::Reject(r, _) => r,
             v => panic!("expected a rejection, got {v:?}"),
         }
@@ -434,7 +519,7 @@ mod tests {
 
     #[test]
     fn a_valid_command_is_applied() {
-        assert_eq!(classify(&good(7), 7, &hello()), Verdict::Apply);
+        assert_eq!(classify(&good(7), 7, &hello(), C), Verdict::Apply);
     }
 
     #[test]
@@ -449,7 +534,7 @@ mod tests {
         // Entries beyond dof are not the plant's business.
         let mut c = good(3);
         c.tau[5] = f64::NAN;
-        assert_eq!(classify(&c, 3, &hello()), Verdict::Apply);
+        assert_eq!(classify(&c, 3, &hello(), C), Verdict::Apply);
     }
 
     #[test]
@@ -477,7 +562,7 @@ mod tests {
 
     #[test]
     fn steps_kinds_and_control_messages() {
-        assert_eq!(classify(&good(4), 5, &hello()), Verdict::Stale);
+        assert_eq!(classify(&good(4), 5, &hello(), C), Verdict::Stale);
         assert_eq!(rejected(&good(6), 5), Rejection::FutureStep);
         assert_eq!(rejected(&good(u64::MAX), 5), Rejection::FutureStep);
         let mut c = good(5);
@@ -488,9 +573,37 @@ mod tests {
         c.header.kind = MsgKind::End as u32;
         assert_eq!(rejected(&c, 5), Rejection::UnexpectedEnd);
         c.header.kind = MsgKind::Hello as u32;
-        assert_eq!(classify(&c, 5, &hello()), Verdict::Skip);
+        assert_eq!(classify(&c, 5, &hello(), C), Verdict::Skip);
         c.header.kind = MsgKind::Abort as u32;
-        assert_eq!(classify(&c, 5, &hello()), Verdict::Abort(5));
+        assert_eq!(classify(&c, 5, &hello(), C), Verdict::Abort(5));
+    }
+
+    #[test]
+    fn messages_without_both_tokens_are_foreign_whatever_their_kind() {
+        let kinds = [MsgKind::Hello, MsgKind::Step, MsgKind::End, MsgKind::Abort];
+        for kind in kinds {
+            let mut c = good(5);
+            c.header = own(kind, 5);
+            // Another run token, another controller's token, the plant's tag copied from a
+            // state, or no token at all.
+            for (run, ctl) in [
+                (hello().run_token ^ 1, C),
+                (hello().run_token, C ^ 1),
+                (hello().run_token, controller_tag(C)),
+                (0, 0),
+            ] {
+                c.header.run_token = run;
+                c.header.controller_token = ctl;
+                assert!(
+                    matches!(classify(&c, 5, &hello(), C), Verdict::Foreign(_)),
+                    "{kind:?} with tokens {run:#x}, {ctl:#x}"
+                );
+            }
+        }
+        // A copy of a state's header is not a command.
+        let mut c = good(5);
+        c.header = Header::with(&hello(), MsgKind::Step, 5);
+        assert!(matches!(classify(&c, 5, &hello(), C), Verdict::Foreign(_)));
     }
 
     fn arb_command() -> impl Strategy<Value = JointCommand> {
@@ -501,14 +614,16 @@ mod tests {
             prop_oneof![Just(3u32), any::<u32>()],
             prop::array::uniform16(any::<f64>()),
             any::<bool>(),
+            prop_oneof![Just(C), any::<u64>()],
         )
-            .prop_map(|(protocol, kind, step, dof, tau, keep_header)| {
-                let h = hello();
+            .prop_map(|(protocol, kind, step, dof, tau, keep_header, token)| {
+                let h = own(MsgKind::Step, 0);
                 let mut c = JointCommand::zeroed(Header {
                     protocol: if keep_header { h.protocol } else { protocol },
                     kind,
                     step,
                     dof,
+                    controller_token: token,
                     ..h
                 });
                 c.tau = tau;
@@ -522,7 +637,9 @@ mod tests {
         #[test]
         fn classification_accepts_only_valid_commands(c in arb_command(), k in 0u64..20) {
             let h = hello();
-            if classify(&c, k, &h) == Verdict::Apply {
+            if classify(&c, k, &h, C) == Verdict::Apply {
+                prop_assert_eq!(c.header.controller_token, C);
+                prop_assert_eq!(c.header.run_token, h.run_token);
                 prop_assert_eq!(c.header.kind, MsgKind::Step as u32);
                 prop_assert_eq!(c.header.step, k);
                 prop_assert_eq!(c.header.protocol, PROTOCOL_VERSION);

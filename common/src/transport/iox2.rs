@@ -51,12 +51,20 @@ pub const MAX_RUN_ID_LEN: usize = 64;
 /// Upper bound of one blocking wait; the peer's liveness is checked whenever one expires idle.
 pub const MAX_WAIT_SLICE: Duration = Duration::from_millis(50);
 
+/// Shortest wait handed to iceoryx2's blocking listener. A shorter remainder is polled
+/// instead: iceoryx2 turns a timeout below the resolution of the socket timeout (1 µs) into
+/// `SO_RCVTIMEO {0, 0}`, which means wait forever, and a wake-up costs tens of µs anyway.
+pub const MIN_BLOCKING_WAIT: Duration = Duration::from_micros(100);
+
 /// History kept for late subscribers: none (the handshake retries instead).
 pub const HISTORY_SIZE: usize = 0;
 /// Samples a subscriber can queue; the oldest is overwritten when full (safe overflow).
 pub const SUBSCRIBER_BUFFER_SIZE: usize = 8;
-/// Publishers a pub/sub service admits (one per side, plus one for a restarted process).
-pub const MAX_PUBLISHERS: usize = 2;
+/// Publishers a pub/sub service admits: one. The state service is the plant's alone and the
+/// command service the controller's alone, so a second plant or controller of a run is refused
+/// when it opens its publisher, before it can send anything. A restarted process gets the slot
+/// of a dead one once its stale resources are removed (done at every open).
+pub const MAX_PUBLISHERS: usize = 1;
 /// Subscribers a pub/sub service admits (the peer, a restarted peer, and two observers).
 pub const MAX_SUBSCRIBERS: usize = 4;
 /// Notifiers and listeners an event service admits.
@@ -98,6 +106,10 @@ pub const SPIN_YIELD_EVERY: u32 = 256;
 /// Attempts between two `yield_now` calls in the spinning phase of [`WaitStrategy::Hybrid`].
 pub const HYBRID_YIELD_EVERY: u32 = 256;
 
+/// Attempts between two looks at the deadline in the spinning phase of
+/// [`WaitStrategy::Hybrid`].
+pub const HYBRID_CLOCK_EVERY: u32 = 32;
+
 impl WaitStrategy {
     /// Every strategy, in the order of the benchmark tables.
     pub const ALL: [WaitStrategy; 3] = [Self::Spin, Self::Hybrid, Self::Block];
@@ -136,8 +148,8 @@ pub struct Iox2Options {
     /// How a receiver waits (default [`WaitStrategy::Hybrid`]).
     pub wait: WaitStrategy,
     /// With [`WaitStrategy::Hybrid`]: non-blocking receive attempts (with `spin_loop`, and
-    /// `yield_now` every 32 attempts) before the receiver blocks on its listener. 0 blocks at
-    /// once.
+    /// `yield_now` every [`HYBRID_YIELD_EVERY`] attempts, a look at the deadline every
+    /// [`HYBRID_CLOCK_EVERY`]) before the receiver blocks on its listener. 0 blocks at once.
     pub spin_tries: u32,
     /// Longest single blocking wait; clamped to `1 ms ..= MAX_WAIT_SLICE`. When a wait of this
     /// length passes without a message, the peer's node is looked up in the node list
@@ -310,6 +322,48 @@ fn service_name(run: &str, name: &str) -> Result<ServiceName, TransportError> {
     ServiceName::new(name).map_err(|e| setup_err(run, format!("service {name}"), format!("{e:?}")))
 }
 
+/// What a user can do about a failure to open or create a service of the run: another
+/// program's service of the same name (different payload or settings), or one of another user.
+fn open_hint(name: &str, e: &impl std::fmt::Debug, shown: String) -> String {
+    let dbg = format!("{e:?}");
+    if dbg.contains("Incompatible") || dbg.contains("DoesNotSupport") {
+        format!(
+            "{shown}: a service named {name} already exists with another payload type or other \
+             settings, created by another program or another cosim version (this one speaks \
+             wire protocol {}); stop the process that holds it, or give this run another run id",
+            crate::msg::PROTOCOL_VERSION
+        )
+    } else if dbg.contains("InsufficientPermissions") {
+        format!(
+            "{shown}: {}",
+            foreign_owner_hint().unwrap_or_else(|| {
+                "permission denied on iceoryx2's files under its directory or /dev/shm: they \
+                 belong to another user (cosim's services are owner-only); run cosim as that user"
+                    .into()
+            })
+        )
+    } else {
+        shown
+    }
+}
+
+/// When iceoryx2's directory belongs to another user than this process's: what to do.
+fn foreign_owner_hint() -> Option<String> {
+    use std::os::unix::fs::MetadataExt;
+    let root = iox2_config().global.root_path().to_string();
+    let owner = std::fs::metadata(&root).map(|m| m.uid()).ok();
+    let me = std::fs::metadata("/proc/self").map(|m| m.uid()).ok();
+    match (owner, me) {
+        (Some(o), Some(m)) if o != m => Some(format!(
+            "iceoryx2's directory {root} belongs to user {o}, and this process runs as user {m}; \
+             cosim's shared-memory services are owner-only, so the runs of one machine must \
+             all be started by one user. Run cosim as user {o}, or, when no run of that user is \
+             active, have that user remove {root}"
+        )),
+        _ => None,
+    }
+}
+
 /// Opens or creates a publish-subscribe service of the run with the protocol's QoS.
 fn open_pubsub<S: Service, T: Wire>(
     node: &Node<S>,
@@ -325,7 +379,13 @@ fn open_pubsub<S: Service, T: Wire>(
         .max_subscribers(MAX_SUBSCRIBERS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| setup_err(run, format!("service {name}"), e.to_string()))
+        .map_err(|e| {
+            setup_err(
+                run,
+                format!("service {name}"),
+                open_hint(name, &e, e.to_string()),
+            )
+        })
 }
 
 /// Opens or creates an event service of the run with the protocol's limits.
@@ -340,7 +400,13 @@ fn open_event<S: Service>(
         .max_listeners(MAX_EVENT_PORTS)
         .max_nodes(MAX_NODES)
         .open_or_create()
-        .map_err(|e| setup_err(run, format!("service {name}"), e.to_string()))
+        .map_err(|e| {
+            setup_err(
+                run,
+                format!("service {name}"),
+                open_hint(name, &e, e.to_string()),
+            )
+        })
 }
 
 /// One side of a run: a node, the publisher + notifier it writes with and the subscriber +
@@ -389,7 +455,18 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
             .config(config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<S>()
-            .map_err(|e| setup(format!("node {node_name_str}"), e.to_string()))?;
+            .map_err(|e| {
+                use iceoryx2::node::NodeCreationFailure as F;
+                let reason = match e {
+                    // iceoryx2 reports a directory of another user as an internal error.
+                    F::InsufficientPermissions | F::InternalError => match foreign_owner_hint() {
+                        Some(hint) => format!("{e}: {hint}"),
+                        None => e.to_string(),
+                    },
+                    e => e.to_string(),
+                };
+                setup(format!("node {node_name_str}"), reason)
+            })?;
 
         let (tx_service, rx_service, tx_event, rx_event) = match role {
             Role::Plant => (
@@ -411,10 +488,18 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         let tx_ev = open_event(&node, run, tx_event)?;
         let rx_ev = open_event(&node, run, rx_event)?;
 
-        let publisher = tx_pubsub
-            .publisher_builder()
-            .create()
-            .map_err(|e| setup(format!("publisher on {tx_service}"), e.to_string()))?;
+        let publisher = tx_pubsub.publisher_builder().create().map_err(|e| {
+            use iceoryx2::port::publisher::PublisherCreateError;
+            let reason = match e {
+                PublisherCreateError::ExceedsMaxSupportedPublishers => format!(
+                    "run {run} already has a {role} (another process publishes on \
+                     {tx_service}); this one is refused and the run in progress goes on. \
+                     Stop the other {role}, or give this one another run id"
+                ),
+                e => e.to_string(),
+            };
+            setup(format!("publisher on {tx_service}"), reason)
+        })?;
         let subscriber = rx_pubsub
             .subscriber_builder()
             .create()
@@ -501,6 +586,10 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
     /// blocking at once. A slice that ends without a message (or, when spinning, every
     /// `wait_slice`) may trigger a liveness check of the peer.
     fn wait_for(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        if Instant::now() >= until {
+            // Already late (a real-time plant behind the clock): no spinning past the deadline.
+            return self.give_up();
+        }
         let spin_tries = match self.opts.wait {
             WaitStrategy::Spin => return self.spin_until(until),
             WaitStrategy::Hybrid => self.opts.spin_tries,
@@ -509,6 +598,12 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         for i in 0..spin_tries {
             if let Some(m) = self.try_recv()? {
                 return Ok(Some(m));
+            }
+            if i % HYBRID_CLOCK_EVERY == HYBRID_CLOCK_EVERY - 1 {
+                // The spinning phase ends at the deadline too.
+                if Instant::now() >= until {
+                    return self.give_up();
+                }
             }
             if i % HYBRID_YIELD_EVERY == HYBRID_YIELD_EVERY - 1 {
                 std::thread::yield_now();
@@ -531,6 +626,9 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
                 std::hint::spin_loop();
             }
             std::thread::yield_now();
+            if super::stop_requested() {
+                return Err(TransportError::Interrupted { run: self.run() });
+            }
             if let Some(detail) = &self.peer_gone {
                 // A message sent just before the peer left is still delivered first.
                 if let Some(m) = self.try_recv()? {
@@ -544,7 +642,7 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
             }
             let now = Instant::now();
             if now >= until {
-                return self.try_recv();
+                return self.give_up();
             }
             if now.duration_since(self.last_liveness_check) >= self.opts.wait_slice {
                 self.check_peer();
@@ -552,8 +650,39 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         }
     }
 
+    /// Polls without blocking until a message arrives or `until` passes; used for the tail of
+    /// a wait shorter than [`MIN_BLOCKING_WAIT`].
+    fn poll_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        loop {
+            for _ in 0..HYBRID_YIELD_EVERY {
+                if let Some(m) = self.try_recv()? {
+                    return Ok(Some(m));
+                }
+                std::hint::spin_loop();
+            }
+            if Instant::now() >= until {
+                return self.give_up();
+            }
+            std::thread::yield_now();
+        }
+    }
+
+    /// The end of a wait whose deadline passed: a last look for a message, and the peer's
+    /// liveness check if one is due, so that a receiver that is always late (a real-time plant
+    /// behind the clock) still notices a dead peer within a wait slice.
+    fn give_up(&mut self) -> Result<Option<Rx>, TransportError> {
+        if let Some(m) = self.try_recv()? {
+            return Ok(Some(m));
+        }
+        if self.peer_gone.is_none() && self.last_liveness_check.elapsed() >= self.opts.wait_slice {
+            self.check_peer();
+        }
+        Ok(None)
+    }
+
     /// Blocks on the listener in slices of at most `wait_slice` until a message arrives or
-    /// `until` passes.
+    /// `until` passes. A slice is never shorter than [`MIN_BLOCKING_WAIT`]; a stop request
+    /// ([`super::STOP`]) ends the wait within one slice.
     fn block_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
         loop {
             // Forget wake-ups of messages already taken while spinning, then look once more:
@@ -571,11 +700,19 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
                     detail: detail.clone(),
                 });
             }
+            if super::stop_requested() {
+                return Err(TransportError::Interrupted { run: self.run() });
+            }
             let now = Instant::now();
             if now >= until {
-                return Ok(None);
+                return self.give_up();
             }
             let slice = (until - now).min(self.opts.wait_slice);
+            if slice < MIN_BLOCKING_WAIT {
+                // Too short to block on: iceoryx2 turns a timeout below the socket timeout's
+                // resolution into SO_RCVTIMEO {0, 0}, which waits forever. Poll out the rest.
+                return self.poll_until(until);
+            }
             match self.listener.timed_wait(|_| {}, slice) {
                 Ok(_) => {}
                 // A signal (e.g. SIGCHLD) cut the wait short; just go round again.
@@ -715,7 +852,9 @@ impl<S: Service> std::fmt::Debug for Iox2PlantLink<S> {
 
 impl<S: Service> PlantLink for Iox2PlantLink<S> {
     /// Publishes `hello` (kind forced to `Hello`) every `hello_period` until a command of kind
-    /// `Hello` (or `Abort`) arrives, and returns its header; other commands are skipped.
+    /// `Hello` (or `Abort`) that carries `hello.run_token` and a non-zero controller token
+    /// arrives, and returns its header; other commands (stale replies, foreign processes,
+    /// copies of the Hello) are skipped.
     fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
         let start = Instant::now();
         let announce = PlantState::zeroed(hello_header(hello));
@@ -723,9 +862,13 @@ impl<S: Service> PlantLink for Iox2PlantLink<S> {
             self.ep.send(&announce)?;
             let next = (Instant::now() + self.ep.opts.hello_period).min(deadline);
             match self.ep.wait_for(next)? {
+                // A controller's token is never 0: a command with token 0 is a copy of this
+                // Hello's header, not a reply.
                 Some(cmd)
-                    if is_kind(&cmd.header, MsgKind::Hello)
-                        || is_kind(&cmd.header, MsgKind::Abort) =>
+                    if cmd.header.run_token == hello.run_token
+                        && cmd.header.controller_token != 0
+                        && (is_kind(&cmd.header, MsgKind::Hello)
+                            || is_kind(&cmd.header, MsgKind::Abort)) =>
                 {
                     self.ep.check_peer();
                     return Ok(cmd.header);
@@ -787,14 +930,17 @@ impl<S: Service> std::fmt::Debug for Iox2ControllerLink<S> {
 
 impl<S: Service> ControllerLink for Iox2ControllerLink<S> {
     /// Waits for a state of kind `Hello`, answers it with a command whose header is `hello`
-    /// (kind forced to `Hello`) and returns the plant's header. A state of kind `Abort` is
-    /// returned as is (not answered); other states are skipped.
+    /// (kind forced to `Hello`, `run_token` set to the plant's) and returns the plant's header.
+    /// A state of kind `Abort` is returned as is (not answered); other states are skipped.
     fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
         let start = Instant::now();
-        let reply = JointCommand::zeroed(hello_header(hello));
         loop {
             let state = self.ep.recv(deadline, Some(start))?;
             if is_kind(&state.header, MsgKind::Hello) {
+                let reply = JointCommand::zeroed(Header {
+                    run_token: state.header.run_token,
+                    ..hello_header(hello)
+                });
                 // Look the plant's node up before replying: until it has the reply, the plant
                 // is still in its `connect`, so it is certainly listed now. (After the reply it
                 // might already be gone, and a node never seen cannot be missed.)
@@ -814,7 +960,10 @@ impl<S: Service> ControllerLink for Iox2ControllerLink<S> {
         loop {
             let state = self.ep.recv(deadline, start)?;
             match &self.hello_reply {
-                Some(reply) if is_kind(&state.header, MsgKind::Hello) => {
+                Some(reply)
+                    if is_kind(&state.header, MsgKind::Hello)
+                        && state.header.run_token == reply.header.run_token =>
+                {
                     self.ep.send(reply)?;
                     start.get_or_insert_with(Instant::now);
                 }
@@ -887,6 +1036,17 @@ mod tests {
             task_dim: 2,
             dt_ns: 1_000_000,
             model_hash: 7,
+            run_token: 0x5eed,
+            controller_token: 0,
+        }
+    }
+
+    /// A controller's Hello: its own non-zero token.
+    fn unit_controller_hello() -> Header {
+        Header {
+            run_token: 0,
+            controller_token: 0xc0de,
+            ..unit_hello()
         }
     }
 
@@ -901,7 +1061,7 @@ mod tests {
             std::thread::spawn(move || -> Result<u64, TransportError> {
                 let opts = Iox2Options::with_wait(controller_wait);
                 let mut link = Iox2ControllerLink::<local::Service>::open_with(&run, &opts)?;
-                let hello = unit_hello();
+                let hello = unit_controller_hello();
                 link.connect(&hello, deadline)?;
                 let mut answered = 0;
                 loop {
@@ -985,7 +1145,7 @@ mod tests {
             let run = run.clone();
             std::thread::spawn(move || {
                 let mut link = Iox2ControllerLink::<local::Service>::open(&run).unwrap();
-                link.connect(&unit_hello(), deadline).unwrap();
+                link.connect(&unit_controller_hello(), deadline).unwrap();
                 // Leave only once the plant has seen this node alive (a node never seen cannot
                 // be missed).
                 plant_connected.recv().unwrap();

@@ -11,9 +11,20 @@
 
 pub mod iox2;
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use crate::msg::{Header, JointCommand, PlantState};
+
+/// Set by a process's SIGINT/SIGTERM handler. Every blocking wait of a link ends within one
+/// wait slice with [`TransportError::Interrupted`] once it is set, whatever the waiting
+/// strategy, so a stop request is never stuck behind a silent peer.
+pub static STOP: AtomicBool = AtomicBool::new(false);
+
+/// Whether [`STOP`] has been set.
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::Relaxed)
+}
 
 /// Which side of a run a process plays.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -89,6 +100,12 @@ pub enum TransportError {
         /// How it was detected.
         detail: String,
     },
+    /// A stop was requested (SIGINT/SIGTERM) while waiting for the peer.
+    #[error("run {run}: stopped by a signal while waiting for the peer")]
+    Interrupted {
+        /// Run id.
+        run: String,
+    },
     /// Sending or receiving a sample failed.
     #[error("run {run}: {op} on {service} failed: {reason}")]
     Io {
@@ -105,8 +122,9 @@ pub enum TransportError {
 
 /// The plant's end of a link.
 pub trait PlantLink {
-    /// Announces `hello` (kind `Hello`) until the controller answers with its own `Hello`, or
-    /// until `deadline`; returns the controller's header. Retries cover a controller that starts
+    /// Announces `hello` (kind `Hello`) until a controller answers with its own `Hello` (or
+    /// `Abort`) carrying `hello.run_token`, or until `deadline`; returns the controller's
+    /// header. Retries cover a controller that starts
     /// later than the plant.
     fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError>;
     /// Publishes a state (kind `Step`, `End` or `Abort`).
@@ -118,11 +136,12 @@ pub trait PlantLink {
 
 /// The controller's end of a link.
 pub trait ControllerLink {
-    /// Waits for the plant's `Hello` until `deadline`, answers it with `hello`, and returns the
-    /// plant's header.
+    /// Waits for the plant's `Hello` until `deadline`, answers it with `hello` (its `run_token`
+    /// replaced by the plant's), and returns the plant's header.
     fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError>;
-    /// Returns the next state that arrives, waiting until `deadline`. Repeated plant `Hello`s
-    /// that arrive after `connect` are answered again and skipped.
+    /// Returns the next state that arrives, waiting until `deadline`. Repeated `Hello`s of the
+    /// plant answered in `connect` (same run token) are answered again and skipped; anything
+    /// else is returned for the caller to judge.
     fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError>;
     /// Publishes a command (kind `Step` or `Abort`).
     fn send_command(&mut self, cmd: &JointCommand) -> Result<(), TransportError>;
