@@ -15,12 +15,14 @@ use crate::trajectory::Trajectory;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("cannot read config {path}: {source}")]
+    // The I/O error is shown in the message and not chained as a source, so that printing
+    // the chain does not repeat it.
+    #[error("cannot read config {path}: {cause}")]
     Read {
         /// The file.
         path: PathBuf,
         /// The I/O error.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
     /// TOML syntax, unknown key, missing key or wrong type.
     #[error("config {path}: {message}")]
@@ -438,9 +440,9 @@ pub const START_TOLERANCE: f64 = 1e-6;
 impl RunConfig {
     /// Reads and validates a configuration file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = read_text_file(path, MAX_CONFIG_BYTES).map_err(|source| ConfigError::Read {
+        let text = read_text_file(path, MAX_CONFIG_BYTES).map_err(|cause| ConfigError::Read {
             path: path.to_owned(),
-            source,
+            cause,
         })?;
         Self::from_toml_str(&text, path)
     }

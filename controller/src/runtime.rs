@@ -29,7 +29,7 @@ pub enum ControllerError {
     #[error(transparent)]
     Handshake(#[from] HandshakeMismatch),
     /// The plant gave up.
-    #[error("the plant aborted the run at step {step}")]
+    #[error("the plant aborted the run at step {step} (the plant's error, and its summary.json, say why)")]
     PlantAborted {
         /// Its step.
         step: u64,

@@ -135,6 +135,7 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
     let mut status: [Option<ExitStatus>; 2] = [None, None];
     let mut first_failure: Option<Instant> = None;
     let mut interrupted: Option<Instant> = None;
+    let mut killed = [false; 2];
     loop {
         for (i, (_, c)) in children.iter_mut().enumerate() {
             if status[i].is_none() {
@@ -166,17 +167,27 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
                 if status[i].is_none() {
                     let _ = c.kill();
                     status[i] = Some(c.wait()?);
+                    killed[i] = true;
                 }
             }
             break;
         }
         std::thread::sleep(Duration::from_millis(2));
     }
+    // The one that failed by itself first; one the launcher had to stop afterwards only
+    // followed it.
     let failed: Vec<String> = children
         .iter()
         .zip(&status)
-        .filter(|(_, s)| !s.is_some_and(|s| s.success()))
-        .map(|((name, _), s)| format!("{name} ({})", s.map_or("unknown".into(), |s| s.to_string())))
+        .zip(killed)
+        .filter(|((_, s), _)| !s.is_some_and(|s| s.success()))
+        .map(|(((name, _), s), killed)| {
+            if killed {
+                format!("{name} (stopped by the launcher after the other failed)")
+            } else {
+                format!("{name} ({})", s.map_or("unknown".into(), |s| s.to_string()))
+            }
+        })
         .collect();
     if interrupted.is_some() {
         bail!("interrupted; outputs so far are in {}", spec.out.display());

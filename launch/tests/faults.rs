@@ -27,6 +27,14 @@ fn hold_config(dir: &Path, seconds: f64) -> std::path::PathBuf {
     )
 }
 
+/// Held by each real-time test and by the test that runs eight runs at once: real-time
+/// tests measure what a plant does against the wall clock, which sixteen busy processes on
+/// the machine's cores would distort. (Tests in this file run in parallel otherwise.)
+fn wall_clock_alone() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn events(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("events.log")).unwrap_or_default()
 }
@@ -50,6 +58,7 @@ fn log_rows(dir: &Path) -> usize {
 
 #[test]
 fn realtime_run_records_timing_and_tracks_like_lockstep() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("rt");
     let cfg = config_with(
         &dir,
@@ -109,6 +118,7 @@ fn realtime_run_records_timing_and_tracks_like_lockstep() {
 /// non-zero at the end of the run with every step recorded.
 #[test]
 fn realtime_plant_survives_a_killed_controller() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("rtkill");
     let cfg = hold_config(&dir, 2.0);
     let cfgs = cfg.to_str().unwrap();
@@ -155,6 +165,7 @@ fn realtime_plant_survives_a_killed_controller() {
 /// resumes applying its commands; the run then ends successfully.
 #[test]
 fn realtime_plant_takes_back_a_restarted_controller() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("rtback");
     let cfg = hold_config(&dir, 3.0);
     let cfgs = cfg.to_str().unwrap();
@@ -192,6 +203,7 @@ fn realtime_plant_takes_back_a_restarted_controller() {
 /// `plant::tests::restarting_the_null_basis_matches_a_fresh_tracker`).
 #[test]
 fn realtime_restart_with_two_null_coordinates_recovers_null_tracking() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("rtnull");
     let text = std::fs::read_to_string(workspace().join("configs/planar-4r.toml"))
         .unwrap()
@@ -202,6 +214,10 @@ fn realtime_restart_with_two_null_coordinates_recovers_null_tracking() {
             "type = \"hold\"\npoint = [0.34, 0.47]",
         );
     assert!(text.contains("type = \"hold\"") && text.contains("duration = 3.0"));
+    assert!(!text.contains("[realtime]"));
+    // Only the kill (seen dead in the node list within a wait slice) may count as a loss:
+    // 20 late steps in a row, which a loaded 2-core machine can cause, must not.
+    let text = text + "\n[realtime]\nlost_after = 200\n";
     let cfg = dir.join("4r-hold.toml");
     std::fs::write(&cfg, text).unwrap();
     let cfgs = cfg.to_str().unwrap();
@@ -363,6 +379,7 @@ fn no_orphans_when_the_launcher_is_killed() {
 /// Eight runs at once under different run ids: each log equals its solo in-process run.
 #[test]
 fn eight_concurrent_runs_do_not_cross_talk() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("eight");
     let cfg = config_with(
         &dir,

@@ -17,7 +17,7 @@ pub mod session;
 
 use cosim_common::config::{MissPolicy, RunConfig};
 use cosim_common::dynamics::{
-    forward_dynamics, rotation_log, task_kinematics, task_pinv, DynamicsError, RobotData,
+    crba, forward_dynamics, rotation_log, task_kinematics, task_pinv, DynamicsError, RobotData,
 };
 use cosim_common::model::{RobotModel, TaskSpace};
 use cosim_common::msg::{HandshakeMismatch, Header, MsgKind, PlantState, MAX_DOF, MAX_TASK};
@@ -305,13 +305,30 @@ impl Plant {
     }
 
     /// Writes the torque of a fallback `policy` into `out` (n entries): the previous applied
-    /// torque (`hold`), zero, or −D q̇ (`damp`). `stop` is handled by the caller.
-    pub fn fallback_torque(&self, policy: MissPolicy, damping: f64, out: &mut [f64]) {
+    /// torque (`hold`), zero, or the damping torque −D q̇⁺ (`damp`, q̇⁺ the implicitly damped
+    /// velocity, see below). `stop` is handled by the caller.
+    pub fn fallback_torque(&mut self, policy: MissPolicy, damping: f64, out: &mut [f64]) {
         match policy {
             MissPolicy::Hold => out.copy_from_slice(self.tau.as_slice()),
             MissPolicy::Zero | MissPolicy::Stop => out.fill(0.0),
             MissPolicy::Damp => {
-                for (o, v) in out.iter_mut().zip(self.qd.iter()) {
+                // −D q̇(t_k) held over a step overshoots wherever h·D exceeds twice a link's
+                // effective inertia: the velocity then alternates in sign from step to step
+                // instead of decaying (seen on the 4R arm's light distal link with D = 5).
+                // The damper is taken implicitly instead: τ = −D q̇⁺ with (M + h D) q̇⁺ = M q̇,
+                // which shrinks every velocity mode by m/(m + h D) per step, never reverses
+                // it, and tends to −D q̇ as h → 0.
+                let h = self.dt_ns as f64 * 1e-9;
+                let m = crba(&self.model, &mut self.data, &self.q).clone();
+                let mq = &m * &self.qd;
+                let mut a = m;
+                for i in 0..a.nrows() {
+                    a[(i, i)] += h * damping;
+                }
+                let v = a
+                    .cholesky()
+                    .map_or_else(|| self.qd.clone(), |c| c.solve(&mq));
+                for (o, v) in out.iter_mut().zip(v.iter()) {
                     *o = -damping * v;
                 }
             }
@@ -431,6 +448,42 @@ mod tests {
         p.restart_null_basis();
         let restarted = p.task_state().2;
         assert_eq!(restarted[..2], expect);
+    }
+
+    /// With no gravity the `damp` fallback only dissipates: the kinetic energy ½ q̇ᵀ M q̇
+    /// falls at every step and the arm comes to rest, even for a damping D far above what
+    /// −D q̇ held over a step could take (h·D = 5 N·m·s/rad against link inertias below 1
+    /// kg·m², where the explicit rule makes the velocity alternate and grow).
+    #[test]
+    fn the_damp_fallback_dissipates_energy_at_every_step_for_any_damping() {
+        let model = RobotModel::paper_3r().without_torque_limits();
+        assert_eq!(model.gravity(), nalgebra::Vector3::zeros());
+        let q0 = DVector::from_vec(vec![0.3, 0.9, 0.6]);
+        let qd0 = DVector::from_vec(vec![1.0, -2.0, 3.0]);
+        for damping in [5.0, 5000.0] {
+            let mut p = Plant::new(model.clone(), q0.clone(), qd0.clone(), 1_000_000, 1);
+            let mut d = RobotData::new(&model);
+            let energy = |p: &Plant, d: &mut RobotData| {
+                let m = crba(&model, d, p.q()).clone();
+                0.5 * p.qd().dot(&(&m * p.qd()))
+            };
+            let e0 = energy(&p, &mut d);
+            let mut last = e0;
+            let mut tau = [0.0; 3];
+            for k in 0..400 {
+                p.fallback_torque(MissPolicy::Damp, damping, &mut tau);
+                p.advance(&tau).unwrap();
+                let e = energy(&p, &mut d);
+                assert!(
+                    e < last,
+                    "D = {damping}: energy rose at step {k}: {last} -> {e}"
+                );
+                last = e;
+            }
+            if damping > 100.0 {
+                assert!(last < 1e-3 * e0, "D = {damping}: {last} of {e0} left");
+            }
+        }
     }
 
     #[test]
