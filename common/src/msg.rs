@@ -217,6 +217,21 @@ pub struct PlantState {
 }
 
 impl PlantState {
+    /// An `Abort` with `header` (kind set to `Abort`) carrying `reason` in `q` and `qd`.
+    pub fn abort(header: Header, reason: &str) -> Self {
+        let mut s = Self::zeroed(Header {
+            kind: MsgKind::Abort as u32,
+            ..header
+        });
+        pack_reason(reason, &mut s.q, &mut s.qd);
+        s
+    }
+
+    /// The reason an `Abort` state carries.
+    pub fn reason(&self) -> Option<String> {
+        unpack_reason(&self.q, &self.qd)
+    }
+
     /// An all-zero state with the given header.
     pub fn zeroed(header: Header) -> Self {
         Self {
@@ -258,10 +273,58 @@ pub struct JointCommand {
     pub task_residual: f64,
 }
 
+/// Longest reason text an `Abort` carries, bytes of UTF-8 (see [`pack_reason`]).
+pub const MAX_REASON_BYTES: usize = 2 * 8 * MAX_DOF - 1;
+
+/// Writes `reason` into the 32 `f64` slots of two arrays of an `Abort` message, which carry no
+/// state: UTF-8 bytes, NUL-padded, 8 bytes per slot in little-endian order (the slot holds
+/// those bytes as its bit pattern, not as a number). Truncated at a character boundary to
+/// [`MAX_REASON_BYTES`].
+pub fn pack_reason(reason: &str, a: &mut [f64; MAX_DOF], b: &mut [f64; MAX_DOF]) {
+    let mut end = reason.len().min(MAX_REASON_BYTES);
+    while !reason.is_char_boundary(end) {
+        end -= 1;
+    }
+    let mut bytes = [0u8; 2 * 8 * MAX_DOF];
+    bytes[..end].copy_from_slice(&reason.as_bytes()[..end]);
+    for (i, slot) in a.iter_mut().chain(b.iter_mut()).enumerate() {
+        let mut w = [0u8; 8];
+        w.copy_from_slice(&bytes[8 * i..8 * i + 8]);
+        *slot = f64::from_bits(u64::from_le_bytes(w));
+    }
+}
+
+/// The reason text [`pack_reason`] wrote, up to the first NUL; `None` when there is none.
+/// Bytes that are not UTF-8 are replaced, so whatever a peer sent reads as text.
+pub fn unpack_reason(a: &[f64; MAX_DOF], b: &[f64; MAX_DOF]) -> Option<String> {
+    let bytes: Vec<u8> = a
+        .iter()
+        .chain(b.iter())
+        .flat_map(|x| x.to_bits().to_le_bytes())
+        .collect();
+    let end = bytes.iter().position(|&c| c == 0).unwrap_or(bytes.len());
+    (end > 0).then(|| String::from_utf8_lossy(&bytes[..end]).into_owned())
+}
+
 /// `JointCommand::flags` bit: the task constraint could not be met (n − s < m or inconsistent).
 pub const FLAG_TASK_NOT_HELD: u32 = 1;
 
 impl JointCommand {
+    /// An `Abort` with `header` (kind set to `Abort`) carrying `reason` in `tau` and `tau_raw`.
+    pub fn abort(header: Header, reason: &str) -> Self {
+        let mut c = Self::zeroed(Header {
+            kind: MsgKind::Abort as u32,
+            ..header
+        });
+        pack_reason(reason, &mut c.tau, &mut c.tau_raw);
+        c
+    }
+
+    /// The reason an `Abort` command carries.
+    pub fn reason(&self) -> Option<String> {
+        unpack_reason(&self.tau, &self.tau_raw)
+    }
+
     /// An all-zero command with the given header.
     pub fn zeroed(header: Header) -> Self {
         Self {
@@ -355,6 +418,27 @@ mod tests {
         );
         assert_ne!(controller_tag(1), controller_tag(2));
         assert_ne!(controller_tag(7), 7);
+    }
+
+    #[test]
+    fn an_abort_carries_its_reason_as_text() {
+        let h = Header::default();
+        let s = PlantState::abort(h, "writing outputs: No space left on device");
+        assert_eq!(s.header.kind, MsgKind::Abort as u32);
+        assert_eq!(
+            s.reason().as_deref(),
+            Some("writing outputs: No space left on device")
+        );
+        // The bytes are where the doc says: little-endian, 8 per slot, starting at q[0].
+        assert_eq!(s.q[0].to_bits().to_le_bytes(), *b"writing ");
+        let c = JointCommand::abort(h, "é".repeat(200).as_str());
+        let r = c.reason().unwrap();
+        assert!(
+            r.len() <= MAX_REASON_BYTES && r.chars().all(|ch| ch == 'é'),
+            "{r}"
+        );
+        assert_eq!(r.chars().count(), MAX_REASON_BYTES / 2);
+        assert_eq!(JointCommand::zeroed(h).reason(), None);
     }
 
     #[test]

@@ -45,11 +45,10 @@ impl PlantLink for InProcessLink {
                 Ok(cmd) => self.pending = Some(cmd),
                 Err(e) => {
                     self.failure = Some(e.to_string());
-                    self.pending = Some(JointCommand::zeroed(Header::with(
-                        &self.runtime.hello(),
-                        MsgKind::Abort,
-                        state.header.step,
-                    )));
+                    self.pending = Some(JointCommand::abort(
+                        Header::with(&self.runtime.hello(), MsgKind::Abort, state.header.step),
+                        &format!("controller: {e}"),
+                    ));
                 }
             },
             // The in-process controller acknowledges End and Abort at once.

@@ -29,10 +29,18 @@ pub enum ControllerError {
     #[error(transparent)]
     Handshake(#[from] HandshakeMismatch),
     /// The plant gave up.
-    #[error("the plant aborted the run at step {step} (the plant's error, and its summary.json, say why)")]
+    #[error(
+        "the plant aborted the run at step {step}{}",
+        reason.as_deref().map_or_else(
+            || " (the plant's error and its summary.json say why)".into(),
+            |r| format!(": {r}")
+        )
+    )]
     PlantAborted {
         /// Its step.
         step: u64,
+        /// The reason its `Abort` carried, if any.
+        reason: Option<String>,
     },
     /// A state that cannot be acted on.
     #[error("step {step}: bad state from the plant: {reason}")]
@@ -257,16 +265,15 @@ pub fn run(
         .map_err(transport(0))?;
     runtime.bind(&peer);
     let hello = runtime.hello();
-    let abort = |link: &mut dyn ControllerLink, step| {
+    let abort = |link: &mut dyn ControllerLink, step, reason: &dyn std::fmt::Display| {
         // Best effort: the plant may already be gone.
-        let _ = link.send_command(&JointCommand::zeroed(Header::with(
-            &hello,
-            MsgKind::Abort,
-            step,
-        )));
+        let _ = link.send_command(&JointCommand::abort(
+            Header::with(&hello, MsgKind::Abort, step),
+            &format!("controller: {reason}"),
+        ));
     };
     if let Err(e) = hello.check_peer(&peer, "controller", "plant") {
-        abort(link, 0);
+        abort(link, 0, &e);
         // Stay until the plant has read the Hello reply and answered with its own Abort (or
         // left): samples of a publisher that is gone can no longer be read.
         linger(link, hello.run_token, Instant::now() + LINGER);
@@ -295,7 +302,7 @@ pub fn run(
                     .send_command(&cmd)
                     .map_err(transport(state.header.step))?,
                 Err(e) => {
-                    abort(link, state.header.step);
+                    abort(link, state.header.step, &e);
                     return Err(e);
                 }
             },
@@ -311,6 +318,7 @@ pub fn run(
             Some(MsgKind::Abort) => {
                 return Err(ControllerError::PlantAborted {
                     step: state.header.step,
+                    reason: state.reason(),
                 })
             }
             Some(MsgKind::Hello) => continue,
@@ -406,7 +414,10 @@ mod tests {
         };
         assert_eq!(run(&mut rt, &mut link, timeouts()).unwrap(), 0);
         assert_eq!(link.sent.last().unwrap().header.kind, MsgKind::End as u32);
-        let abort = PlantState::zeroed(Header::with(&h, MsgKind::Abort, 7));
+        let abort = PlantState::abort(
+            Header::with(&h, MsgKind::Abort, 7),
+            "plant: writing outputs: No space left on device",
+        );
         let mut link = Script {
             hello: h,
             states: VecDeque::from([abort]),
@@ -414,9 +425,10 @@ mod tests {
         };
         let e = run(&mut rt, &mut link, timeouts()).unwrap_err();
         assert!(
-            matches!(e, ControllerError::PlantAborted { step: 7 }),
+            matches!(e, ControllerError::PlantAborted { step: 7, .. }),
             "{e}"
         );
+        assert!(e.to_string().contains("No space left on device"), "{e}");
     }
 
     /// States of another run are skipped; a state of the run's plant addressed to another
@@ -458,5 +470,11 @@ mod tests {
         let e = run(&mut rt, &mut link, timeouts()).unwrap_err();
         assert!(e.to_string().contains("dof"), "{e}");
         assert_eq!(link.sent[0].header.kind, MsgKind::Abort as u32);
+        // The Abort says why, as the controller's own error does.
+        let why = link.sent[0].reason().unwrap();
+        assert!(
+            why.starts_with("controller: ") && why.contains("dof"),
+            "{why}"
+        );
     }
 }

@@ -647,3 +647,29 @@ fn realtime_stalls_are_logged_and_a_stopped_controller_freezes_nothing() {
         "the stopped controller missed steps"
     );
 }
+
+/// A plant that fails tells its controller why: the controller ends at once with the plant's
+/// reason in its own error (here SIGTERM to a plant started by hand).
+#[test]
+fn a_failing_plant_tells_its_controller_why() {
+    let (dir, id) = scratch("why");
+    let cfg = paper_config(&dir, 600.0);
+    let out = dir.join("out");
+    let plant = spawn(&plant_args(&id, s(&cfg), s(&out)));
+    let ctrl = spawn(&ctrl_args(&id, s(&cfg), "reconstruct"));
+    assert!(wait_for_node(
+        &format!("cosim/{id}/controller"),
+        Duration::from_secs(10)
+    ));
+    std::thread::sleep(Duration::from_millis(300));
+    signal(&plant, nix::sys::signal::Signal::SIGTERM);
+    let (p, _) = wait_bounded(plant, Duration::from_secs(20));
+    let (c, took) = wait_bounded(ctrl, Duration::from_secs(20));
+    assert!(!p.status.success() && !c.status.success());
+    assert!(took < Duration::from_secs(5), "{took:?}");
+    let e = stderr(&c);
+    assert!(
+        e.contains("the plant aborted the run") && e.contains("plant: interrupted at step"),
+        "{e}"
+    );
+}

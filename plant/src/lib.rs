@@ -40,10 +40,15 @@ pub enum PlantError {
     #[error(transparent)]
     Handshake(#[from] HandshakeMismatch),
     /// The controller gave up.
-    #[error("the controller aborted the run at step {step}")]
+    #[error(
+        "the controller aborted the run at step {step}{}",
+        reason.as_deref().map(|r| format!(": {r}")).unwrap_or_default()
+    )]
     ControllerAborted {
         /// Its step.
         step: u64,
+        /// The reason its `Abort` carried, if any.
+        reason: Option<String>,
     },
     /// A command that cannot be applied.
     #[error("step {step}: rejected command from the controller: {reason}")]

@@ -191,8 +191,11 @@ pub fn run_realtime(
                             applied = true;
                         }
                         Received::Rejected(detail) => reason = detail,
-                        Received::Aborted(step) => {
-                            reason = format!("the controller aborted at step {step}");
+                        Received::Aborted(step, why) => {
+                            reason = format!(
+                                "the controller aborted at step {step}{}",
+                                why.map(|r| format!(": {r}")).unwrap_or_default()
+                            );
                             misses = rt.lost_after;
                         }
                         Received::Link(TransportError::Timeout { .. }) => {
@@ -305,11 +308,14 @@ pub fn run_realtime(
         Ok::<(), PlantError>(())
     })();
     // A lost controller acknowledges nothing: tell whoever listens, but do not wait.
-    s.close(
-        link.as_mut(),
-        result.is_ok() && lost_at.is_none(),
-        lost_at.is_none(),
-    );
+    let failure = match (&result, lost_at) {
+        (Err(e), _) => Some(format!("plant: {e}")),
+        (Ok(()), Some(step)) => Some(format!(
+            "plant: the controller was lost at step {step} and had not come back"
+        )),
+        (Ok(()), None) => None,
+    };
+    s.close(link.as_mut(), failure.as_deref(), lost_at.is_none());
     if let Some((from, max_late)) = stall {
         let _ = rec.event(&Event::CaughtUp {
             from,

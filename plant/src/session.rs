@@ -193,7 +193,7 @@ pub(crate) enum Received {
     /// A rejected command (already counted and logged); the details.
     Rejected(String),
     /// The controller gave up at this step.
-    Aborted(u64),
+    Aborted(u64, Option<String>),
     /// The link failed or the deadline passed.
     Link(TransportError),
 }
@@ -267,7 +267,10 @@ impl Session {
             .map_err(|e| PlantError::from_link(self.plant.step(), e))?;
         self.bind(peer.controller_token);
         if peer.msg_kind() == Some(MsgKind::Abort) {
-            return Err(PlantError::ControllerAborted { step: peer.step });
+            return Err(PlantError::ControllerAborted {
+                step: peer.step,
+                reason: None,
+            });
         }
         let checked = if peer.controller_token == 0 {
             Err(PlantError::BadCommand {
@@ -282,11 +285,10 @@ impl Session {
                 .map_err(PlantError::from)
         };
         if let Err(e) = checked {
-            let _ = link.send_state(&PlantState::zeroed(Header::with(
-                &self.hello,
-                MsgKind::Abort,
-                0,
-            )));
+            let _ = link.send_state(&PlantState::abort(
+                Header::with(&self.hello, MsgKind::Abort, 0),
+                &e.to_string(),
+            ));
             self.linger(link, Instant::now() + LINGER);
             return Err(e);
         }
@@ -346,7 +348,7 @@ impl Session {
                     })?;
                     return Ok(Received::Rejected(detail));
                 }
-                Verdict::Abort(step) => return Ok(Received::Aborted(step)),
+                Verdict::Abort(step) => return Ok(Received::Aborted(step, cmd.reason())),
             }
         }
     }
@@ -410,19 +412,17 @@ impl Session {
         Ok(())
     }
 
-    /// Tells the controller the run is over (`End`, or `Abort` on failure) and, when
-    /// `wait_ack`, waits for its acknowledgement.
-    pub fn close(&self, link: &mut dyn PlantLink, ok: bool, wait_ack: bool) {
-        let kind = if ok { MsgKind::End } else { MsgKind::Abort };
-        if link
-            .send_state(&PlantState::zeroed(Header::with(
-                &self.hello,
-                kind,
-                self.plant.step(),
-            )))
-            .is_ok()
-            && wait_ack
-        {
+    /// Tells the controller the run is over (`End`, or on a `failure` an `Abort` carrying it
+    /// as its reason) and, when `wait_ack`, waits for its acknowledgement.
+    pub fn close(&self, link: &mut dyn PlantLink, failure: Option<&str>, wait_ack: bool) {
+        let step = self.plant.step();
+        let msg = match failure {
+            None => PlantState::zeroed(Header::with(&self.hello, MsgKind::End, step)),
+            Some(reason) => {
+                PlantState::abort(Header::with(&self.hello, MsgKind::Abort, step), reason)
+            }
+        };
+        if link.send_state(&msg).is_ok() && wait_ack {
             self.linger(link, Instant::now() + LINGER);
         }
     }
@@ -468,13 +468,16 @@ pub fn run(
             match s.receive(link, k, Instant::now() + spec.step_timeout, rec)? {
                 Received::Command(cmd) => s.apply(&state, &cmd, rec)?,
                 Received::Rejected(detail) => s.apply_fallback(&state, on_miss, &detail, rec)?,
-                Received::Aborted(step) => return Err(PlantError::ControllerAborted { step }),
+                Received::Aborted(step, reason) => {
+                    return Err(PlantError::ControllerAborted { step, reason })
+                }
                 Received::Link(e) => return Err(PlantError::from_link(k, e)),
             }
         }
         Ok::<(), PlantError>(())
     })();
-    s.close(link, result.is_ok(), true);
+    let failure = result.as_ref().err().map(|e| format!("plant: {e}"));
+    s.close(link, failure.as_deref(), true);
     result.map(|()| s.stats)
 }
 

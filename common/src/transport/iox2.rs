@@ -253,7 +253,8 @@ pub fn validate_run_id(run: &str) -> Result<(), TransportError> {
 }
 
 /// The iceoryx2 configuration every link uses: the built-in defaults (`Config::default()`), so
-/// no config file is searched for. The first call also sets iceoryx2's log level (see
+/// no config file is searched for, except that iceoryx2's own clean-up of dead nodes (on node
+/// creation and destruction, on service open) is off: the links do it, bounded in time. The first call also sets iceoryx2's log level (see
 /// [`LOG_ENV_VAR`]); later calls return the same configuration.
 pub fn iox2_config() -> &'static Config {
     static LOG_LEVEL: Once = Once::new();
@@ -265,7 +266,16 @@ pub fn iox2_config() -> &'static Config {
             .unwrap_or(LogLevel::Error);
         iceoryx2::prelude::set_log_level(level);
     });
-    CONFIG.get_or_init(Config::default)
+    CONFIG.get_or_init(|| {
+        let mut c = Config::default();
+        // iceoryx2 removes dead nodes' resources itself when a node is created or dropped and
+        // when a service is opened, and can then wait forever (see
+        // `cleanup_dead_nodes_bounded`). The links do that clean-up themselves, bounded.
+        c.global.node.cleanup_dead_nodes_on_creation = false;
+        c.global.node.cleanup_dead_nodes_on_destruction = false;
+        c.global.service.cleanup_dead_nodes_on_open = false;
+        c
+    })
 }
 
 fn parse_log_level(v: &str) -> Option<LogLevel> {
@@ -298,6 +308,39 @@ pub fn cleanup_dead_nodes<S: Service>() -> usize {
         .map(DeadNodeView::try_remove_stale_resources)
         .filter(Result::is_ok)
         .count()
+}
+
+/// Dead peer nodes this process has already reported (see `check_peer`).
+static REPORTED_DEAD: std::sync::Mutex<Vec<UniqueNodeId>> = std::sync::Mutex::new(Vec::new());
+
+/// Longest a link waits for the clean-up of dead nodes before it goes on without it.
+pub const CLEANUP_WAIT: Duration = Duration::from_millis(200);
+
+/// [`cleanup_dead_nodes`] on a helper thread, waited for at most `limit`. iceoryx2 0.10 can
+/// wait forever while removing the resources of a process that was killed in the middle of
+/// creating a shared-memory segment (a segment of size 0 is retried without a timeout); the
+/// link must not hang with it. At most one such clean-up runs at a time: while one is still
+/// under way, this returns at once.
+pub fn cleanup_dead_nodes_bounded<S: Service>(limit: Duration) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    static RUNNING: AtomicBool = AtomicBool::new(false);
+    if RUNNING.swap(true, Ordering::AcqRel) {
+        return;
+    }
+    let (tx, rx) = std::sync::mpsc::channel();
+    let spawned = std::thread::Builder::new()
+        .name("cosim-iox2-cleanup".into())
+        .spawn(move || {
+            let n = cleanup_dead_nodes::<S>();
+            RUNNING.store(false, Ordering::Release);
+            let _ = tx.send(n);
+        });
+    match spawned {
+        Ok(_) => {
+            let _ = rx.recv_timeout(limit);
+        }
+        Err(_) => RUNNING.store(false, Ordering::Release),
+    }
 }
 
 fn node_is_named<V: NodeView>(view: &V, name: &str) -> bool {
@@ -444,7 +487,7 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
 
         // A run id reused after a crash: remove what killed processes left behind before
         // opening the services (they may still count as participants otherwise).
-        cleanup_dead_nodes::<S>();
+        cleanup_dead_nodes_bounded::<S>(CLEANUP_WAIT);
 
         let setup = |what: String, reason: String| setup_err(run, what, reason);
         let node_name_str = names.node(role);
@@ -757,25 +800,42 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         }
         let known_dead = known.is_some_and(|id| dead.iter().any(|v| *v.id() == id));
         let any_dead = !dead.is_empty();
-        for view in dead {
+        // A dead peer node whose resources could not be removed stays listed; once reported,
+        // it must not make every later link of this process report its peer gone again.
+        let dead_ids: Vec<UniqueNodeId> = dead.iter().map(|v| *v.id()).collect();
+        let new_dead = {
+            let mut reported = REPORTED_DEAD.lock().unwrap_or_else(|e| e.into_inner());
+            let fresh = dead_ids.iter().any(|id| !reported.contains(id));
+            for id in dead_ids {
+                if !reported.contains(&id) {
+                    if reported.len() >= 64 {
+                        reported.remove(0);
+                    }
+                    reported.push(id);
+                }
+            }
+            fresh
+        };
+        drop(dead);
+        if any_dead {
             // Another process may be cleaning it up concurrently; either way it is gone.
-            let _ = view.try_remove_stale_resources();
+            cleanup_dead_nodes_bounded::<S>(CLEANUP_WAIT);
         }
         match (known, alive) {
             (Some(_), _) if known_dead => {
                 self.peer_gone = Some(format!(
                     "node {peer_name} is dead (its process ended without cleaning up); \
-                     its stale resources were removed"
+                     its stale resources are removed"
                 ));
             }
             (Some(_), None) => {
                 self.peer_gone = Some(format!("node {peer_name} left the node list"));
             }
             (None, Some(id)) => self.peer_id = Some(id),
-            (None, None) if any_dead => {
+            (None, None) if new_dead => {
                 self.peer_gone = Some(format!(
                     "node {peer_name} is dead (its process ended without cleaning up); \
-                     its stale resources were removed"
+                     its stale resources are removed"
                 ));
             }
             _ => {}
