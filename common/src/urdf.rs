@@ -204,21 +204,17 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
     };
     // Names are keys: a second link or joint of one name would silently replace the first
     // (and drop its inertia).
-    let mut seen = std::collections::HashSet::new();
-    for l in &robot.links {
-        if !seen.insert(l.name.as_str()) {
+    let link_names = robot.links.iter().map(|l| l.name.as_str());
+    let joint_names = robot.joints.iter().map(|j| j.name.as_str());
+    for (what, names) in [
+        ("link", link_names.collect::<Vec<_>>()),
+        ("joint", joint_names.collect()),
+    ] {
+        let mut seen = std::collections::HashSet::new();
+        if let Some(name) = names.into_iter().find(|n| !seen.insert(*n)) {
             return Err(unsupported(
-                format!("link {:?}", l.name),
-                "appears twice; every link needs a name of its own".into(),
-            ));
-        }
-    }
-    let mut seen = std::collections::HashSet::new();
-    for j in &robot.joints {
-        if !seen.insert(j.name.as_str()) {
-            return Err(unsupported(
-                format!("joint {:?}", j.name),
-                "appears twice; every joint needs a name of its own".into(),
+                format!("{what} {name:?}"),
+                format!("appears twice; every {what} needs a name of its own"),
             ));
         }
     }

@@ -85,6 +85,8 @@ pub struct ControllerRuntime {
     out: ControlOutput,
     answered: u64,
     foreign: u64,
+    /// `controller_tag` of this controller's token: what the bound plant's states carry.
+    tag: u64,
 }
 
 impl std::fmt::Debug for ControllerRuntime {
@@ -113,12 +115,14 @@ impl ControllerRuntime {
         mut controller: Box<dyn Controller>,
     ) -> Self {
         controller.reset();
+        let token = new_token();
         Self {
             controller,
             hello: Header {
-                controller_token: new_token(),
+                controller_token: token,
                 ..Header::for_run(model, cfg.dt_ns())
             },
+            tag: controller_tag(token),
             dt: cfg.dt_ns() as f64 * 1e-9,
             q: DVector::zeros(model.dof()),
             qd: DVector::zeros(model.dof()),
@@ -144,9 +148,7 @@ impl ControllerRuntime {
     pub fn origin(&self, state: &Header) -> Origin {
         if state.run_token != self.hello.run_token {
             Origin::Foreign
-        } else if state.msg_kind() == Some(MsgKind::Hello)
-            || state.controller_token == controller_tag(self.hello.controller_token)
-        {
+        } else if state.msg_kind() == Some(MsgKind::Hello) || state.controller_token == self.tag {
             Origin::Own
         } else {
             Origin::OtherController

@@ -5,8 +5,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -256,6 +254,45 @@ fn a_second_plant_is_refused_at_once_and_the_run_goes_on() {
     assert_logs_equal(&out.join("log.csv"), &reference.join("log.csv"));
 }
 
+/// The four services of run `id`, created first by this process with room for `publishers`
+/// publishers each, as a squatter would; dropped, they go.
+struct Squat {
+    state: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        ipc::Service,
+        PlantState,
+        (),
+    >,
+    command: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        ipc::Service,
+        JointCommand,
+        (),
+    >,
+    _events: [iceoryx2::service::port_factory::event::PortFactory<ipc::Service>; 2],
+    _node: Node<ipc::Service>,
+}
+
+fn squat(id: &str, publishers: usize) -> Squat {
+    let names = Iox2Names::new(id).unwrap();
+    let node = squatter_node();
+    Squat {
+        state: pubsub::<PlantState>(&node, &names.state, publishers),
+        command: pubsub::<JointCommand>(&node, &names.command, publishers),
+        _events: [
+            event(&node, &names.state_event),
+            event(&node, &names.command_event),
+        ],
+        _node: node,
+    }
+}
+
+fn squatter_node() -> Node<ipc::Service> {
+    NodeBuilder::new()
+        .config(iox2_config())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap()
+}
+
 /// Opens or creates a run's pub/sub service with room for `publishers` publishers, as a
 /// process that created the services first (a squatter) would, so that an intruder can
 /// publish on them.
@@ -307,29 +344,17 @@ fn forged_and_foreign_messages_never_act_on_a_run() {
     let cfg = paper_config(&dir, 1.0);
     let reference = solo(&dir, &cfg, "reconstruct");
     let out = dir.join("out");
-    let names = Iox2Names::new(&id).unwrap();
-    let node = NodeBuilder::new()
-        .config(iox2_config())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
-    let state_svc = pubsub::<PlantState>(&node, &names.state, 4);
-    let cmd_svc = pubsub::<JointCommand>(&node, &names.command, 4);
-    let _ev = (
-        event(&node, &names.state_event),
-        event(&node, &names.command_event),
-    );
-    let forge_cmd = cmd_svc.publisher_builder().create().unwrap();
-    let forge_state = state_svc.publisher_builder().create().unwrap();
-    let spy = state_svc.subscriber_builder().create().unwrap();
+    let sq = squat(&id, 4);
+    let forge_cmd = sq.command.publisher_builder().create().unwrap();
+    let forge_state = sq.state.publisher_builder().create().unwrap();
+    let spy = sq.state.subscriber_builder().create().unwrap();
 
     let plant = spawn(&plant_args(&id, s(&cfg), s(&out)));
     let ctrl = spawn(&ctrl_args(&id, s(&cfg), "reconstruct"));
-    let done = Arc::new(AtomicBool::new(false));
     let mut x = 0x9e37_79b9_7f4a_7c15u64;
     let mut sent = 0u64;
     let watchdog = Instant::now();
-    while !done.load(Ordering::Relaxed) && watchdog.elapsed() < Duration::from_secs(120) {
+    while !out.join("summary.json").exists() && watchdog.elapsed() < Duration::from_secs(120) {
         // A copy of the newest state header as a Step command (no controller token).
         let mut copied = None;
         while let Ok(Some(st)) = spy.receive() {
@@ -372,9 +397,6 @@ fn forged_and_foreign_messages_never_act_on_a_run() {
         end.header.run_token = xorshift(&mut x);
         let _ = forge_state.send_copy(end);
         std::thread::sleep(Duration::from_micros(300));
-        if !done.load(Ordering::Relaxed) && plant_done(&out) {
-            done.store(true, Ordering::Relaxed);
-        }
     }
     let (p, _) = wait_bounded(plant, Duration::from_secs(60));
     let (c, _) = wait_bounded(ctrl, Duration::from_secs(20));
@@ -393,10 +415,6 @@ fn forged_and_foreign_messages_never_act_on_a_run() {
     assert!(stderr(&c).contains("ignored"), "{}", stderr(&c));
 }
 
-fn plant_done(out: &Path) -> bool {
-    out.join("summary.json").exists()
-}
-
 /// A real-time plant re-opens its link after its controller died without needing a spare
 /// publisher slot (another process holds the only spare one), and a restarted controller
 /// rejoins: the run ends ok.
@@ -405,22 +423,11 @@ fn a_killed_realtime_controller_can_rejoin_with_no_spare_slot() {
     let (dir, id) = scratch("noslot");
     let cfg = hold_config(&dir, 3.0);
     let out = dir.join("out");
-    let names = Iox2Names::new(&id).unwrap();
-    let node = NodeBuilder::new()
-        .config(iox2_config())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
     // Room for exactly two publishers per service; the squatter takes one on each.
-    let state_svc = pubsub::<PlantState>(&node, &names.state, 2);
-    let cmd_svc = pubsub::<JointCommand>(&node, &names.command, 2);
-    let _ev = (
-        event(&node, &names.state_event),
-        event(&node, &names.command_event),
-    );
+    let sq = squat(&id, 2);
     let _holders = (
-        state_svc.publisher_builder().create().unwrap(),
-        cmd_svc.publisher_builder().create().unwrap(),
+        sq.state.publisher_builder().create().unwrap(),
+        sq.command.publisher_builder().create().unwrap(),
     );
     let mut pargs = plant_args(&id, s(&cfg), s(&out));
     pargs.extend(["--mode", "realtime"]);
@@ -503,11 +510,7 @@ fn a_squatted_service_is_refused_with_a_hint() {
     let (dir, id) = scratch("squat");
     let cfg = paper_config(&dir, 0.2);
     let names = Iox2Names::new(&id).unwrap();
-    let node = NodeBuilder::new()
-        .config(iox2_config())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .unwrap();
+    let node = squatter_node();
     let _squat = node
         .service_builder(&ServiceName::new(&names.state).unwrap())
         .publish_subscribe::<u64>()
