@@ -10,11 +10,11 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use cosim_common::dynamics::{
+use cosim_common::formats::urdf::{load, UrdfChain};
+use cosim_common::physics::dynamics::{
     crba, forward_dynamics, manipulability, nonlinear_effects, rnea, task_kinematics, RobotData,
 };
-use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::urdf::{load, UrdfChain};
+use cosim_common::physics::model::{RobotModel, TaskSpace};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{DVector, Vector3};
 

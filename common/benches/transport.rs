@@ -8,8 +8,9 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState};
-use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, Iox2PlantLink, WaitStrategy};
+use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, Iox2PlantLink};
 use cosim_common::transport::{ControllerLink, PlantLink};
+use cosim_common::wait::WaitStrategy;
 use criterion::{criterion_group, criterion_main, Criterion};
 use iceoryx2::prelude::{ipc, local};
 use iceoryx2::service::Service;

@@ -1,17 +1,17 @@
-//! Shared core of cosim: the robot model and its rigid-body dynamics, the task trajectories, the
-//! run configuration, the wire messages and the iceoryx2 transport.
+//! Shared core of cosim, in layers that depend downwards only:
 //!
-//! The numerical parts (`model`, `dynamics`, `null_space`, `linalg`, `trajectory`) are pure functions without
-//! I/O; `transport` is the only module that touches iceoryx2; `config` and `urdf` read files.
+//! - [`physics`]: the robot model and its rigid-body dynamics, kinematics, null space, inverse
+//!   kinematics and task trajectories. Pure numerics on preallocated buffers: no files, no
+//!   clock, no transport.
+//! - [`formats`]: what is read from files: the TOML run configuration and the URDF importer.
+//! - [`msg`]: the wire format, `#[repr(C)]` messages any language can lay out.
+//! - [`wait`]: how a waiting side spends its time (spin, block, or both), a plain choice.
+//! - [`transport`]: the links that carry messages between plant and controller; the only
+//!   module that names iceoryx2.
 #![warn(missing_docs)]
 
-pub mod config;
-pub mod dynamics;
-pub mod ik;
-pub mod linalg;
-pub mod model;
+pub mod formats;
 pub mod msg;
-pub mod null_space;
-pub mod trajectory;
+pub mod physics;
 pub mod transport;
-pub mod urdf;
+pub mod wait;

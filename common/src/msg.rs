@@ -1,11 +1,22 @@
 //! Wire messages exchanged between the plant and the controller.
 //!
 //! Every payload is a plain `#[repr(C)]` struct of fixed-size arrays with explicit padding, so that
-//! it can live in iceoryx2 shared memory, be read by processes written in other languages (the
-//! layout is documented in `docs/protocol.md`), and be compared byte for byte. Nothing here holds a
-//! pointer, a `Vec` or a nalgebra type; conversion happens at the edges.
+//! it can live in shared memory, be read by processes written in other languages (the layout is
+//! documented in `docs/protocol.md`), and be compared byte for byte. Nothing here holds a
+//! pointer, a `Vec` or a nalgebra type; conversion happens at the edges. Which transport
+//! carries the messages is not this module's concern: each transport declares for itself that
+//! these types may be sent as they are (see [`crate::transport`]).
 
-use iceoryx2::prelude::ZeroCopySend;
+/// The name under which [`Header`] is registered with a transport; a peer in another language
+/// declares its own struct under the same name. The trailing number is the protocol version
+/// that changed the layout last.
+pub const HEADER_TYPE_NAME: &str = "CosimHeaderV3";
+/// The name under which [`PlantState`] is registered with a transport (see
+/// [`HEADER_TYPE_NAME`]).
+pub const PLANT_STATE_TYPE_NAME: &str = "CosimPlantStateV3";
+/// The name under which [`JointCommand`] is registered with a transport (see
+/// [`HEADER_TYPE_NAME`]).
+pub const JOINT_COMMAND_TYPE_NAME: &str = "CosimJointCommandV3";
 
 /// Largest number of joints a message can carry.
 pub const MAX_DOF: usize = 16;
@@ -44,8 +55,7 @@ impl MsgKind {
 }
 
 /// Fields every message starts with; the handshake compares them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("CosimHeaderV3")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 #[repr(C)]
 pub struct Header {
     /// [`PROTOCOL_VERSION`] of the sender.
@@ -108,7 +118,7 @@ pub fn controller_tag(c: u64) -> u64 {
 
 impl Header {
     /// The `Hello` header of a run of `model` with control period `dt_ns`.
-    pub fn for_run(model: &crate::model::RobotModel, dt_ns: u64) -> Header {
+    pub fn for_run(model: &crate::physics::model::RobotModel, dt_ns: u64) -> Header {
         Header {
             protocol: PROTOCOL_VERSION,
             kind: MsgKind::Hello as u32,
@@ -202,8 +212,7 @@ impl Header {
 }
 
 /// State published by the plant at the start of control step k.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("CosimPlantStateV3")]
+#[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C)]
 pub struct PlantState {
     /// Common header; `header.step` is k.
@@ -247,8 +256,7 @@ impl PlantState {
 ///
 /// Besides the torque it carries the controller's diagnostics so that the plant can record a
 /// complete log: the torque before any limit handling, and the desired task and null motion.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("CosimJointCommandV3")]
+#[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C)]
 pub struct JointCommand {
     /// Common header; `header.step` must equal the answered state's step.

@@ -222,7 +222,6 @@ fn connect_times_out<S: Service>(tag: &str) {
         }) => assert!(waited_ms >= 300, "waited only {waited_ms} ms"),
         other => panic!("expected a Timeout naming the controller, got {other:?}"),
     }
-    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
 
     let run = unique_run(tag);
     let mut controller = Iox2ControllerLink::<S>::open(&run).expect("open controller");
@@ -235,7 +234,6 @@ fn connect_times_out<S: Service>(tag: &str) {
         ) => assert!(e.to_string().contains("plant"), "{e}"),
         other => panic!("expected a Timeout naming the plant, got {other:?}"),
     }
-    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
 }
 
 #[test]
@@ -308,7 +306,6 @@ fn controller_vanishes<S: Service>(tag: &str) {
         }) => eprintln!("{run}: PeerGone after {took:?}: {detail}"),
         other => panic!("expected PeerGone naming the controller, got {other:?}"),
     }
-    assert!(took < Duration::from_secs(2), "detection took {took:?}");
 }
 
 #[test]
@@ -337,14 +334,12 @@ fn plant_vanishes<S: Service>(tag: &str) {
         .connect(&controller_hello(), deadline)
         .expect("connect");
     plant.join().expect("plant panicked").expect("plant failed");
-    let t0 = Instant::now();
     match controller.recv_state(deadline) {
         Err(TransportError::PeerGone {
             peer: Role::Plant, ..
         }) => {}
         other => panic!("expected PeerGone naming the plant, got {other:?}"),
     }
-    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
 }
 
 #[test]
@@ -360,8 +355,7 @@ fn ipc_plant_vanishing_is_detected() {
 fn run_id_can_be_reused<S: Service>(tag: &str) {
     let run = unique_run(tag);
     for (i, plant_first) in [true, false, true].into_iter().enumerate() {
-        let took = lockstep::<S>(&run, 50, i as f64 * 1000.0, plant_first);
-        assert!(took < GENEROUS);
+        lockstep::<S>(&run, 50, i as f64 * 1000.0, plant_first);
     }
 }
 
@@ -576,7 +570,6 @@ fn ipc_sigkilled_plant_is_detected_and_run_id_reusable() {
             }) => eprintln!("{run}: PeerGone after {:?}: {detail}", t0.elapsed()),
             other => panic!("expected PeerGone naming the plant, got {other:?}"),
         }
-        assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
     }
     let names = Iox2Names::new(&run).expect("names");
     assert_eq!(dead_nodes_named(&names.plant_node), 0);

@@ -12,9 +12,9 @@ use std::hint::black_box;
 use std::path::Path;
 use std::time::Duration;
 
-use cosim_common::config::RunConfig;
-use cosim_common::model::RobotModel;
+use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{Header, MsgKind, PlantState};
+use cosim_common::physics::model::RobotModel;
 use cosim_controller::kdc::Kdc;
 use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::{

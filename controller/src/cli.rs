@@ -3,8 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use cosim_common::config::RunConfig;
-use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, WaitStrategy};
+use cosim_common::formats::config::RunConfig;
+use cosim_common::transport::{open_controller_link, LinkOptions, TransportKind};
+use cosim_common::wait::WaitStrategy;
 
 use crate::runtime::{run, ControllerRuntime, Timeouts};
 use crate::ControllerKind;
@@ -25,15 +26,14 @@ pub struct ControllerArgs {
     #[arg(long)]
     pub no_torque_limits: bool,
     /// How the controller waits for each state: spin, hybrid (spin, then block) or block.
-    #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = parse_wait)]
+    #[arg(long, value_name = "STRATEGY", default_value_t)]
     pub wait: WaitStrategy,
+    /// Transport to the plant; the plant must use the same.
+    #[arg(long, value_name = "NAME", default_value_t)]
+    pub transport: TransportKind,
     /// List the built-in controllers and exit.
     #[arg(long)]
     pub list: bool,
-}
-
-fn parse_wait(s: &str) -> Result<WaitStrategy, String> {
-    s.parse::<WaitStrategy>().map_err(|e| e.to_string())
 }
 
 /// The built-in controllers, one per line: name and description.
@@ -59,7 +59,7 @@ pub fn parse_kind(name: &str) -> anyhow::Result<ControllerKind> {
     }
 }
 
-/// Runs the controller process: connects to the plant of run `--run` over iceoryx2 and answers
+/// Runs the controller process: connects to the plant of run `--run` over `--transport` and answers
 /// its states until the plant ends the run.
 /// Returns the number of steps answered (0 for `--list`).
 pub fn main_with(args: &ControllerArgs) -> anyhow::Result<u64> {
@@ -77,11 +77,8 @@ pub fn main_with(args: &ControllerArgs) -> anyhow::Result<u64> {
     }
     let model = cfg.model()?;
     let mut runtime = ControllerRuntime::new(&cfg, &model, kind)?;
-    let mut link = Iox2ControllerLink::<iceoryx2::prelude::ipc::Service>::open_with(
-        run_id,
-        &Iox2Options::with_wait(args.wait),
-    )
-    .with_context(|| format!("controller of run {run_id}"))?;
+    let mut link = open_controller_link(args.transport, run_id, &LinkOptions { wait: args.wait })
+        .with_context(|| format!("controller of run {run_id}"))?;
     // The error's Display already tells the whole story; keep anyhow from repeating its sources.
     let result = run(&mut runtime, &mut link, Timeouts::from_config(&cfg));
     if runtime.foreign() > 0 {

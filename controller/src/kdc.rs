@@ -1,13 +1,13 @@
 //! The kinematically decomposed dynamic controller (eq. 5) with the outer loops of eqs. 22–24.
 
-use cosim_common::config::{NullGoal, RunConfig};
-use cosim_common::dynamics::{
+use cosim_common::formats::config::{NullGoal, RunConfig};
+use cosim_common::physics::dynamics::{
     crba_from_kinematics, manipulability, nonlinear_effects_from_kinematics, rotation_log,
     task_kinematics, task_pinv, RobotData,
 };
-use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::null_space::NullSpace;
-use cosim_common::trajectory::{TaskPoint, Trajectory};
+use cosim_common::physics::model::{RobotModel, TaskSpace};
+use cosim_common::physics::null_space::NullSpace;
+use cosim_common::physics::trajectory::{TaskPoint, Trajectory};
 use nalgebra::{DVector, Matrix3};
 
 use crate::reconstruct::Reconstruction;
@@ -291,7 +291,7 @@ pub fn initial_orientation(
         .initial_q(model)
         .map_err(|e| ControlError::Config(e.to_string()))?;
     let mut data = RobotData::new(model);
-    cosim_common::dynamics::forward_kinematics(model, &mut data, &q0);
+    cosim_common::physics::dynamics::forward_kinematics(model, &mut data, &q0);
     Ok(data.tip_rot)
 }
 

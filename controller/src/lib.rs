@@ -19,10 +19,10 @@ pub mod rac;
 pub mod reconstruct;
 pub mod runtime;
 
-use cosim_common::config::RunConfig;
-use cosim_common::dynamics::DynamicsError;
-use cosim_common::model::RobotModel;
+use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::MAX_TASK;
+use cosim_common::physics::dynamics::DynamicsError;
+use cosim_common::physics::model::RobotModel;
 use nalgebra::DVector;
 
 pub use kdc::Kdc;
@@ -95,7 +95,7 @@ pub enum ControlError {
     /// The law produced a non-finite torque.
     #[error("step {step}: the control law produced a non-finite torque {tau:?}")]
     NonFinite {
-        /// Step.
+        /// The step whose state the law was answering.
         step: u64,
         /// The torque.
         tau: Vec<f64>,

@@ -2,7 +2,8 @@
 
 use clap::Parser;
 
-/// Computes joint torques for the plant of a cosim run over iceoryx2 shared memory.
+/// Computes joint torques for the plant of a cosim run (over iceoryx2 shared memory unless
+/// `--transport` says otherwise).
 #[derive(Debug, Parser)]
 #[command(name = "cosim-controller", version)]
 struct Cli {

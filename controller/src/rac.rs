@@ -1,11 +1,11 @@
 //! A conventional resolved-acceleration controller, as a baseline.
 
-use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{
+use cosim_common::formats::config::RunConfig;
+use cosim_common::physics::dynamics::{
     crba_from_kinematics, nonlinear_effects_from_kinematics, task_kinematics, task_pinv, RobotData,
 };
-use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::trajectory::Trajectory;
+use cosim_common::physics::model::{RobotModel, TaskSpace};
+use cosim_common::physics::trajectory::Trajectory;
 use nalgebra::{DVector, Matrix3};
 
 use crate::kdc::{initial_orientation, task_command};

@@ -1,11 +1,11 @@
 //! Reconstruction of a saturated control torque using the redundancy (eqs. 14–21).
 
-use cosim_common::dynamics::{DynamicsError, RobotData};
-use cosim_common::linalg::{
+use cosim_common::msg::MAX_DOF;
+use cosim_common::physics::dynamics::{DynamicsError, RobotData};
+use cosim_common::physics::linalg::{
     cholesky_mut, cholesky_solve_mut, solve_lse, LseWorkspace, Mat, RANK_TOL,
 };
-use cosim_common::model::RobotModel;
-use cosim_common::msg::MAX_DOF;
+use cosim_common::physics::model::RobotModel;
 use nalgebra::{DMatrix, DVector};
 
 /// What the reconstruction did at one step.

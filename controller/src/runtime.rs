@@ -3,12 +3,12 @@
 
 use std::time::{Duration, Instant};
 
-use cosim_common::config::RunConfig;
-use cosim_common::model::RobotModel;
+use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{
     controller_tag, new_token, HandshakeMismatch, Header, JointCommand, MsgKind, PlantState,
     FLAG_TASK_NOT_HELD, MAX_DOF,
 };
+use cosim_common::physics::model::RobotModel;
 use cosim_common::transport::{ControllerLink, TransportError};
 use nalgebra::DVector;
 

@@ -40,12 +40,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use clap::Parser;
-use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{crba, forward_dynamics, nonlinear_effects, rnea, RobotData};
-use cosim_common::model::RobotModel;
+use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState};
-use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, Iox2PlantLink, WaitStrategy};
+use cosim_common::physics::dynamics::{crba, forward_dynamics, nonlinear_effects, rnea, RobotData};
+use cosim_common::physics::model::RobotModel;
+use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, Iox2PlantLink};
 use cosim_common::transport::{ControllerLink, PlantLink, TransportError};
+use cosim_common::wait::WaitStrategy;
 use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::{ControllerRuntime, Timeouts};
 use cosim_controller::{
@@ -1135,12 +1136,12 @@ const PANDA_RADIUS: f64 = 0.1;
 /// overrides one joint's torque limit with ±value.
 fn panda_cfg(
     urdf: &Path,
-    task: cosim_common::model::TaskSpace,
+    task: cosim_common::physics::model::TaskSpace,
     limit: Option<(&str, f64)>,
 ) -> anyhow::Result<RunConfig> {
-    let model = cosim_common::urdf::load(
+    let model = cosim_common::formats::urdf::load(
         urdf,
-        &cosim_common::urdf::UrdfChain {
+        &cosim_common::formats::urdf::UrdfChain {
             base: "panda_link0",
             tip: "panda_hand_tcp",
             task,
@@ -1148,7 +1149,7 @@ fn panda_cfg(
         },
     )?;
     let mut data = RobotData::new(&model);
-    let p0 = *cosim_common::dynamics::forward_kinematics(
+    let p0 = *cosim_common::physics::dynamics::forward_kinematics(
         &model,
         &mut data,
         &DVector::from_column_slice(&PANDA_SEED),
@@ -1315,7 +1316,7 @@ const PANDA_POSE: &str = "panda-like, pose (m = 6, r = 1)";
 const PANDA_POSITION: &str = "panda-like, position (m = 3, r = 4)";
 
 fn step_rows(cfg: &RunConfig, work: &Path, budget: Duration) -> anyhow::Result<Vec<FnRow>> {
-    use cosim_common::model::TaskSpace;
+    use cosim_common::physics::model::TaskSpace;
     let mut names = Vec::new();
     let mut fns = Vec::new();
     // The paper arm: the lockstep scenario, step 100 (unsaturated) and the first state where

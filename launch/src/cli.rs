@@ -88,7 +88,7 @@ pub struct RunArgs {
     pub mode: cosim_plant::cli::Mode,
     /// How both processes wait for each other: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = cosim_plant::cli::parse_wait)]
-    pub wait: cosim_common::transport::iox2::WaitStrategy,
+    pub wait: cosim_common::wait::WaitStrategy,
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]
     pub force: bool,

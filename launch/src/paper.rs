@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use cosim_common::config::RunConfig;
+use cosim_common::formats::config::RunConfig;
 use cosim_controller::ControllerKind;
 use cosim_plant::figures::plot_comparison;
 use cosim_plant::out_dir;
@@ -176,8 +176,8 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
 
 /// "joint 1 limited to ±200 N·m" when one joint has a (symmetric) torque limit, otherwise
 /// "joints 2, 5 limited" or "actuator torque limits" for many.
-pub fn limits_phrase(model: &cosim_common::model::RobotModel) -> String {
-    let limited: Vec<(usize, cosim_common::model::TorqueLimit)> = model
+pub fn limits_phrase(model: &cosim_common::physics::model::RobotModel) -> String {
+    let limited: Vec<(usize, cosim_common::physics::model::TorqueLimit)> = model
         .torque_limits()
         .iter()
         .enumerate()
@@ -201,7 +201,7 @@ pub fn limits_phrase(model: &cosim_common::model::RobotModel) -> String {
 /// The joint the table reports (0-based): the one that is at its limit most often in the
 /// limited scenarios, or the first limited joint, or joint 1.
 pub fn reported_joint(
-    model: &cosim_common::model::RobotModel,
+    model: &cosim_common::physics::model::RobotModel,
     summaries: &[(Scenario, Summary)],
 ) -> usize {
     let n = model.dof();

@@ -5,7 +5,7 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use cosim_common::config::RunConfig;
+use cosim_common::formats::config::RunConfig;
 use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::ControllerKind;
@@ -35,7 +35,7 @@ pub struct RunSpec {
     /// Lockstep or real time.
     pub mode: Mode,
     /// How the two processes wait for each other.
-    pub wait: cosim_common::transport::iox2::WaitStrategy,
+    pub wait: cosim_common::wait::WaitStrategy,
     /// Replace the outputs of an earlier run in `out`.
     pub force: bool,
 }

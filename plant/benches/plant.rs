@@ -7,9 +7,9 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use cosim_common::dynamics::RobotData;
-use cosim_common::model::RobotModel;
 use cosim_common::msg::Header;
+use cosim_common::physics::dynamics::RobotData;
+use cosim_common::physics::model::RobotModel;
 use cosim_plant::{Plant, Rk4};
 use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion};
 use nalgebra::DVector;

@@ -5,9 +5,10 @@ use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use cosim_common::config::RunConfig;
-use cosim_common::transport::iox2::{Iox2Options, Iox2PlantLink, WaitStrategy};
+use cosim_common::formats::config::RunConfig;
+use cosim_common::transport::iox2::{Iox2Options, Iox2PlantLink};
 use cosim_common::transport::PlantLink;
+use cosim_common::wait::WaitStrategy;
 use iceoryx2::prelude::ipc;
 
 use crate::out_dir::{self, OutDirClaim};

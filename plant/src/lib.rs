@@ -15,13 +15,13 @@ pub mod output;
 pub mod realtime;
 pub mod session;
 
-use cosim_common::config::{MissPolicy, RunConfig};
-use cosim_common::dynamics::{
+use cosim_common::formats::config::{MissPolicy, RunConfig};
+use cosim_common::msg::{HandshakeMismatch, Header, MsgKind, PlantState, MAX_DOF, MAX_TASK};
+use cosim_common::physics::dynamics::{
     crba, forward_dynamics, rotation_log, task_kinematics, task_pinv, DynamicsError, RobotData,
 };
-use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::msg::{HandshakeMismatch, Header, MsgKind, PlantState, MAX_DOF, MAX_TASK};
-use cosim_common::null_space::NullSpace;
+use cosim_common::physics::model::{RobotModel, TaskSpace};
+use cosim_common::physics::null_space::NullSpace;
 use cosim_common::transport::TransportError;
 use nalgebra::DVector;
 
@@ -53,7 +53,7 @@ pub enum PlantError {
     /// A command that cannot be applied.
     #[error("step {step}: rejected command from the controller: {reason}")]
     BadCommand {
-        /// Step.
+        /// The step at which it happened (k of t_k = k·dt).
         step: u64,
         /// What is wrong.
         reason: String,
@@ -61,7 +61,7 @@ pub enum PlantError {
     /// The state became non-finite.
     #[error("step {step}: the state diverged ({reason})")]
     Diverged {
-        /// Step.
+        /// The step at which it happened (k of t_k = k·dt).
         step: u64,
         /// Which value.
         reason: String,
@@ -69,7 +69,7 @@ pub enum PlantError {
     /// The dynamics could not be evaluated.
     #[error("step {step}: {source}")]
     Dynamics {
-        /// Step.
+        /// The step at which it happened (k of t_k = k·dt).
         step: u64,
         /// What failed.
         source: DynamicsError,
@@ -77,9 +77,9 @@ pub enum PlantError {
     /// A step had no valid command and the policy is `stop`.
     #[error("step {step}: no valid command ({reason}) and the policy is \"stop\"")]
     Missed {
-        /// Step.
+        /// The step at which it happened (k of t_k = k·dt).
         step: u64,
-        /// Why.
+        /// What the plant did not accept or could not read.
         reason: String,
     },
     /// The controller was lost in real-time mode and the policy is `stop`, or it was still
@@ -94,13 +94,13 @@ pub enum PlantError {
     /// SIGINT/SIGTERM asked the plant to stop.
     #[error("interrupted at step {step}")]
     Interrupted {
-        /// Step.
+        /// The step at which it happened (k of t_k = k·dt).
         step: u64,
     },
     /// The launcher that started this plant is gone.
     #[error("step {step}: the parent process {parent} is gone; stopping")]
     Orphaned {
-        /// Step.
+        /// The step at which it happened (k of t_k = k·dt).
         step: u64,
         /// Its pid.
         parent: u32,
@@ -226,7 +226,9 @@ impl Plant {
     }
 
     /// The plant of a configuration (initial state computed from its rule).
-    pub fn from_config(cfg: &RunConfig) -> Result<Self, cosim_common::config::ConfigError> {
+    pub fn from_config(
+        cfg: &RunConfig,
+    ) -> Result<Self, cosim_common::formats::config::ConfigError> {
         let model = cfg.model()?;
         let q0 = cfg.initial_q(&model)?;
         let qd0 = cfg.initial_qd(&model);
@@ -349,7 +351,7 @@ impl Plant {
     /// (x, ẋ, Nᵀq̇), first m (task) and r (null) entries used. For a pose task the last three
     /// entries of x are the rotation vector of the tip orientation and those of ẋ its angular
     /// velocity. N is propagated along the states this is called with (the same rule as the
-    /// controller's, see `cosim_common::null_space`), so call it at every step; the null
+    /// controller's, see `cosim_common::physics::null_space`), so call it at every step; the null
     /// velocity is NaN where the Jacobian is singular.
     pub fn task_state(&mut self) -> ([f64; MAX_TASK], [f64; MAX_TASK], [f64; MAX_DOF]) {
         task_kinematics(&self.model, &mut self.kin, &self.q, &self.qd);

@@ -8,8 +8,8 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use cosim_common::model::RobotModel;
 use cosim_common::msg::{JointCommand, PlantState, MAX_DOF, MAX_TASK};
+use cosim_common::physics::model::RobotModel;
 use serde::{Deserialize, Serialize};
 
 use crate::figures::{plot_run, FigureData};
@@ -148,7 +148,7 @@ pub enum Event<'a> {
         /// Step.
         step: u64,
         /// The policy used.
-        policy: cosim_common::config::MissPolicy,
+        policy: cosim_common::formats::config::MissPolicy,
     },
     /// The controller counts as lost from this step on.
     ControllerLost {
@@ -516,13 +516,13 @@ fn orientation_angle(rv: &[f64], rv_d: &[f64]) -> f64 {
         if angle == 0.0 {
             nalgebra::Matrix3::identity()
         } else {
-            cosim_common::dynamics::axis_rotation(&(v / angle), angle)
+            cosim_common::physics::dynamics::axis_rotation(&(v / angle), angle)
         }
     };
     if rv_d.iter().any(|x| x.is_nan()) {
         return f64::NAN;
     }
-    cosim_common::dynamics::rotation_log(&(rot(rv_d) * rot(rv).transpose())).norm()
+    cosim_common::physics::dynamics::rotation_log(&(rot(rv_d) * rot(rv).transpose())).norm()
 }
 
 fn norm(a: &[f64], b: &[f64]) -> f64 {

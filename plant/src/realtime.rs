@@ -11,9 +11,10 @@
 
 use std::time::{Duration, Instant};
 
-use cosim_common::config::{MissPolicy, RealtimeConfig, RtWait};
+use cosim_common::formats::config::{MissPolicy, RealtimeConfig};
 use cosim_common::msg::{MsgKind, PlantState};
 use cosim_common::transport::{PlantLink, TransportError};
+use cosim_common::wait::WaitStrategy;
 
 use crate::output::{Event, Recorder, Timing};
 use crate::session::{PlantSpec, Received, RunStats, Session};
@@ -59,7 +60,7 @@ impl Closed {
 }
 
 /// Waits until `deadline` with the configured strategy.
-pub fn wait_until(deadline: Instant, wait: RtWait, spin_margin: Duration) {
+pub fn wait_until(deadline: Instant, wait: WaitStrategy, spin_margin: Duration) {
     let sleep_until = |t: Instant| {
         let now = Instant::now();
         if t > now {
@@ -67,9 +68,9 @@ pub fn wait_until(deadline: Instant, wait: RtWait, spin_margin: Duration) {
         }
     };
     match wait {
-        RtWait::Sleep => sleep_until(deadline),
-        RtWait::Spin | RtWait::Hybrid => {
-            if wait == RtWait::Hybrid {
+        WaitStrategy::Block => sleep_until(deadline),
+        WaitStrategy::Spin | WaitStrategy::Hybrid => {
+            if wait == WaitStrategy::Hybrid {
                 if let Some(t) = deadline.checked_sub(spin_margin) {
                     sleep_until(t);
                 }
@@ -351,7 +352,11 @@ mod tests {
 
     #[test]
     fn waiting_reaches_the_deadline() {
-        for wait in [RtWait::Sleep, RtWait::Spin, RtWait::Hybrid] {
+        for wait in [
+            WaitStrategy::Block,
+            WaitStrategy::Spin,
+            WaitStrategy::Hybrid,
+        ] {
             let deadline = Instant::now() + Duration::from_millis(3);
             wait_until(deadline, wait, Duration::from_micros(500));
             assert!(Instant::now() >= deadline, "{wait:?}");

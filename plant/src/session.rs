@@ -4,7 +4,7 @@
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use cosim_common::config::{MissPolicy, RunConfig};
+use cosim_common::formats::config::{MissPolicy, RunConfig};
 use cosim_common::msg::{
     controller_tag, new_token, Header, JointCommand, MsgKind, PlantState, MAX_DOF, PROTOCOL_VERSION,
 };
@@ -484,7 +484,7 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cosim_common::model::RobotModel;
+    use cosim_common::physics::model::RobotModel;
     use proptest::prelude::*;
 
     /// The bound controller's token.

@@ -6,9 +6,9 @@
 
 use std::hint::black_box;
 
-use cosim_common::dynamics::{crba, forward_dynamics, rnea, RobotData};
-use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::urdf::{load, UrdfChain};
+use cosim_common::formats::urdf::{load, UrdfChain};
+use cosim_common::physics::dynamics::{crba, forward_dynamics, rnea, RobotData};
+use cosim_common::physics::model::{RobotModel, TaskSpace};
 use cosim_tests::{random_vec, rng, workspace_file};
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::Vector3;

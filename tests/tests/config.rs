@@ -2,10 +2,10 @@
 
 use std::path::Path;
 
-use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{manipulability, task_kinematics, RobotData};
-use cosim_common::model::RobotModel;
-use cosim_common::null_space::NullSpace;
+use cosim_common::formats::config::RunConfig;
+use cosim_common::physics::dynamics::{manipulability, task_kinematics, RobotData};
+use cosim_common::physics::model::RobotModel;
+use cosim_common::physics::null_space::NullSpace;
 use cosim_tests::workspace_file;
 use nalgebra::DVector;
 
@@ -155,7 +155,7 @@ fn configurations_that_are_not_small_regular_files_are_refused_at_once() {
     let big = dir.join("big.toml");
     std::fs::write(
         &big,
-        vec![b'#'; (cosim_common::config::MAX_CONFIG_BYTES + 1) as usize],
+        vec![b'#'; (cosim_common::formats::config::MAX_CONFIG_BYTES + 1) as usize],
     )
     .unwrap();
     for (path, expect) in [
@@ -188,7 +188,7 @@ fn missing_file_is_a_clear_error() {
 /// on the manifold have lower manipulability.
 #[test]
 fn general_max_manipulability_search_matches_the_closed_form_and_is_a_maximum() {
-    use cosim_common::ik::{max_manipulability_3r, max_manipulability_from_seed, Elbow};
+    use cosim_common::physics::ik::{max_manipulability_3r, max_manipulability_from_seed, Elbow};
     let model = RobotModel::paper_3r();
     let closed = max_manipulability_3r(&model, [0.5, 0.0], Elbow::Down).unwrap();
     let seed = DVector::from_vec(vec![-0.6, 1.0, 0.5]);
@@ -216,7 +216,7 @@ fn general_max_manipulability_search_matches_the_closed_form_and_is_a_maximum() 
     for (a, b) in [(1.0, 0.0), (0.0, 1.0), (0.7, -0.7), (-0.6, -0.8)] {
         for s in [1e-3, 1e-2] {
             let trial = &q + (n.column(0) * a + n.column(1) * b) * s;
-            let back = cosim_common::ik::solve_from_seed(&four, p, &trial).unwrap();
+            let back = cosim_common::physics::ik::solve_from_seed(&four, p, &trial).unwrap();
             task_kinematics(&four, &mut d, &back, &zero);
             let wt = manipulability(&four, &mut d, &zero).unwrap();
             assert!(

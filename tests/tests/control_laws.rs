@@ -2,10 +2,10 @@
 //! eq. 5 decouples the task and null motions (eqs. 6–7), and the reconstruction keeps the task
 //! acceleration under saturation (eq. 16).
 
-use cosim_common::config::RunConfig;
-use cosim_common::dynamics::{forward_dynamics, task_kinematics, task_pinv, RobotData};
-use cosim_common::model::{RobotModel, TorqueLimit};
-use cosim_common::null_space::NullSpace;
+use cosim_common::formats::config::RunConfig;
+use cosim_common::physics::dynamics::{forward_dynamics, task_kinematics, task_pinv, RobotData};
+use cosim_common::physics::model::{RobotModel, TorqueLimit};
+use cosim_common::physics::null_space::NullSpace;
 use cosim_controller::kdc::{Kdc, KdcGains};
 use cosim_controller::{ControlInput, ControlOutput, ControllerKind, Reconstruction};
 use cosim_tests::{random_vec, rng, workspace_file};
@@ -18,7 +18,7 @@ fn gains() -> KdcGains {
         kv: vec![10.0, 10.0],
         knull: vec![100.0],
         kappa: 30.0,
-        goal: cosim_common::config::NullGoal::Manipulability,
+        goal: cosim_common::formats::config::NullGoal::Manipulability,
     }
 }
 
@@ -46,7 +46,9 @@ fn closed_loop(
 fn well_conditioned(model: &RobotModel, q: &DVector<f64>) -> bool {
     let mut d = RobotData::new(model);
     task_kinematics(model, &mut d, q, &DVector::zeros(3));
-    cosim_common::dynamics::manipulability(model, &mut d, &DVector::zeros(3)).unwrap_or(0.0) > 0.02
+    cosim_common::physics::dynamics::manipulability(model, &mut d, &DVector::zeros(3))
+        .unwrap_or(0.0)
+        > 0.02
 }
 
 /// Eqs. 6–7: with no limits, p̈ = u_p and q̈_null = u_null at random states and times.

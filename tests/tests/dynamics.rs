@@ -1,12 +1,12 @@
 //! Dynamics and kinematics of the planar chain against independent derivations: the closed-form
 //! Lagrangian of the 3R arm, finite differences of every derivative, and identities.
 
-use cosim_common::dynamics::{
+use cosim_common::physics::dynamics::{
     crba, energy, forward_dynamics, forward_kinematics, manipulability, rnea, task_kinematics,
     task_pinv, RobotData,
 };
-use cosim_common::model::{Link, RobotModel};
-use cosim_common::null_space::NullSpace;
+use cosim_common::physics::model::{Link, RobotModel};
+use cosim_common::physics::null_space::NullSpace;
 use cosim_tests::{random_vec, rng};
 use nalgebra::{DMatrix, DVector, Vector2};
 
@@ -144,7 +144,7 @@ fn inertia_is_symmetric_positive_definite_and_consistent_with_rnea() {
         assert!(m.clone().cholesky().is_some());
         assert!(m.symmetric_eigenvalues().min() > 0.0);
         // M q̈ + h = RNEA(q, q̇, q̈)
-        let h = cosim_common::dynamics::nonlinear_effects(&model, &mut d, &q, &qd).clone();
+        let h = cosim_common::physics::dynamics::nonlinear_effects(&model, &mut d, &q, &qd).clone();
         let tau = rnea(&model, &mut d, &q, &qd, &qdd).clone();
         assert!((&m * &qdd + &h - &tau).amax() < 1e-11);
         // forward(inverse) round trip

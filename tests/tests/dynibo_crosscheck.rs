@@ -10,9 +10,9 @@
 //! gravity for the random-state comparison, and dynibo's gravity torque is rescaled to the
 //! fixture's 9.81 m/s² for the comparison with Pinocchio (gravity torque is linear in g).
 
-use cosim_common::dynamics::{crba, rnea, RobotData};
-use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::urdf::{load, UrdfChain};
+use cosim_common::formats::urdf::{load, UrdfChain};
+use cosim_common::physics::dynamics::{crba, rnea, RobotData};
+use cosim_common::physics::model::{RobotModel, TaskSpace};
 use cosim_tests::{random_vec, rng, workspace_file};
 use nalgebra::{DMatrix, DVector, Vector3};
 use serde::Deserialize;

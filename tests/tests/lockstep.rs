@@ -2,7 +2,7 @@
 //! controller swaps in, runs are repeatable bit for bit, and replaying the recorded states into a
 //! fresh controller reproduces the recorded commands.
 
-use cosim_common::config::RunConfig;
+use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{Header, MsgKind, PlantState};
 use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::ControllerRuntime;
@@ -13,11 +13,12 @@ use cosim_tests::workspace_file;
 
 fn cfg(duration: f64) -> RunConfig {
     let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
-    let text = text.replacen(
-        "duration = 2.0      # s, a",
-        &format!("duration = {duration:?}      # s, a"),
-        1,
+    let from = "duration = 2.0      # s, a";
+    assert!(
+        text.contains(from),
+        "configs/paper.toml no longer says {from:?}"
     );
+    let text = text.replacen(from, &format!("duration = {duration:?}      # s, a"), 1);
     RunConfig::from_toml_str(&text, std::path::Path::new("paper.toml")).unwrap()
 }
 

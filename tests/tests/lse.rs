@@ -1,7 +1,9 @@
 //! The rank-aware pseudo-inverse and the LSE solver of the appendix (eqs. 27–28), against
 //! nalgebra's SVD and against the optimality conditions of the problem.
 
-use cosim_common::linalg::{pinv_mut, solve_lse, LseWorkspace, Mat, SvdWorkspace, RANK_TOL};
+use cosim_common::physics::linalg::{
+    pinv_mut, solve_lse, LseWorkspace, Mat, SvdWorkspace, RANK_TOL,
+};
 use cosim_tests::rng;
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;

@@ -4,7 +4,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use cosim_common::config::RunConfig;
+use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::Header;
 use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::ControllerKind;

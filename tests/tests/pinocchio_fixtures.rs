@@ -3,9 +3,11 @@
 //! states. Compares M, h, RNEA, gravity torque, tip placement, the geometric Jacobian, J̇q̇
 //! and the energies, and prints the largest differences per model.
 
-use cosim_common::dynamics::{crba, energy, nonlinear_effects, rnea, task_kinematics, RobotData};
-use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::urdf::{load, UrdfChain};
+use cosim_common::formats::urdf::{load, UrdfChain};
+use cosim_common::physics::dynamics::{
+    crba, energy, nonlinear_effects, rnea, task_kinematics, RobotData,
+};
+use cosim_common::physics::model::{RobotModel, TaskSpace};
 use cosim_tests::workspace_file;
 use nalgebra::{DMatrix, DVector, Vector3};
 use serde::Deserialize;
@@ -190,7 +192,7 @@ fn paper_urdf_is_the_builtin_preset() {
 /// motion under gravity is conserved by a fine RK4 integration.
 #[test]
 fn spatial_identities_hold_on_the_4r_and_7dof_arms() {
-    use cosim_common::dynamics::{forward_dynamics, task_pinv};
+    use cosim_common::physics::dynamics::{forward_dynamics, task_pinv};
     use cosim_tests::{random_vec, rng};
     for (name, base, task) in [
         ("planar_4r", "base", TaskSpace::Planar),
@@ -265,7 +267,7 @@ fn spatial_identities_hold_on_the_4r_and_7dof_arms() {
 /// finite differences of m(q) and J(q).
 #[test]
 fn manipulability_gradient_and_jdot_match_finite_differences_on_spatial_arms() {
-    use cosim_common::dynamics::manipulability;
+    use cosim_common::physics::dynamics::manipulability;
     use cosim_tests::{random_vec, rng};
     for (name, base, task) in [
         ("mixed_5dof", "base", TaskSpace::Position),

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use cosim_common::config::RunConfig;
+use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{Header, MsgKind, PlantState};
 use cosim_controller::runtime::{ControllerError, ControllerRuntime};
 use cosim_controller::ControllerKind;

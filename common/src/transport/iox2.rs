@@ -41,6 +41,7 @@ use iceoryx2::service::Service;
 
 use super::{ControllerLink, PlantLink, Role, TransportError};
 use crate::msg::{Header, JointCommand, MsgKind, PlantState};
+use crate::wait::WaitStrategy;
 
 type PubSubFactory<S, T> = publish_subscribe::PortFactory<S, T, ()>;
 type EventFactory<S> = event::PortFactory<S>;
@@ -76,29 +77,48 @@ pub const MAX_NODES: usize = 8;
 /// `error` or `fatal`, case-insensitive). Unset or unknown: `error`.
 pub const LOG_ENV_VAR: &str = "COSIM_IOX2_LOG";
 
-/// How a receiver waits for the peer's next message.
-///
-/// Measured on a 2-core machine (docs/performance.md): a busy-polling round trip between two
-/// processes on two cores costs about 1–2 µs, a wake-up from a blocking wait on the iceoryx2
-/// listener costs tens of µs when the sleeping process sits on another core. A lockstep peer
-/// usually answers within microseconds, so spinning first and blocking only when the answer is
-/// late keeps the fast path without burning a core through long pauses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum WaitStrategy {
-    /// Busy-poll the subscriber until a message arrives or the deadline passes; never sleeps
-    /// (the CPU stays busy while waiting). Yields the CPU every [`SPIN_YIELD_EVERY`] attempts so
-    /// that a peer sharing the core still runs, and checks the peer's liveness every
-    /// `wait_slice`. Lowest latency when each process has a core of its own.
-    Spin,
-    /// Poll `spin_tries` times (yielding every 32 attempts), then block on the listener. Costs
-    /// what `Spin` costs while the peer answers quickly and sleeps through long pauses.
-    #[default]
-    Hybrid,
-    /// Block on the listener at once (the same as `Hybrid` with `spin_tries = 0`). Leaves the
-    /// CPU idle while waiting; every message pays a wake-up.
-    Block,
+// SAFETY: `Header`, `PlantState` and `JointCommand` are `#[repr(C)]` structs whose fields are
+// only `u8`, `u16`, `u32`, `u64` and `f64` scalars and fixed-size arrays of them, with explicit
+// padding (`crate::msg`'s layout tests pin every size and offset): no pointer, reference or
+// heap data, so a copy in shared memory means the same in every process that maps it. The
+// type names are the wire format's own, shared by every peer that declares these layouts.
+#[allow(unsafe_code)]
+mod zero_copy {
+    use iceoryx2::prelude::ZeroCopySend;
+
+    use crate::msg::{
+        Header, JointCommand, PlantState, HEADER_TYPE_NAME, JOINT_COMMAND_TYPE_NAME,
+        PLANT_STATE_TYPE_NAME,
+    };
+
+    // SAFETY: see the module comment; the name is `HEADER_TYPE_NAME`.
+    unsafe impl ZeroCopySend for Header {
+        unsafe fn type_name() -> &'static str {
+            HEADER_TYPE_NAME
+        }
+    }
+
+    // SAFETY: see the module comment; every field is a `Header` or a plain scalar array.
+    unsafe impl ZeroCopySend for PlantState {
+        unsafe fn type_name() -> &'static str {
+            PLANT_STATE_TYPE_NAME
+        }
+    }
+
+    // SAFETY: see the module comment; every field is a `Header` or a plain scalar array.
+    unsafe impl ZeroCopySend for JointCommand {
+        unsafe fn type_name() -> &'static str {
+            JOINT_COMMAND_TYPE_NAME
+        }
+    }
 }
 
+/// How the links wait, per [`WaitStrategy`]: `Spin` busy-polls the subscriber, yielding the
+/// CPU every [`SPIN_YIELD_EVERY`] attempts so that a peer sharing the core still runs, and
+/// looks the peer up in the node list every `wait_slice`; `Hybrid` polls
+/// [`Iox2Options::spin_tries`] times, then blocks on the listener in slices; `Block` blocks at
+/// once (`Hybrid` with `spin_tries = 0`).
+///
 /// Attempts between two `yield_now` calls (and deadline/liveness checks) of
 /// [`WaitStrategy::Spin`].
 pub const SPIN_YIELD_EVERY: u32 = 256;
@@ -109,38 +129,6 @@ pub const HYBRID_YIELD_EVERY: u32 = 256;
 /// Attempts between two looks at the deadline in the spinning phase of
 /// [`WaitStrategy::Hybrid`].
 pub const HYBRID_CLOCK_EVERY: u32 = 32;
-
-impl WaitStrategy {
-    /// Every strategy, in the order of the benchmark tables.
-    pub const ALL: [WaitStrategy; 3] = [Self::Spin, Self::Hybrid, Self::Block];
-
-    /// Lower-case name (`spin`, `hybrid`, `block`), as a command-line value.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Spin => "spin",
-            Self::Hybrid => "hybrid",
-            Self::Block => "block",
-        }
-    }
-}
-
-impl std::fmt::Display for WaitStrategy {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl std::str::FromStr for WaitStrategy {
-    type Err = String;
-
-    /// Parses `spin`, `hybrid` or `block` (case-insensitive).
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL
-            .into_iter()
-            .find(|w| w.as_str().eq_ignore_ascii_case(s.trim()))
-            .ok_or_else(|| format!("unknown wait strategy {s:?}; use spin, hybrid or block"))
-    }
-}
 
 /// Tuning of a link's waiting behaviour.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -5,6 +5,11 @@
 //! processes with `ipc::Service`, between threads with `local::Service`); the in-process lockstep
 //! used by determinism tests implements [`PlantLink`] by calling the controller directly.
 //!
+//! Processes open their link through one factory, [`open_plant_link`] and
+//! [`open_controller_link`], by [`TransportKind`]: a new transport is one new module here, one
+//! variant of [`TransportKind`] and one arm in each factory function. Command lines parse the
+//! kind with its `FromStr`, so they learn its name without an edit.
+//!
 //! Links move messages and detect dead peers; they do not judge content. The handshake check
 //! (protocol, dof, dt, model hash) and the step bookkeeping live in the plant and controller
 //! loops, so every link behaves the same.
@@ -15,6 +20,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use crate::msg::{Header, JointCommand, PlantState};
+use crate::wait::WaitStrategy;
 
 /// Set by a process's SIGINT/SIGTERM handler. Every blocking wait of a link ends within one
 /// wait slice with [`TransportError::Interrupted`] once it is set, whatever the waiting
@@ -145,4 +151,124 @@ pub trait ControllerLink {
     fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError>;
     /// Publishes a command (kind `Step` or `Abort`).
     fn send_command(&mut self, cmd: &JointCommand) -> Result<(), TransportError>;
+}
+
+/// The transports between two processes that a plant or a controller can be started with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TransportKind {
+    /// iceoryx2 shared memory on one host ([`iox2`], `ipc::Service`).
+    #[default]
+    Iceoryx2,
+}
+
+impl TransportKind {
+    /// Every transport, in the order of the help texts.
+    pub const ALL: [TransportKind; 1] = [Self::Iceoryx2];
+
+    /// Lower-case name, as a command-line value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Iceoryx2 => "iceoryx2",
+        }
+    }
+}
+
+impl std::fmt::Display for TransportKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for TransportKind {
+    type Err = String;
+
+    /// Parses a transport's name (case-insensitive); the error lists the known ones.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.as_str().eq_ignore_ascii_case(s.trim()))
+            .ok_or_else(|| {
+                let known: Vec<&str> = Self::ALL.iter().map(|k| k.as_str()).collect();
+                format!("unknown transport {s:?}; known: {}", known.join(", "))
+            })
+    }
+}
+
+/// What every transport's link is told besides the run id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LinkOptions {
+    /// How the link waits for the peer's next message.
+    pub wait: WaitStrategy,
+}
+
+/// Opens the plant's end of run `run_id` over `kind`.
+pub fn open_plant_link(
+    kind: TransportKind,
+    run_id: &str,
+    opts: &LinkOptions,
+) -> Result<Box<dyn PlantLink>, TransportError> {
+    Ok(match kind {
+        TransportKind::Iceoryx2 => Box::new(
+            iox2::Iox2PlantLink::<iceoryx2::prelude::ipc::Service>::open_with(
+                run_id,
+                &iox2::Iox2Options::with_wait(opts.wait),
+            )?,
+        ),
+    })
+}
+
+/// Opens the controller's end of run `run_id` over `kind`.
+pub fn open_controller_link(
+    kind: TransportKind,
+    run_id: &str,
+    opts: &LinkOptions,
+) -> Result<Box<dyn ControllerLink>, TransportError> {
+    Ok(match kind {
+        TransportKind::Iceoryx2 => Box::new(iox2::Iox2ControllerLink::<
+            iceoryx2::prelude::ipc::Service,
+        >::open_with(
+            run_id, &iox2::Iox2Options::with_wait(opts.wait)
+        )?),
+    })
+}
+
+impl<L: PlantLink + ?Sized> PlantLink for Box<L> {
+    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+        (**self).connect(hello, deadline)
+    }
+    fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {
+        (**self).send_state(state)
+    }
+    fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError> {
+        (**self).recv_command(deadline)
+    }
+}
+
+impl<L: ControllerLink + ?Sized> ControllerLink for Box<L> {
+    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+        (**self).connect(hello, deadline)
+    }
+    fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError> {
+        (**self).recv_state(deadline)
+    }
+    fn send_command(&mut self, cmd: &JointCommand) -> Result<(), TransportError> {
+        (**self).send_command(cmd)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_transport_parses_back_from_its_name_and_an_unknown_one_lists_them() {
+        for k in TransportKind::ALL {
+            assert_eq!(k.as_str().parse::<TransportKind>(), Ok(k));
+        }
+        let e = "carrier-pigeon".parse::<TransportKind>().unwrap_err();
+        assert!(
+            e.contains("carrier-pigeon") && e.contains("iceoryx2"),
+            "{e}"
+        );
+    }
 }

@@ -10,7 +10,7 @@
 //! joint axis z_i. The geometric Jacobian `jac6` has rows (linear x, y, z, angular x, y, z) of
 //! the tip: column j is (z_j × (p − o_j); z_j) for a revolute joint and (z_j; 0) for a
 //! prismatic one. The task Jacobian `jac` is the rows of `jac6` the task space selects
-//! ([`crate::model::TaskSpace::rows`]).
+//! ([`crate::physics::model::TaskSpace::rows`]).
 //!
 //! Algorithms: forward kinematics by composing joint placements; inverse dynamics by the
 //! recursive Newton–Euler algorithm with world-frame velocities and accelerations (O(n)); the
@@ -19,8 +19,8 @@
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
-use crate::linalg;
-use crate::model::{JointKind, RobotModel};
+use crate::physics::linalg;
+use crate::physics::model::{JointKind, RobotModel};
 
 /// Calls `$f(m)` with `m` a literal for each task dimension (2, 3, 6), so that the inlined
 /// body's loops over the task rows are unrolled for that size (the operations are the same).
@@ -128,7 +128,7 @@ pub struct RobotData {
     // Rows of J⁺ and of J̇ᵀK + JᵀK̇ paired for the gradient loop of `manipulability`, (n).
     pinv_rows: Vec<[(f64, f64); 6]>,
     /// Null-space basis N (orthonormal columns, J N = 0), (n × r); see
-    /// [`crate::null_space::NullSpace`].
+    /// [`crate::physics::null_space::NullSpace`].
     pub null: DMatrix<f64>,
     /// Ṅ along the current motion, (n × r).
     pub null_dot: DMatrix<f64>,
@@ -985,7 +985,7 @@ pub fn rotation_log(r: &Matrix3<f64>) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::Link;
+    use crate::physics::model::Link;
 
     /// The `_from_kinematics` variants and the prepare/solve split give exactly what the
     /// one-call functions give.

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
-use crate::model::{
+use crate::physics::model::{
     Body, Joint, JointKind, ModelError, ModelParts, RobotModel, TaskSpace, TorqueLimit,
 };
 
@@ -43,7 +43,7 @@ pub enum UrdfError {
         path: PathBuf,
         /// The element, e.g. `joint "finger_joint1"`.
         element: String,
-        /// Why.
+        /// What cosim does not support about it, and what to do instead where there is a way.
         problem: String,
     },
     /// The chain breaks a model rule.
@@ -184,7 +184,7 @@ pub const MAX_URDF_BYTES: u64 = 64 << 20;
 /// [`MAX_URDF_BYTES`]).
 pub fn load(path: &Path, chain: &UrdfChain<'_>) -> Result<RobotModel, UrdfError> {
     let text =
-        crate::config::read_text_file(path, MAX_URDF_BYTES).map_err(|e| UrdfError::Parse {
+        crate::formats::read_text_file(path, MAX_URDF_BYTES).map_err(|e| UrdfError::Parse {
             path: path.to_owned(),
             message: format!("cannot read: {e}"),
         })?;
@@ -223,7 +223,7 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
         let tensor = Matrix3::new(
             i.ixx, i.ixy, i.ixz, i.ixy, i.iyy, i.iyz, i.ixz, i.iyz, i.izz,
         );
-        crate::model::check_inertia(l.inertial.mass.value, &tensor)
+        crate::physics::model::check_inertia(l.inertial.mass.value, &tensor)
             .map_err(|problem| unsupported(format!("link {:?} <inertial>", l.name), problem))?;
     }
     let links: HashMap<&str, &urdf_rs::Link> =

@@ -3,13 +3,15 @@
 //! Unknown keys are refused; every value is checked, and an error names the file, the field and
 //! the rule it breaks.
 
+use crate::formats::read_text_file;
+use crate::wait::WaitStrategy;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::ik::{max_manipulability_3r, solve_from_seed, Elbow};
-use crate::model::{Link, RobotModel, TaskSpace, TorqueLimit};
-use crate::trajectory::Trajectory;
+use crate::physics::ik::{max_manipulability_3r, solve_from_seed, Elbow};
+use crate::physics::model::{Link, RobotModel, TaskSpace, TorqueLimit};
+use crate::physics::trajectory::Trajectory;
 
 /// A configuration that cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -50,37 +52,6 @@ pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
 /// Shortest accepted `transport.step_timeout` and `connect_timeout`, s: the links wait in
 /// slices of at least 1 ms, so a shorter timeout could not be honoured.
 pub const MIN_TIMEOUT_S: f64 = 1e-3;
-
-/// Reads a text file that must be a regular file of at most `max_bytes` bytes: a FIFO, a
-/// device (e.g. `/dev/zero`) or a directory is refused before anything is read, so that a
-/// wrong path neither hangs nor fills the memory.
-pub fn read_text_file(path: &Path, max_bytes: u64) -> std::io::Result<String> {
-    use std::io::Read;
-    let md = std::fs::metadata(path)?;
-    if !md.is_file() {
-        return Err(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            "not a regular file (a directory, FIFO or device cannot be read as one)",
-        ));
-    }
-    if md.len() > max_bytes {
-        return Err(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            format!("{} bytes; at most {max_bytes} are read", md.len()),
-        ));
-    }
-    let mut text = String::new();
-    std::fs::File::open(path)?
-        .take(max_bytes + 1)
-        .read_to_string(&mut text)?;
-    if text.len() as u64 > max_bytes {
-        return Err(std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            format!("grew past {max_bytes} bytes while being read"),
-        ));
-    }
-    Ok(text)
-}
 
 /// The whole run: robot, simulation timing, task, controller gains, initial state, transport.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -364,19 +335,6 @@ impl Default for PlantConfig {
     }
 }
 
-/// How the real-time plant waits for the next period.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum RtWait {
-    /// Sleep until the deadline (cheapest; wakes late by the timer slack).
-    Sleep,
-    /// Busy-wait until the deadline (punctual; burns a core).
-    Spin,
-    /// Sleep until `spin_margin` before the deadline, then spin.
-    #[default]
-    Hybrid,
-}
-
 /// `[realtime]`: the plant against the wall clock.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -390,7 +348,7 @@ pub struct RealtimeConfig {
     /// Torque while the controller is lost (default "damp"; "stop" ends the run).
     pub on_lost: MissPolicy,
     /// Waiting strategy for the period (default "hybrid").
-    pub wait: RtWait,
+    pub wait: WaitStrategy,
     /// With `wait = "hybrid"`: spin for this long before each deadline, s (default 2e-4).
     pub spin_margin: f64,
     /// Pin the plant's thread to this CPU (warning if not permitted).
@@ -407,7 +365,7 @@ impl Default for RealtimeConfig {
             command_budget: 0.5,
             lost_after: 20,
             on_lost: MissPolicy::Damp,
-            wait: RtWait::Hybrid,
+            wait: WaitStrategy::Hybrid,
             spin_margin: 2e-4,
             cpu: None,
             fifo_priority: None,
@@ -640,8 +598,8 @@ impl RunConfig {
         }
         let q0 = self.initial_q(&model)?;
         // The start must sit on the path: the controller's first error would otherwise be a jump.
-        let mut data = crate::dynamics::RobotData::new(&model);
-        let p = *crate::dynamics::forward_kinematics(&model, &mut data, &q0);
+        let mut data = crate::physics::dynamics::RobotData::new(&model);
+        let p = *crate::physics::dynamics::forward_kinematics(&model, &mut data, &q0);
         let pd = self.task.sample(0.0).p;
         let dims = if model.task_space() == TaskSpace::Planar {
             2
@@ -659,8 +617,8 @@ impl RunConfig {
             ));
         }
         let qd0 = nalgebra::DVector::zeros(n);
-        crate::dynamics::task_kinematics(&model, &mut data, &q0, &qd0);
-        let w = crate::dynamics::manipulability(&model, &mut data, &qd0).unwrap_or(0.0);
+        crate::physics::dynamics::task_kinematics(&model, &mut data, &q0, &qd0);
+        let w = crate::physics::dynamics::manipulability(&model, &mut data, &qd0).unwrap_or(0.0);
         if w < MIN_START_MANIPULABILITY {
             return Err(self.invalid(
                 "initial.q",
@@ -748,13 +706,13 @@ impl RunConfig {
                         "a URDF arm needs base = \"<link>\" and tip = \"<link>\"",
                     ));
                 };
-                let chain = crate::urdf::UrdfChain {
+                let chain = crate::formats::urdf::UrdfChain {
                     base,
                     tip,
                     task: rc.task.unwrap_or(TaskSpace::Position),
                     gravity: gravity.unwrap_or(nalgebra::Vector3::new(0.0, 0.0, -9.81)),
                 };
-                let model = crate::urdf::load(path, &chain)
+                let model = crate::formats::urdf::load(path, &chain)
                     .map_err(|e| self.invalid("robot.urdf", e.to_string()))?;
                 let mut limits = match rc.torque_limits {
                     LimitSource::Urdf => model.torque_limits().to_vec(),
@@ -814,11 +772,11 @@ impl RunConfig {
             }
             InitialQ::Rule(rule) if rule == "max-manipulability" => {
                 let p = self.task.sample(0.0).p;
-                match (&self.initial.seed, crate::ik::planar_lengths(model)) {
+                match (&self.initial.seed, crate::physics::ik::planar_lengths(model)) {
                     // A planar 3R chain without a seed: the closed-form elbow-down maximum.
                     (None, Some(_)) => max_manipulability_3r(model, [p[0], p[1]], Elbow::Down),
                     (Some(seed), _) if seed.len() == model.dof() => {
-                        crate::ik::max_manipulability_from_seed(
+                        crate::physics::ik::max_manipulability_from_seed(
                             model,
                             p,
                             &nalgebra::DVector::from_column_slice(seed),

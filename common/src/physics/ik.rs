@@ -2,10 +2,10 @@
 
 use nalgebra::DVector;
 
-use crate::dynamics::{
+use crate::physics::dynamics::{
     forward_kinematics, manipulability, rotation_log, task_kinematics, task_pinv, RobotData,
 };
-use crate::model::{RobotModel, TaskSpace};
+use crate::physics::model::{RobotModel, TaskSpace};
 
 /// Why no configuration was found.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -42,7 +42,7 @@ pub fn planar_lengths(model: &RobotModel) -> Option<[f64; 3]> {
     }
     let along_x = |v: &Vector3<f64>| v.y == 0.0 && v.z == 0.0;
     let joints_ok = j.iter().enumerate().all(|(i, j)| {
-        j.kind == crate::model::JointKind::Revolute
+        j.kind == crate::physics::model::JointKind::Revolute
             && j.axis == Vector3::z()
             && j.rotation == Matrix3::identity()
             && along_x(&j.translation)

@@ -27,8 +27,8 @@
 
 use nalgebra::DMatrix;
 
-use crate::dynamics::{DynamicsError, RobotData};
-use crate::model::RobotModel;
+use crate::physics::dynamics::{DynamicsError, RobotData};
+use crate::physics::model::RobotModel;
 
 /// Below this column norm a projected basis vector counts as lost.
 const LOST_COLUMN: f64 = 1e-6;
@@ -79,8 +79,8 @@ impl NullSpace {
     }
 
     /// N and Ṅ at the state in `data`, stored in `data.null` and `data.null_dot`. Needs
-    /// [`crate::dynamics::task_kinematics`] and [`crate::dynamics::task_pinv`] (or
-    /// [`crate::dynamics::manipulability`]) at the same state first. Allocates nothing.
+    /// [`crate::physics::dynamics::task_kinematics`] and [`crate::physics::dynamics::task_pinv`] (or
+    /// [`crate::physics::dynamics::manipulability`]) at the same state first. Allocates nothing.
     pub fn update(
         &mut self,
         model: &RobotModel,

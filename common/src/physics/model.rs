@@ -11,7 +11,7 @@
 //! A planar arm ([`RobotModel::planar`], the paper's Table 1 and `[[robot.link]]` in a
 //! configuration) is the special case with every axis along z and every link along its frame's
 //! x axis: it runs through the same code as every other arm. Per-step buffers live in
-//! [`crate::dynamics::RobotData`], never here.
+//! [`crate::physics::dynamics::RobotData`], never here.
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
