@@ -110,7 +110,14 @@ fn bench_paper(c: &mut Criterion) {
     }
 
     // The pieces of the saturated reconstruct step.
-    let mut kdc = Kdc::new(&model, Kdc::gains_from(&cfg), cfg.task.clone()).unwrap();
+    let mut kdc = Kdc::new(
+        &model,
+        Kdc::gains_from(
+            &cosim_controller::params::BuiltinParams::from_config(&cfg, &model).unwrap(),
+        ),
+        cfg.task.clone(),
+    )
+    .unwrap();
     let mut out = ControlOutput::new(&model);
     let inp = input(&cfg, &sat);
     g.bench_function("kdc-nominal-torque-eq5", |b| {

@@ -1,6 +1,6 @@
 //! The kinematically decomposed dynamic controller (eq. 5) with the outer loops of eqs. 22–24.
 
-use cosim_common::formats::config::{NullGoal, RunConfig};
+use cosim_common::formats::config::RunConfig;
 use cosim_common::physics::dynamics::{
     crba_from_kinematics, manipulability, nonlinear_effects_from_kinematics, rotation_log,
     task_kinematics, task_pinv, RobotData,
@@ -10,6 +10,7 @@ use cosim_common::physics::null_space::NullSpace;
 use cosim_common::physics::trajectory::{TaskPoint, Trajectory};
 use nalgebra::{DVector, Matrix3};
 
+use crate::params::{BuiltinParams, NullGoal};
 use crate::reconstruct::Reconstruction;
 use crate::{ControlError, ControlInput, ControlOutput, Controller};
 
@@ -152,15 +153,14 @@ impl Kdc {
         self
     }
 
-    /// The gains from a run configuration.
-    pub fn gains_from(cfg: &RunConfig) -> KdcGains {
-        let c = &cfg.controller;
+    /// The gains of the built-in parameters (`[controller]`).
+    pub fn gains_from(p: &BuiltinParams) -> KdcGains {
         KdcGains {
-            kp: c.kp.clone(),
-            kv: c.kv.clone(),
-            knull: c.knull.clone(),
-            kappa: c.kappa,
-            goal: c.null_goal,
+            kp: p.kp.clone(),
+            kv: p.kv.clone(),
+            knull: p.knull.clone(),
+            kappa: p.kappa,
+            goal: p.null_goal,
         }
     }
 
@@ -322,7 +322,9 @@ impl KdcController {
         model: &RobotModel,
         handling: TorqueHandling,
     ) -> Result<Self, ControlError> {
-        let mut kdc = Kdc::new(model, Kdc::gains_from(cfg), cfg.task.clone())?;
+        let params = BuiltinParams::from_config(cfg, model)
+            .map_err(|e| ControlError::Config(e.to_string()))?;
+        let mut kdc = Kdc::new(model, Kdc::gains_from(&params), cfg.task.clone())?;
         if model.task_space() == TaskSpace::Pose {
             kdc = kdc.with_orientation(initial_orientation(cfg, model)?);
         }

@@ -15,6 +15,7 @@
 pub mod cli;
 pub mod inprocess;
 pub mod kdc;
+pub mod params;
 pub mod rac;
 pub mod reconstruct;
 pub mod runtime;

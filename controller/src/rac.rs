@@ -9,6 +9,7 @@ use cosim_common::physics::trajectory::Trajectory;
 use nalgebra::{DVector, Matrix3};
 
 use crate::kdc::{initial_orientation, task_command};
+use crate::params::BuiltinParams;
 use crate::{ControlError, ControlInput, ControlOutput, Controller};
 
 /// Resolved-acceleration control with joint damping of the null motion:
@@ -36,11 +37,8 @@ impl ResolvedAcceleration {
     /// Builds the controller from a run configuration.
     pub fn new(cfg: &RunConfig, model: &RobotModel) -> Result<Self, ControlError> {
         let (n, m) = (model.dof(), model.task_dim());
-        if cfg.controller.kp.len() != m || cfg.controller.kv.len() != m {
-            return Err(ControlError::Config(format!(
-                "kp and kv need {m} entries (one per task axis)"
-            )));
-        }
+        let params = BuiltinParams::from_config(cfg, model)
+            .map_err(|e| ControlError::Config(e.to_string()))?;
         let r_d = if model.task_space() == TaskSpace::Pose {
             initial_orientation(cfg, model)?
         } else {
@@ -50,9 +48,9 @@ impl ResolvedAcceleration {
             model: model.clone(),
             data: RobotData::new(model),
             trajectory: cfg.task.clone(),
-            kp: cfg.controller.kp.clone(),
-            kv: cfg.controller.kv.clone(),
-            damping: cfg.controller.null_damping,
+            kp: params.kp,
+            kv: params.kv,
+            damping: params.null_damping,
             r_d,
             u: DVector::zeros(m),
             qdd_ref: DVector::zeros(n),

@@ -6,6 +6,7 @@ use cosim_common::formats::config::RunConfig;
 use cosim_common::physics::dynamics::{manipulability, task_kinematics, RobotData};
 use cosim_common::physics::model::RobotModel;
 use cosim_common::physics::null_space::NullSpace;
+use cosim_controller::params::BuiltinParams;
 use cosim_tests::workspace_file;
 use nalgebra::DVector;
 
@@ -21,8 +22,9 @@ fn paper_config_is_table_1_with_the_paper_setup() {
     assert_eq!(model.hash(), preset.hash());
     assert_eq!(cfg.dt_ns(), 1_000_000);
     assert_eq!(cfg.steps(), 2000);
-    assert_eq!(cfg.controller.kp, vec![1000.0, 1000.0]);
-    assert_eq!(cfg.controller.knull, vec![100.0]);
+    let gains = BuiltinParams::from_config(&cfg, &model).unwrap();
+    assert_eq!(gains.kp, vec![1000.0, 1000.0]);
+    assert_eq!(gains.knull, vec![100.0]);
 }
 
 /// The start is the elbow-down maximum of m(q) on the self-motion manifold of p_d(0): the tip is
@@ -63,14 +65,19 @@ fn initial_configuration_maximises_manipulability_on_the_self_motion_manifold() 
     }
 }
 
+/// The edited paper.toml as a run would read it: the configuration, then the built-in
+/// controllers' `[controller]` parameters.
 fn with(edit: &str, replace: &str) -> Result<RunConfig, String> {
     let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
     assert!(
         text.contains(edit),
         "fixture text {edit:?} not in paper.toml"
     );
-    RunConfig::from_toml_str(&text.replacen(edit, replace, 1), Path::new("test.toml"))
-        .map_err(|e| e.to_string())
+    let cfg = RunConfig::from_toml_str(&text.replacen(edit, replace, 1), Path::new("test.toml"))
+        .map_err(|e| e.to_string())?;
+    BuiltinParams::from_config(&cfg, &cfg.model().map_err(|e| e.to_string())?)
+        .map_err(|e| e.to_string())?;
+    Ok(cfg)
 }
 
 #[test]

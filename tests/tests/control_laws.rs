@@ -18,7 +18,7 @@ fn gains() -> KdcGains {
         kv: vec![10.0, 10.0],
         knull: vec![100.0],
         kappa: 30.0,
-        goal: cosim_common::formats::config::NullGoal::Manipulability,
+        goal: cosim_controller::params::NullGoal::Manipulability,
     }
 }
 

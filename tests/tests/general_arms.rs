@@ -7,7 +7,6 @@
 //! in closed loop. Reference values come from nalgebra (LU, SVD, eigen, pseudo-inverse) and
 //! finite differences, not from the code under test.
 
-use cosim_common::formats::config::NullGoal;
 use cosim_common::formats::urdf::{load, UrdfChain};
 use cosim_common::physics::dynamics::{
     forward_dynamics, forward_kinematics, task_kinematics, task_pinv, RobotData,
@@ -16,6 +15,7 @@ use cosim_common::physics::model::{RobotModel, TaskSpace, TorqueLimit};
 use cosim_common::physics::null_space::NullSpace;
 use cosim_common::physics::trajectory::{Point3, Trajectory};
 use cosim_controller::kdc::{Kdc, KdcGains};
+use cosim_controller::params::NullGoal;
 use cosim_controller::{ControlInput, ControlOutput, Reconstruction};
 use cosim_plant::Plant;
 use cosim_tests::{random_vec, rng, workspace_file};

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{Header, MsgKind, PlantState};
+use cosim_controller::params::BuiltinParams;
 use cosim_controller::runtime::{ControllerError, ControllerRuntime};
 use cosim_controller::ControllerKind;
 use cosim_tests::workspace_file;
@@ -15,8 +16,13 @@ fn paper_text() -> String {
     std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap()
 }
 
+/// The configuration as a run reads it: the file, then the built-in controllers'
+/// `[controller]` parameters.
 fn load(text: &str) -> Result<RunConfig, String> {
-    RunConfig::from_toml_str(text, Path::new("bad.toml")).map_err(|e| e.to_string())
+    let cfg = RunConfig::from_toml_str(text, Path::new("bad.toml")).map_err(|e| e.to_string())?;
+    BuiltinParams::from_config(&cfg, &cfg.model().map_err(|e| e.to_string())?)
+        .map_err(|e| e.to_string())?;
+    Ok(cfg)
 }
 
 /// Replaces `from` by `to` in paper.toml and expects an error mentioning every `expect`.
@@ -316,10 +322,14 @@ fn panda_refused(from: &str, to: &str, expect: &[&str]) {
     let text = panda_text();
     assert!(text.contains(from), "fixture {from:?} not in panda.toml");
     let path = workspace_file("configs/bad-panda.toml");
-    let err = RunConfig::from_toml_str(&text.replacen(from, to, 1), &path)
-        .map(|_| ())
-        .expect_err(to)
-        .to_string();
+    let read = || -> Result<(), String> {
+        let cfg = RunConfig::from_toml_str(&text.replacen(from, to, 1), &path)
+            .map_err(|e| e.to_string())?;
+        BuiltinParams::from_config(&cfg, &cfg.model().map_err(|e| e.to_string())?)
+            .map_err(|e| e.to_string())?;
+        Ok(())
+    };
+    let err = read().expect_err(to);
     assert!(err.contains("bad-panda.toml"), "{err}");
     for e in expect {
         assert!(err.contains(e), "{to:?}: {err:?} lacks {e:?}");

@@ -53,7 +53,8 @@ pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
 /// slices of at least 1 ms, so a shorter timeout could not be honoured.
 pub const MIN_TIMEOUT_S: f64 = 1e-3;
 
-/// The whole run: robot, simulation timing, task, controller gains, initial state, transport.
+/// The whole run: robot, simulation timing, task, the controller's own parameters, initial
+/// state, transport.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
@@ -63,8 +64,9 @@ pub struct RunConfig {
     pub sim: SimConfig,
     /// Desired task trajectory.
     pub task: Trajectory,
-    /// Gains of the control laws.
-    pub controller: GainsConfig,
+    /// `[controller]`: the controller's own parameters, kept as written and read by the
+    /// controller that runs (see [`ControllerSection`]).
+    pub controller: ControllerSection,
     /// Initial state.
     #[serde(default)]
     pub initial: InitialConfig,
@@ -172,43 +174,91 @@ fn one() -> u32 {
     1
 }
 
-/// `[controller]`: gains of eqs. 22–24.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct GainsConfig {
-    /// K_p, diagonal, one per task axis, 1/s².
-    pub kp: Vec<f64>,
-    /// K_v, diagonal, one per task axis, 1/s.
-    pub kv: Vec<f64>,
-    /// K_null, diagonal, one per null coordinate (r = n − m entries), 1/s.
-    pub knull: Vec<f64>,
-    /// κ of eq. 24, gain of the manipulability gradient.
-    pub kappa: f64,
-    /// Joint damping of the null motion used by the `resolved-acceleration` controller, 1/s.
-    #[serde(default = "default_null_damping")]
-    pub null_damping: f64,
-    /// What the null motion pursues (eq. 24): "manipulability" (default, q̇_null,d = κ Nᵀ∇m),
-    /// "joint-centre" (κ Nᵀ∇φ with φ = −½ Σ ((q_i − c_i)/(u_i − l_i))² over the joints with
-    /// position limits, c_i the centre of [l_i, u_i]) or "zero" (q̇_null,d = 0).
-    #[serde(default)]
-    pub null_goal: NullGoal,
+/// `[controller]`: the parameters of the controller that runs, which the configuration does
+/// not interpret. The plant never reads them; each controller reads its own keys with
+/// [`ControllerSection::parse`] into a type of its own that refuses unknown keys, and its
+/// errors name the file, the line and the key as the configuration's own errors do.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct ControllerSection {
+    table: toml::Table,
+    /// The file and its text, to point an error at the line of the key.
+    #[serde(skip)]
+    origin: Option<std::sync::Arc<(PathBuf, String)>>,
 }
 
-/// The goal of the null motion; see [`GainsConfig::null_goal`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum NullGoal {
-    /// Climb the manipulability gradient (eq. 24).
-    #[default]
-    Manipulability,
-    /// Move the joints towards the centres of their position ranges.
-    JointCentre,
-    /// No null motion wanted.
-    Zero,
+impl PartialEq for ControllerSection {
+    /// Equal when the parameters are: where they were read from does not count.
+    fn eq(&self, other: &Self) -> bool {
+        self.table == other.table
+    }
 }
 
-fn default_null_damping() -> f64 {
-    10.0
+impl ControllerSection {
+    /// The parameters as written.
+    pub fn table(&self) -> &toml::Table {
+        &self.table
+    }
+
+    /// Sets (or replaces) parameter `key`.
+    pub fn set(&mut self, key: &str, value: impl Into<toml::Value>) {
+        self.table.insert(key.to_owned(), value.into());
+    }
+
+    /// The error for parameter `key` breaking `rule`, naming the file and `controller.<key>`.
+    pub fn invalid(&self, key: &str, rule: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid {
+            path: self
+                .origin
+                .as_ref()
+                .map(|o| o.0.clone())
+                .unwrap_or_default(),
+            field: format!("controller.{key}"),
+            rule: rule.into(),
+        }
+    }
+
+    /// Reads the section into `T`. A key `T` does not know, a missing one or a value of the
+    /// wrong type is a [`ConfigError::Parse`] naming the file, the line of the key (or of the
+    /// `[controller]` header) and the key.
+    pub fn parse<T: serde::de::DeserializeOwned>(&self) -> Result<T, ConfigError> {
+        T::deserialize(toml::Value::Table(self.table.clone())).map_err(|e| {
+            let message = e.message().trim_end().to_string();
+            let (path, line) = match &self.origin {
+                Some(o) => (o.0.clone(), self.line_of(&o.1, &message)),
+                None => (PathBuf::new(), None),
+            };
+            ConfigError::Parse {
+                path,
+                message: match line {
+                    Some(l) => format!("line {l}, [controller]: {message}"),
+                    None => format!("[controller]: {message}"),
+                },
+            }
+        })
+    }
+
+    /// The 1-based line of the key an error message names in backticks (`unknown field
+    /// \`ki\``), or of the `[controller]` header when it names none that is written there.
+    fn line_of(&self, text: &str, message: &str) -> Option<usize> {
+        let lines: Vec<&str> = text.lines().collect();
+        let header = lines
+            .iter()
+            .position(|l| l.trim_start().starts_with("[controller]"))?;
+        let end = lines[header + 1..]
+            .iter()
+            .position(|l| l.trim_start().starts_with('['))
+            .map_or(lines.len(), |i| header + 1 + i);
+        let key = message.split('`').nth(1).filter(|k| !k.is_empty());
+        let at = key.and_then(|k| {
+            (header + 1..end).find(|&i| {
+                let l = lines[i].trim_start();
+                l.strip_prefix(k)
+                    .is_some_and(|rest| rest.trim_start().starts_with('='))
+            })
+        });
+        Some(at.unwrap_or(header) + 1)
+    }
 }
 
 /// `[initial]`: state at t = 0.
@@ -412,6 +462,7 @@ impl RunConfig {
             message: e.to_string().trim_end().to_string(),
         })?;
         cfg.source = path.to_owned();
+        cfg.controller.origin = Some(std::sync::Arc::new((path.to_owned(), text.to_owned())));
         // A relative URDF path is relative to the configuration file; store it resolved, so
         // that a copy of this configuration written elsewhere still finds the file.
         if let Some(urdf) = &cfg.robot.urdf {
@@ -436,7 +487,7 @@ impl RunConfig {
     /// Checks every rule that parsing alone does not.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let model = self.model()?;
-        let (n, m, r) = (model.dof(), model.task_dim(), model.redundancy());
+        let (n, m) = (model.dof(), model.task_dim());
         if n > crate::msg::MAX_DOF {
             return Err(self.invalid(
                 "robot",
@@ -494,39 +545,6 @@ impl RunConfig {
         self.task
             .validate(model.task_space() == TaskSpace::Planar)
             .map_err(|e| self.invalid("task", e))?;
-        let c = &self.controller;
-        let gains = |name: &str, v: &[f64], len: usize| -> Result<(), ConfigError> {
-            if v.len() != len {
-                return Err(self.invalid(
-                    format!("controller.{name}"),
-                    format!(
-                        "needs {len} entries (one per {}), got {}",
-                        if name == "knull" {
-                            "null coordinate, r = n − m"
-                        } else {
-                            "task axis"
-                        },
-                        v.len()
-                    ),
-                ));
-            }
-            if let Some(x) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
-                return Err(self.invalid(
-                    format!("controller.{name}"),
-                    format!("{x} must be finite and ≥ 0"),
-                ));
-            }
-            Ok(())
-        };
-        gains("kp", &c.kp, m)?;
-        gains("kv", &c.kv, m)?;
-        gains("knull", &c.knull, r)?;
-        if !c.kappa.is_finite() {
-            return Err(self.invalid("controller.kappa", "must be finite"));
-        }
-        if !(c.null_damping.is_finite() && c.null_damping >= 0.0) {
-            return Err(self.invalid("controller.null_damping", "must be finite and ≥ 0"));
-        }
         let t = &self.transport;
         for (name, v) in [
             ("transport.step_timeout", t.step_timeout),
@@ -865,7 +883,8 @@ impl RunConfig {
                 torque_limit: lim.map(|t| [t.lower, t.upper]),
             })
             .collect();
-        self.controller.knull = vec![knull_each; model.redundancy()];
+        self.controller
+            .set("knull", vec![knull_each; model.redundancy()]);
     }
 
     /// Removes every actuator limit (the paper's Fig. 1 setting).
