@@ -2,6 +2,9 @@
 //!
 //! Unknown keys are refused; every value is checked, and an error names the file, the field and
 //! the rule it breaks.
+//!
+//! (About 900 lines: one type per TOML table with its documentation, which is the format's
+//! reference, and the rules that tie the tables together; its tests are in `tests/tests/`.)
 
 use crate::formats::read_text_file;
 use crate::wait::WaitStrategy;

@@ -1,6 +1,10 @@
 //! Rigid-body kinematics and dynamics of a [`RobotModel`], with per-step buffers in
 //! [`RobotData`].
 //!
+//! (One file of about 1,000 lines on purpose: the kinematics, RNEA, CRBA and the task-space
+//! derivatives read and write the same world-frame buffers of [`RobotData`], in an order that
+//! each function's doc states; split apart, those contracts would span files.)
+//!
 //! All functions take the model and the data first, write their result into the data and return
 //! a reference to it (as Pinocchio's "stored in data.tau"). None of them allocates: every buffer
 //! is sized once by [`RobotData::new`].

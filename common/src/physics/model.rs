@@ -1,5 +1,8 @@
 //! The immutable robot description.
 //!
+//! (About 800 lines of code and its tests: the model, its checks and the planar and URDF
+//! builders share one set of invariants, stated once here.)
+//!
 //! A [`RobotModel`] is a fixed-base serial chain of revolute and prismatic joints in space. Joint
 //! i (1-based) has a frame placed in the frame of body i−1 (body 0 is the world) by a constant
 //! rotation and translation, and moves along or about a unit axis given in that joint frame;

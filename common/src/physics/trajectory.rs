@@ -1,5 +1,8 @@
 //! Desired task trajectories in 3-D with analytic velocity and acceleration.
 //!
+//! (About 500 lines of code; the rest of this file are its tests, which check every shape's
+//! velocity and acceleration against finite differences of its position, next to the shape.)
+//!
 //! A [`Trajectory`] is read from the `[task]` table of a run configuration, selected by its
 //! `type` key:
 //!

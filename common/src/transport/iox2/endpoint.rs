@@ -1,0 +1,423 @@
+//! One side's ports of a run (publisher and notifier out, subscriber and listener in) and the
+//! waiting that every [`WaitStrategy`] implies: spinning, blocking in slices, looking the peer
+//! up in the node list, and ending a wait on [`crate::transport::STOP`].
+
+use super::setup::*;
+use super::*;
+
+/// One side of a run: a node, the publisher + notifier it writes with and the subscriber +
+/// listener it reads with. Tx/Rx are the payload types sent and received.
+pub(super) struct Endpoint<S: Service, Tx: Wire, Rx: Wire> {
+    // Ports first so that they are released before the node (fields drop in order).
+    publisher: Publisher<S, Tx, ()>,
+    notifier: Notifier<S>,
+    subscriber: Subscriber<S, Rx, ()>,
+    listener: Listener<S>,
+    node: Node<S>,
+    pub(super) names: Iox2Names,
+    role: Role,
+    tx_service: String,
+    rx_service: String,
+    tx_event: String,
+    rx_event: String,
+    pub(super) opts: Iox2Options,
+    /// Unique id of the peer's node once it has been seen alive.
+    peer_id: Option<UniqueNodeId>,
+    /// Set when the peer was found dead or gone; reported once no message is left.
+    peer_gone: Option<String>,
+    /// When the peer's liveness was last looked up.
+    last_liveness_check: Instant,
+}
+
+impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
+    pub(super) fn open(run: &str, role: Role, opts: &Iox2Options) -> Result<Self, TransportError> {
+        let names = Iox2Names::new(run)?;
+        let config = iox2_config();
+        let mut opts = opts.clone();
+        opts.wait_slice = opts
+            .wait_slice
+            .clamp(Duration::from_millis(1), MAX_WAIT_SLICE);
+
+        // A run id reused after a crash: remove what killed processes left behind before
+        // opening the services (they may still count as participants otherwise).
+        cleanup_dead_nodes_bounded::<S>(CLEANUP_WAIT);
+
+        let setup = |what: String, reason: String| setup_err(run, what, reason);
+        let node_name_str = names.node(role);
+        let node_name = NodeName::new(node_name_str)
+            .map_err(|e| setup(format!("node {node_name_str}"), format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<S>()
+            .map_err(|e| {
+                use iceoryx2::node::NodeCreationFailure as F;
+                let reason = match e {
+                    // iceoryx2 reports a directory of another user as an internal error.
+                    F::InsufficientPermissions | F::InternalError => match foreign_owner_hint() {
+                        Some(hint) => format!("{e}: {hint}"),
+                        None => e.to_string(),
+                    },
+                    e => e.to_string(),
+                };
+                setup(format!("node {node_name_str}"), reason)
+            })?;
+
+        let (tx_service, rx_service, tx_event, rx_event) = match role {
+            Role::Plant => (
+                &names.state,
+                &names.command,
+                &names.state_event,
+                &names.command_event,
+            ),
+            Role::Controller => (
+                &names.command,
+                &names.state,
+                &names.command_event,
+                &names.state_event,
+            ),
+        };
+
+        let tx_pubsub = open_pubsub::<S, Tx>(&node, run, tx_service)?;
+        let rx_pubsub = open_pubsub::<S, Rx>(&node, run, rx_service)?;
+        let tx_ev = open_event(&node, run, tx_event)?;
+        let rx_ev = open_event(&node, run, rx_event)?;
+
+        let publisher = tx_pubsub.publisher_builder().create().map_err(|e| {
+            use iceoryx2::port::publisher::PublisherCreateError;
+            let reason = match e {
+                PublisherCreateError::ExceedsMaxSupportedPublishers => format!(
+                    "run {run} already has a {role} (another process publishes on \
+                     {tx_service}); this one is refused and the run in progress goes on. \
+                     Stop the other {role}, or give this one another run id"
+                ),
+                e => e.to_string(),
+            };
+            setup(format!("publisher on {tx_service}"), reason)
+        })?;
+        let subscriber = rx_pubsub
+            .subscriber_builder()
+            .create()
+            .map_err(|e| setup(format!("subscriber on {rx_service}"), e.to_string()))?;
+        let notifier = tx_ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| setup(format!("notifier on {tx_event}"), e.to_string()))?;
+        let listener = rx_ev
+            .listener_builder()
+            .create()
+            .map_err(|e| setup(format!("listener on {rx_event}"), e.to_string()))?;
+
+        Ok(Self {
+            publisher,
+            notifier,
+            subscriber,
+            listener,
+            node,
+            tx_service: tx_service.clone(),
+            rx_service: rx_service.clone(),
+            tx_event: tx_event.clone(),
+            rx_event: rx_event.clone(),
+            names,
+            role,
+            opts,
+            peer_id: None,
+            peer_gone: None,
+            last_liveness_check: Instant::now(),
+        })
+    }
+
+    pub(super) fn run(&self) -> String {
+        self.names.run.clone()
+    }
+
+    pub(super) fn io_err(&self, op: &'static str, service: &str, reason: String) -> TransportError {
+        TransportError::Io {
+            run: self.run(),
+            op,
+            service: service.to_owned(),
+            reason,
+        }
+    }
+
+    /// Publishes `msg`, then wakes the peer's listener.
+    pub(super) fn send(&self, msg: &Tx) -> Result<(), TransportError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| self.io_err("send", &self.tx_service, format!("loan: {e}")))?;
+        sample
+            .write_payload(*msg)
+            .send()
+            .map_err(|e| self.io_err("send", &self.tx_service, e.to_string()))?;
+        self.notifier.notify().map_err(|e| {
+            self.io_err(
+                "send",
+                &self.tx_service,
+                format!("notify on {}: {e}", self.tx_event),
+            )
+        })?;
+        Ok(())
+    }
+
+    pub(super) fn try_recv(&self) -> Result<Option<Rx>, TransportError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => Ok(Some(*sample)),
+            Ok(None) => Ok(None),
+            Err(e) => Err(self.io_err("receive", &self.rx_service, e.to_string())),
+        }
+    }
+
+    pub(super) fn listener_err(&self, what: &str, e: impl std::fmt::Display) -> TransportError {
+        self.io_err(
+            "receive",
+            &self.rx_service,
+            format!("{what} on {}: {e}", self.rx_event),
+        )
+    }
+
+    /// Returns the next message, or `None` once `until` has passed, waiting as
+    /// `opts.wait` says: spinning, spinning then blocking on the listener in slices, or
+    /// blocking at once. A slice that ends without a message (or, when spinning, every
+    /// `wait_slice`) may trigger a liveness check of the peer.
+    pub(super) fn wait_for(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        if Instant::now() >= until {
+            // Already late (a real-time plant behind the clock): no spinning past the deadline.
+            return self.give_up();
+        }
+        let spin_tries = match self.opts.wait {
+            WaitStrategy::Spin => return self.spin_until(until),
+            WaitStrategy::Hybrid => self.opts.spin_tries,
+            WaitStrategy::Block => 0,
+        };
+        for i in 0..spin_tries {
+            if let Some(m) = self.try_recv()? {
+                return Ok(Some(m));
+            }
+            if i % HYBRID_CLOCK_EVERY == HYBRID_CLOCK_EVERY - 1 {
+                // The spinning phase ends at the deadline too.
+                if Instant::now() >= until {
+                    return self.give_up();
+                }
+            }
+            if i % HYBRID_YIELD_EVERY == HYBRID_YIELD_EVERY - 1 {
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        self.block_until(until)
+    }
+
+    /// [`WaitStrategy::Spin`]: polls until a message arrives or `until` passes, never
+    /// sleeping; every [`SPIN_YIELD_EVERY`] attempts it yields, looks at the clock and, once
+    /// per `wait_slice`, checks that the peer is alive.
+    pub(super) fn spin_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        loop {
+            for _ in 0..SPIN_YIELD_EVERY {
+                if let Some(m) = self.try_recv()? {
+                    return Ok(Some(m));
+                }
+                std::hint::spin_loop();
+            }
+            std::thread::yield_now();
+            if crate::transport::stop_requested() {
+                return Err(TransportError::Interrupted { run: self.run() });
+            }
+            if let Some(detail) = &self.peer_gone {
+                // A message sent just before the peer left is still delivered first.
+                if let Some(m) = self.try_recv()? {
+                    return Ok(Some(m));
+                }
+                return Err(TransportError::PeerGone {
+                    run: self.run(),
+                    peer: self.role.peer(),
+                    detail: detail.clone(),
+                });
+            }
+            let now = Instant::now();
+            if now >= until {
+                return self.give_up();
+            }
+            if now.duration_since(self.last_liveness_check) >= self.opts.wait_slice {
+                self.check_peer();
+            }
+        }
+    }
+
+    /// Polls without blocking until a message arrives or `until` passes; used for the tail of
+    /// a wait shorter than [`MIN_BLOCKING_WAIT`].
+    pub(super) fn poll_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        loop {
+            for _ in 0..HYBRID_YIELD_EVERY {
+                if let Some(m) = self.try_recv()? {
+                    return Ok(Some(m));
+                }
+                std::hint::spin_loop();
+            }
+            if Instant::now() >= until {
+                return self.give_up();
+            }
+            std::thread::yield_now();
+        }
+    }
+
+    /// The end of a wait whose deadline passed: a last look for a message, and the peer's
+    /// liveness check if one is due, so that a receiver that is always late (a real-time plant
+    /// behind the clock) still notices a dead peer within a wait slice.
+    pub(super) fn give_up(&mut self) -> Result<Option<Rx>, TransportError> {
+        if let Some(m) = self.try_recv()? {
+            return Ok(Some(m));
+        }
+        if self.peer_gone.is_none() && self.last_liveness_check.elapsed() >= self.opts.wait_slice {
+            self.check_peer();
+        }
+        Ok(None)
+    }
+
+    /// Blocks on the listener in slices of at most `wait_slice` until a message arrives or
+    /// `until` passes. A slice is never shorter than [`MIN_BLOCKING_WAIT`]; a stop request
+    /// ([`super::STOP`]) ends the wait within one slice.
+    pub(super) fn block_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
+        loop {
+            // Forget wake-ups of messages already taken while spinning, then look once more:
+            // anything published after this look notifies the wait below.
+            self.listener
+                .try_wait(|_| {})
+                .map_err(|e| self.listener_err("try_wait", e))?;
+            if let Some(m) = self.try_recv()? {
+                return Ok(Some(m));
+            }
+            if let Some(detail) = &self.peer_gone {
+                return Err(TransportError::PeerGone {
+                    run: self.run(),
+                    peer: self.role.peer(),
+                    detail: detail.clone(),
+                });
+            }
+            if crate::transport::stop_requested() {
+                return Err(TransportError::Interrupted { run: self.run() });
+            }
+            let now = Instant::now();
+            if now >= until {
+                return self.give_up();
+            }
+            let slice = (until - now).min(self.opts.wait_slice);
+            if slice < MIN_BLOCKING_WAIT {
+                // Too short to block on: iceoryx2 turns a timeout below the socket timeout's
+                // resolution into SO_RCVTIMEO {0, 0}, which waits forever. Poll out the rest.
+                return self.poll_until(until);
+            }
+            match self.listener.timed_wait(|_| {}, slice) {
+                Ok(_) => {}
+                // A signal (e.g. SIGCHLD) cut the wait short; just go round again.
+                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(self.listener_err("timed_wait", e)),
+            }
+            if let Some(m) = self.try_recv()? {
+                return Ok(Some(m));
+            }
+            if self.last_liveness_check.elapsed() >= self.opts.wait_slice {
+                self.check_peer();
+            }
+        }
+    }
+
+    /// Looks the peer's node up in the node list. Records its id the first time it is seen
+    /// alive; marks the peer gone if that node is dead or no longer listed, or if a node with
+    /// the peer's name is dead and no live one exists. Dead peer nodes get their stale
+    /// resources removed. A failing node list is inconclusive and changes nothing.
+    pub(super) fn check_peer(&mut self) {
+        self.last_liveness_check = Instant::now();
+        let peer_name = self.names.node(self.role.peer()).to_owned();
+        let known = self.peer_id;
+        let mut alive: Option<UniqueNodeId> = None;
+        let mut dead: Vec<DeadNodeView<S>> = Vec::new();
+        let listed = Node::<S>::list(self.node.config(), |state| {
+            match state {
+                NodeState::Alive(view)
+                    if alive.is_none()
+                        && node_is_named(&view, &peer_name)
+                        && known.is_none_or(|id| id == *view.id()) =>
+                {
+                    alive = Some(*view.id());
+                }
+                NodeState::Dead(view) if node_is_named(&view, &peer_name) => dead.push(view),
+                _ => {}
+            }
+            CallbackProgression::Continue
+        });
+        if listed.is_err() {
+            return;
+        }
+        let known_dead = known.is_some_and(|id| dead.iter().any(|v| *v.id() == id));
+        let any_dead = !dead.is_empty();
+        // A dead peer node whose resources could not be removed stays listed; once reported,
+        // it must not make every later link of this process report its peer gone again.
+        let dead_ids: Vec<UniqueNodeId> = dead.iter().map(|v| *v.id()).collect();
+        let new_dead = {
+            let mut reported = REPORTED_DEAD.lock().unwrap_or_else(|e| e.into_inner());
+            let fresh = dead_ids.iter().any(|id| !reported.contains(id));
+            for id in dead_ids {
+                if !reported.contains(&id) {
+                    if reported.len() >= 64 {
+                        reported.remove(0);
+                    }
+                    reported.push(id);
+                }
+            }
+            fresh
+        };
+        drop(dead);
+        if any_dead {
+            // Another process may be cleaning it up concurrently; either way it is gone.
+            cleanup_dead_nodes_bounded::<S>(CLEANUP_WAIT);
+        }
+        match (known, alive) {
+            (Some(_), _) if known_dead => {
+                self.peer_gone = Some(format!(
+                    "node {peer_name} is dead (its process ended without cleaning up); \
+                     its stale resources are removed"
+                ));
+            }
+            (Some(_), None) => {
+                self.peer_gone = Some(format!("node {peer_name} left the node list"));
+            }
+            (None, Some(id)) => self.peer_id = Some(id),
+            (None, None) if new_dead => {
+                self.peer_gone = Some(format!(
+                    "node {peer_name} is dead (its process ended without cleaning up); \
+                     its stale resources are removed"
+                ));
+            }
+            _ => {}
+        }
+    }
+
+    /// Waits for a message until `deadline`; `Timeout` names the peer and the time waited
+    /// since `start` (`None`: since this call found nothing waiting). A message that is
+    /// already there is returned without reading the clock.
+    pub(super) fn recv(
+        &mut self,
+        deadline: Instant,
+        start: Option<Instant>,
+    ) -> Result<Rx, TransportError> {
+        if let Some(m) = self.try_recv()? {
+            return Ok(m);
+        }
+        let start = start.unwrap_or_else(Instant::now);
+        match self.wait_for(deadline)? {
+            Some(m) => Ok(m),
+            None => Err(self.timeout(start)),
+        }
+    }
+
+    pub(super) fn timeout(&self, start: Instant) -> TransportError {
+        TransportError::Timeout {
+            run: self.run(),
+            peer: self.role.peer(),
+            waited_ms: u64::try_from(start.elapsed().as_millis()).unwrap_or(u64::MAX),
+        }
+    }
+}
