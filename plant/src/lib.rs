@@ -417,11 +417,21 @@ mod tests {
         assert!((a.q() - b.q()).amax() < 1e-15 && (a.qd() - b.qd()).amax() < 1e-15);
         assert_eq!(a.step(), 10);
         assert_eq!(a.time(), 0.01);
+        // Ten thousand real steps of 1 ms: adding 0.001 s up that often drifts away from 10 s
+        // (checked below, so the comparison can tell the two rules apart), the integer clock
+        // does not.
         let mut c = Plant::new(model, DVector::zeros(3), DVector::zeros(3), 1_000_000, 1);
-        for _ in 0..3_000_000 {
-            c.step += 1;
+        let mut accumulated = 0.0_f64;
+        for _ in 0..10_000 {
+            c.advance(&[0.0; 3]).unwrap();
+            accumulated += 0.001;
         }
-        assert_eq!(c.time(), 3000.0, "no drift from accumulating dt");
+        assert_eq!(c.step(), 10_000);
+        assert_ne!(
+            accumulated, 10.0,
+            "accumulating dt must drift for this check to mean anything"
+        );
+        assert_eq!(c.time(), 10.0, "no drift from accumulating dt");
     }
 
     /// After `restart_null_basis` the logged null velocity uses the basis a freshly started
