@@ -29,7 +29,7 @@ pub enum Cmd {
     Bench(crate::bench::BenchArgs),
     /// The plant process (same as `cosim-plant`).
     #[command(hide = true)]
-    Plant(cosim_plant::cli::PlantArgs),
+    Plant(cosim_plant_cli::PlantArgs),
     /// The controller process (same as `cosim-controller`).
     #[command(hide = true)]
     Controller(cosim_controller::cli::ControllerArgs),
@@ -85,9 +85,9 @@ pub struct RunArgs {
     pub no_torque_limits: bool,
     /// Lockstep (deterministic) or real time against the wall clock (two processes only).
     #[arg(long, value_enum, default_value = "lockstep")]
-    pub mode: cosim_plant::cli::Mode,
+    pub mode: cosim_plant_cli::Mode,
     /// How both processes wait for each other: spin, hybrid (spin, then block) or block.
-    #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = cosim_plant::cli::parse_wait)]
+    #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = cosim_plant_cli::parse_wait)]
     pub wait: cosim_common::transport::iox2::WaitStrategy,
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]

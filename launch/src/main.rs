@@ -11,10 +11,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(cli.cmd, Cmd::Run(_) | Cmd::Paper(_)) {
         // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
-        cosim_plant::cli::install_stop_handler();
+        cosim_plant_cli::install_stop_handler();
     }
     let (who, result) = match &cli.cmd {
-        Cmd::Plant(a) => ("cosim plant", cosim_plant::cli::main_with(a).map(|_| ())),
+        Cmd::Plant(a) => ("cosim plant", cosim_plant_cli::main_with(a).map(|_| ())),
         Cmd::Controller(a) => (
             "cosim controller",
             cosim_controller::cli::main_with(a).map(|_| ()),

@@ -7,9 +7,10 @@ use std::time::Instant;
 use anyhow::Context;
 use cosim_common::config::RunConfig;
 use cosim_controller::ControllerKind;
-use cosim_plant::figures::plot_comparison;
+use cosim_figures::plot_comparison;
 use cosim_plant::out_dir;
-use cosim_plant::output::{figure_data_from_log, Summary};
+use cosim_plant::output::Summary;
+use cosim_plant_cli::figure_data_from_log;
 
 use crate::cli::{PaperArgs, Transport};
 use crate::supervisor::{self, fresh_run_id, RunSpec};
@@ -124,7 +125,7 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
             label: title(&sc),
             no_torque_limits: sc.no_torque_limits,
             transport: args.transport,
-            mode: cosim_plant::cli::Mode::Lockstep,
+            mode: cosim_plant_cli::Mode::Lockstep,
             wait: Default::default(),
             force: args.force,
         };

@@ -12,7 +12,7 @@ use cosim_controller::ControllerKind;
 use cosim_plant::output::Summary;
 
 use crate::cli::Transport;
-use cosim_plant::cli::Mode;
+use cosim_plant_cli::Mode;
 use std::sync::atomic::Ordering;
 
 /// One fully resolved run.
@@ -63,7 +63,7 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
             let model = cfg.model()?;
             let runtime = ControllerRuntime::new(&cfg, &model, spec.controller)?;
             let mut link = InProcessLink::new(runtime, spec.run_id.clone());
-            cosim_plant::cli::run_with_outputs(
+            cosim_plant_cli::run_with_outputs(
                 &spec.run_id,
                 cfg,
                 &spec.label,

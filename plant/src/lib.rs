@@ -8,8 +8,6 @@
 //! floating point.
 #![warn(missing_docs)]
 
-pub mod cli;
-pub mod figures;
 pub mod out_dir;
 pub mod output;
 pub mod realtime;

@@ -8,12 +8,12 @@ use clap::Parser;
 #[command(name = "cosim-plant", version)]
 struct Cli {
     #[command(flatten)]
-    args: cosim_plant::cli::PlantArgs,
+    args: cosim_plant_cli::PlantArgs,
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    match cosim_plant::cli::main_with(&cli.args) {
+    match cosim_plant_cli::main_with(&cli.args) {
         Ok(s) => {
             eprintln!(
                 "cosim-plant: run {}: {} steps, outputs in {}",

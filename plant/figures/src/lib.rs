@@ -10,6 +10,10 @@
 //! y ranges per row. Text is rendered with a TrueType font loaded at run time (see
 //! [`FigureError::NoFont`]): the `COSIM_FONT` environment variable, if set, names the font file,
 //! otherwise a few common locations of DejaVu Sans, Liberation Sans and FreeSans are tried.
+//!
+//! [`plot_latency`] draws timing histograms. The crate takes plain data ([`FigureData`],
+//! [`HistogramSeries`]) and knows nothing of how a run produced it.
+#![warn(missing_docs)]
 
 use std::error::Error;
 use std::ops::Range;
@@ -46,6 +50,24 @@ pub struct FigureData {
     pub vnull: Vec<Vec<f64>>,
     /// Desired null velocity per component, `vnull_d[i][k]`, rad/s.
     pub vnull_d: Vec<Vec<f64>>,
+}
+
+/// One histogram of timing figures for [`plot_latency`], e.g. a controller's latency.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HistogramSeries<'a> {
+    /// Legend name, e.g. `"controller latency"`.
+    pub name: &'a str,
+    /// Non-empty bins as (lower edge s, width s, count); samples beyond the last bin need not
+    /// appear here but count in `count`.
+    pub bins: &'a [(f64, f64, u64)],
+    /// Number of samples (0: nothing to draw for this series).
+    pub count: u64,
+    /// Median, s (in the legend).
+    pub median: f64,
+    /// 99th percentile, s (in the legend).
+    pub p99: f64,
+    /// Largest sample, s (in the legend).
+    pub max: f64,
 }
 
 /// Why a figure could not be drawn.
@@ -874,16 +896,18 @@ fn draw_legend(area: &Area, legend: &Legend, top: i32) -> DrawResult {
 /// Histograms of real-time timing figures on logarithmic axes (time 1 µs … 1 s, count),
 /// one outlined series per entry, median and p99 marked in the legend. PNG at `path`,
 /// 900×500 px.
+///
+/// Returns [`FigureError::Empty`] when no series holds a sample.
 pub fn plot_latency(
     path: &Path,
     title: &str,
-    series: &[(&str, &crate::output::Histogram)],
+    series: &[HistogramSeries<'_>],
 ) -> Result<(), FigureError> {
     let draw_error = |reason: String| FigureError::Draw {
         path: path.display().to_string(),
         reason,
     };
-    if series.iter().all(|(_, h)| h.count() == 0) {
+    if series.iter().all(|h| h.count == 0) {
         return Err(FigureError::Empty);
     }
     font()?;
@@ -894,9 +918,9 @@ pub fn plot_latency(
     let edge = |i: usize| lo * 10f64.powf(i as f64 / per_decade);
     let rebinned: Vec<Vec<u64>> = series
         .iter()
-        .map(|(_, h)| {
+        .map(|h| {
             let mut out = vec![0u64; nbins];
-            for (x, w, c) in h.bins() {
+            for &(x, w, c) in h.bins {
                 let mid = (x + 0.5 * w).max(lo);
                 let i = (((mid / lo).log10() * per_decade) as usize).min(nbins - 1);
                 out[i] += c;
@@ -924,7 +948,7 @@ pub fn plot_latency(
             .y_label_formatter(&|y| format!("{y:.0}"))
             .light_line_style(RGBColor(235, 235, 235))
             .draw()?;
-        for (si, ((name, h), bins)) in series.iter().zip(&rebinned).enumerate() {
+        for (si, (h, bins)) in series.iter().zip(&rebinned).enumerate() {
             let c = color(si);
             let mut points = Vec::new();
             for (i, &count) in bins.iter().enumerate() {
@@ -932,12 +956,12 @@ pub fn plot_latency(
                 points.push((edge(i), y));
                 points.push((edge(i + 1), y));
             }
-            let s = h.stats();
             let label = format!(
-                "{name}: median {:.1} µs, p99 {:.1} µs, max {:.1} µs",
-                s.median * 1e6,
-                s.p99 * 1e6,
-                s.max * 1e6
+                "{}: median {:.1} µs, p99 {:.1} µs, max {:.1} µs",
+                h.name,
+                h.median * 1e6,
+                h.p99 * 1e6,
+                h.max * 1e6
             );
             chart
                 .draw_series(LineSeries::new(points, c.stroke_width(2)))?

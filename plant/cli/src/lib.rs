@@ -1,4 +1,8 @@
-//! Command line of the plant process (`cosim-plant`, also `cosim plant`).
+//! The plant process (`cosim-plant`, also `cosim plant`): its command line, the stop handler,
+//! the outputs of a run and, after it, its figures. The simulation itself is the
+//! `cosim-plant` library; this crate holds what only a process needs (argument parsing,
+//! signal handling, error reports, plotting).
+#![warn(missing_docs)]
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
@@ -6,14 +10,15 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use cosim_common::config::RunConfig;
+use cosim_common::model::RobotModel;
 use cosim_common::transport::iox2::{Iox2Options, Iox2PlantLink, WaitStrategy};
 use cosim_common::transport::PlantLink;
+use cosim_figures::{plot_latency, plot_run, FigureData, HistogramSeries};
+use cosim_plant::out_dir::{self, OutDirClaim};
+use cosim_plant::output::{read_log, Histogram, RunOutputs, RunReport, Summary, LOG_FILE};
+use cosim_plant::realtime::run_realtime;
+use cosim_plant::session::{run, PlantSpec, STOP};
 use iceoryx2::prelude::ipc;
-
-use crate::out_dir::{self, OutDirClaim};
-use crate::output::{RunOutputs, Summary};
-use crate::realtime::run_realtime;
-use crate::session::{run, PlantSpec, STOP};
 
 /// How the plant paces its steps.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -98,19 +103,20 @@ pub fn run_with_outputs(
     })
 }
 
-/// Claims the output directory of a run (see [`crate::out_dir`]); done before any link opens,
+/// Claims the output directory of a run (see [`cosim_plant::out_dir`]); done before any link opens,
 /// so that a run whose outputs cannot be written never starts.
 pub fn claim_out(out: &Path, replace: bool) -> anyhow::Result<OutDirClaim> {
     Ok(out_dir::claim(out, &out_dir::RUN_FILES, replace)?)
 }
 
-/// Creates the outputs in the claimed directory, runs `body`, and finishes the outputs
-/// whatever happened.
+/// Creates the outputs in the claimed directory, runs `body`, finishes the outputs whatever
+/// happened and draws the figures of what was recorded (a figure that cannot be drawn is a
+/// warning).
 fn with_outputs(
     spec: &PlantSpec,
     label: &str,
     claim: &OutDirClaim,
-    body: impl FnOnce(&PlantSpec, &mut RunOutputs) -> Result<(), crate::PlantError>,
+    body: impl FnOnce(&PlantSpec, &mut RunOutputs) -> Result<(), cosim_plant::PlantError>,
 ) -> anyhow::Result<Summary> {
     let out = claim.dir();
     let run_id = &spec.run_id;
@@ -122,19 +128,98 @@ fn with_outputs(
     let wall = start.elapsed().as_secs_f64();
     let error = result.as_ref().err().map(|e| match e {
         // Transport errors already name the run.
-        crate::PlantError::Transport { .. } => e.to_string(),
+        cosim_plant::PlantError::Transport { .. } => e.to_string(),
         _ => format!("run {run_id}: {e}"),
     });
-    let (summary, fig_err) = outputs
+    let report = outputs
         .finish(error.clone(), wall)
         .with_context(|| format!("cannot write outputs in {}", out.display()))?;
-    if let Some(e) = fig_err {
+    for e in write_figures(out, label, &model, &report) {
         eprintln!("cosim-plant: warning: figure not written: {e}");
     }
     match error {
         Some(e) => bail!("{e} (outputs up to the failure are in {})", out.display()),
-        None => Ok(summary),
+        None => Ok(report.summary),
     }
+}
+
+/// Most samples per series in a run's figure; longer logs are decimated uniformly.
+pub const FIGURE_POINTS: usize = 20_000;
+
+/// Reads a `log.csv` back into the series of a figure titled `title` (at most
+/// [`FIGURE_POINTS`] per series). `limits` are the actuator limits drawn in panel (a).
+pub fn figure_data_from_log(
+    path: &Path,
+    title: &str,
+    limits: &[Option<(f64, f64)>],
+) -> Result<FigureData, String> {
+    let s = read_log(path)?
+        .figure_series(FIGURE_POINTS)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(FigureData {
+        title: title.into(),
+        tau_limits: (0..s.tau.len())
+            .map(|i| limits.get(i).copied().flatten())
+            .collect(),
+        t: s.t,
+        tau: s.tau,
+        v: s.v,
+        v_d: s.v_d,
+        vnull: s.vnull,
+        vnull_d: s.vnull_d,
+    })
+}
+
+/// The actuator torque limits of `model` as `(lower, upper)` per joint, N·m.
+pub fn torque_limits(model: &RobotModel) -> Vec<Option<(f64, f64)>> {
+    model
+        .torque_limits()
+        .iter()
+        .map(|l| l.map(|l| (l.lower, l.upper)))
+        .collect()
+}
+
+/// Draws `figure.png` from the log in `dir` and, for a real-time run, `latency.png` from its
+/// timing histograms; returns why each figure that could not be drawn was not.
+pub fn write_figures(
+    dir: &Path,
+    label: &str,
+    model: &RobotModel,
+    report: &RunReport,
+) -> Vec<String> {
+    let mut errors = Vec::new();
+    if report.summary.steps == 0 {
+        errors.push("no step recorded".to_string());
+    } else if let Err(e) = figure_data_from_log(&dir.join(LOG_FILE), label, &torque_limits(model))
+        .and_then(|fig| plot_run(&dir.join("figure.png"), &fig).map_err(|e| e.to_string()))
+    {
+        errors.push(e);
+    }
+    if let Some(t) = &report.timing {
+        let (latency, lateness) = (t.latency.bins(), t.lateness.bins());
+        let series = |name, h: &Histogram, bins| {
+            let s = h.stats();
+            HistogramSeries {
+                name,
+                bins,
+                count: s.count,
+                median: s.median,
+                p99: s.p99,
+                max: s.max,
+            }
+        };
+        if let Err(e) = plot_latency(
+            &dir.join("latency.png"),
+            &format!("{label}: controller latency and step lateness"),
+            &[
+                series("controller latency", &t.latency, &latency),
+                series("step lateness", &t.lateness, &lateness),
+            ],
+        ) {
+            errors.push(e.to_string());
+        }
+    }
+    errors
 }
 
 /// Makes SIGINT and SIGTERM stop the plant at its next step, outputs flushed.

@@ -1,0 +1,114 @@
+//! `events.log`: one line of text per event of a run (rejected, stale and foreign commands,
+//! missed steps, fallbacks, a lost or returning controller, stalls, warnings), written by
+//! [`EventsLog`]. The file appears with the first event: a run without events has none.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+
+use super::{Event, Recorder, StepRecord};
+use crate::out_dir::create_file;
+
+/// Name of the event log in a run's output directory.
+pub const EVENTS_FILE: &str = "events.log";
+
+/// Foreign messages written to events.log per run; further ones are only counted.
+pub const FOREIGN_EVENTS_LOGGED: u64 = 100;
+
+/// Writes `events.log`.
+#[derive(Debug)]
+pub struct EventsLog {
+    path: PathBuf,
+    out: Option<BufWriter<File>>,
+    foreign: u64,
+}
+
+impl EventsLog {
+    /// A log that will be created at `path` with the first event.
+    pub fn new(path: PathBuf) -> Self {
+        Self {
+            path,
+            out: None,
+            foreign: 0,
+        }
+    }
+
+    /// The line of `event`, or `None` for a foreign message beyond the first
+    /// [`FOREIGN_EVENTS_LOGGED`] + 1 (the last of those says that further ones are only
+    /// counted).
+    fn line(&mut self, event: &Event<'_>) -> Option<String> {
+        Some(match event {
+            Event::Rejected {
+                step,
+                reason,
+                detail,
+            } => format!(
+                "step {step}: rejected command ({}): {detail}",
+                reason.name()
+            ),
+            Event::Stale { step, answered } => {
+                format!("step {step}: skipped a command for step {answered}")
+            }
+            Event::Missed { step } => format!("step {step}: no command within the budget"),
+            Event::Fallback { step, policy } => {
+                format!("step {step}: fallback torque \"{}\"", policy.name())
+            }
+            Event::ControllerLost { step, detail } => {
+                format!("step {step}: controller lost ({detail})")
+            }
+            Event::ControllerBack { step } => {
+                format!("step {step}: controller connected; its commands apply again")
+            }
+            Event::Foreign { step, detail } => {
+                self.foreign += 1;
+                if self.foreign <= FOREIGN_EVENTS_LOGGED {
+                    format!(
+                        "step {step}: ignored a message not from this run's controller: {detail}"
+                    )
+                } else if self.foreign == FOREIGN_EVENTS_LOGGED + 1 {
+                    format!(
+                        "step {step}: more than {FOREIGN_EVENTS_LOGGED} foreign messages; \
+                         further ones are only counted (summary.json: foreign_messages)"
+                    )
+                } else {
+                    return None;
+                }
+            }
+            Event::CaughtUp {
+                from,
+                to,
+                max_late_s,
+            } => format!(
+                "step {from}: fell behind the wall clock by up to {:.1} ms; {} overdue steps \
+                 ran back to back until step {to} started on time",
+                max_late_s * 1e3,
+                to.saturating_sub(*from)
+            ),
+            Event::Warning(w) => format!("warning: {w}"),
+        })
+    }
+}
+
+impl Recorder for EventsLog {
+    fn record(&mut self, _rec: &StepRecord, _write_row: bool) -> std::io::Result<()> {
+        Ok(())
+    }
+
+    fn event(&mut self, event: &Event<'_>) -> std::io::Result<()> {
+        let Some(text) = self.line(event) else {
+            return Ok(());
+        };
+        let out = match &mut self.out {
+            Some(out) => out,
+            None => self.out.insert(BufWriter::new(create_file(&self.path)?)),
+        };
+        writeln!(out, "{text}")
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match &mut self.out {
+            Some(out) => out.flush(),
+            None => Ok(()),
+        }
+    }
+}

@@ -1,0 +1,389 @@
+//! `summary.json`: the figures of a whole run (errors, torques, limits, rejected and stale
+//! commands, fallbacks, real-time counts), accumulated by [`SummaryRecorder`] step by step and
+//! event by event.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+use cosim_common::model::RobotModel;
+use serde::{Deserialize, Serialize};
+
+use super::timing::{QuantileStats, TimingHistograms};
+use super::{Event, Recorder, StepRecord, Timing};
+use crate::out_dir::create_file;
+
+/// Name of the summary in a run's output directory.
+pub const SUMMARY_FILE: &str = "summary.json";
+
+/// Per-run figures written to `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// Run id.
+    pub run: String,
+    /// Label of the run (scenario or controller name).
+    pub label: String,
+    /// `"ok"` or `"failed"`.
+    pub status: String,
+    /// The error of a failed run.
+    pub error: Option<String>,
+    /// Control steps recorded.
+    pub steps: u64,
+    /// Control period, s.
+    pub dt: f64,
+    /// Model hash (hex).
+    pub model_hash: String,
+    /// Per joint: peak |τ| applied, N·m.
+    pub peak_abs_tau: Vec<f64>,
+    /// Per joint: peak |τ| of the nominal law, N·m.
+    pub peak_abs_tau_raw: Vec<f64>,
+    /// Per joint: fraction of steps at the torque limit.
+    pub saturated_fraction: Vec<f64>,
+    /// Task space: "planar", "position" or "pose".
+    #[serde(default)]
+    pub task_space: String,
+    /// Task position error |p_d − p| (the tip position part), m.
+    pub position_error: ErrorStats,
+    /// Task velocity error |ṗ_d − ṗ| (linear part), m/s.
+    pub velocity_error: ErrorStats,
+    /// Pose tasks: orientation error, the angle of R_d Rᵀ, rad.
+    #[serde(default)]
+    pub orientation_error: Option<ErrorStats>,
+    /// Pose tasks: angular velocity error |ω_d − ω|, rad/s.
+    #[serde(default)]
+    pub angular_velocity_error: Option<ErrorStats>,
+    /// Steps at which the controller reported that its reconstruction could not hold the
+    /// task (n − s < m or an inconsistent constraint; least-squares fallback).
+    #[serde(default)]
+    pub task_not_held_steps: u64,
+    /// Per joint: steps whose state was outside the joint's position limit (reported, not
+    /// enforced: the plant simulates no end stops).
+    #[serde(default)]
+    pub position_limit_steps: Vec<u64>,
+    /// Per joint: steps whose speed exceeded the joint's velocity limit.
+    #[serde(default)]
+    pub velocity_limit_steps: Vec<u64>,
+    /// Null velocity error |q̇_null,d − q̇_null|, rad/s.
+    pub null_velocity_error: ErrorStats,
+    /// Rejected commands by reason (see docs/robustness.md).
+    pub rejected: BTreeMap<String, u64>,
+    /// Commands for an earlier step that were skipped.
+    pub stale_commands: u64,
+    /// Messages that were not from the run's controller (wrong run or controller token) and
+    /// were ignored (see docs/protocol.md, "Run token").
+    #[serde(default)]
+    pub foreign_messages: u64,
+    /// Steps integrated with a fallback torque instead of a valid command.
+    pub fallback_steps: u64,
+    /// Real-time figures (`--mode realtime` only).
+    pub realtime: Option<RealtimeSummary>,
+    /// Resident memory of the plant process at the first and the last step, KiB (Linux).
+    pub rss_kib: [u64; 2],
+    /// Wall-clock duration of the run, s (not deterministic; not in the log).
+    pub wall_time_s: f64,
+}
+
+/// Resident set size of this process, KiB (0 where /proc is not available).
+pub fn rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
+        })
+        .unwrap_or(0)
+}
+
+/// RMS and maximum of an error norm over the run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct ErrorStats {
+    /// Root mean square.
+    pub rms: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+#[derive(Debug, Clone, Default)]
+struct ErrAcc {
+    n: u64,
+    sum_sq: f64,
+    max: f64,
+}
+
+impl ErrAcc {
+    /// Adds a sample; NaN (a step without a valid command has no desired motion) is skipped.
+    fn add(&mut self, e: f64) {
+        if e.is_nan() {
+            return;
+        }
+        self.n += 1;
+        self.sum_sq += e * e;
+        self.max = self.max.max(e);
+    }
+    fn stats(&self) -> ErrorStats {
+        ErrorStats {
+            rms: if self.n == 0 {
+                0.0
+            } else {
+                (self.sum_sq / self.n as f64).sqrt()
+            },
+            max: self.max,
+        }
+    }
+}
+
+/// The angle of R_d Rᵀ for two rotation vectors (NaN when the desired one is NaN).
+fn orientation_angle(rv: &[f64], rv_d: &[f64]) -> f64 {
+    let rot = |v: &[f64]| {
+        let v = nalgebra::Vector3::new(v[0], v[1], v[2]);
+        let angle = v.norm();
+        if angle == 0.0 {
+            nalgebra::Matrix3::identity()
+        } else {
+            cosim_common::dynamics::axis_rotation(&(v / angle), angle)
+        }
+    };
+    if rv_d.iter().any(|x| x.is_nan()) {
+        return f64::NAN;
+    }
+    cosim_common::dynamics::rotation_log(&(rot(rv_d) * rot(rv).transpose())).norm()
+}
+
+fn norm(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Real-time figures of a run, in `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct RealtimeSummary {
+    /// Controller latency (state published → command received), s.
+    pub latency: QuantileStats,
+    /// Lateness of each step's start against its absolute deadline, s.
+    pub lateness: QuantileStats,
+    /// Work per step, s.
+    pub busy: QuantileStats,
+    /// Steps without a command in time.
+    pub missed_steps: u64,
+    /// Commands that arrived after their step's budget.
+    pub late_commands: u64,
+    /// Steps at which the controller was declared lost.
+    pub controller_lost_at: Vec<u64>,
+    /// Steps at which a controller (re)connected after being lost.
+    pub controller_back_at: Vec<u64>,
+    /// Stretches `[from, to)` of steps that started late (from `realtime::STALL_AFTER` on) and
+    /// ran back to back to catch up with the wall clock.
+    #[serde(default)]
+    pub stalls: Vec<[u64; 2]>,
+}
+
+/// Writes `summary` to `path` (a new file) as pretty-printed JSON with a final line end.
+pub fn write_summary(path: &Path, summary: &Summary) -> std::io::Result<()> {
+    let json = serde_json::to_string_pretty(summary).map_err(std::io::Error::other)?;
+    create_file(path)?.write_all((json + "\n").as_bytes())
+}
+
+/// Counts of the real-time part of the summary.
+#[derive(Debug, Default)]
+struct RealtimeCounts {
+    missed: u64,
+    lost_at: Vec<u64>,
+    back_at: Vec<u64>,
+    stalls: Vec<[u64; 2]>,
+}
+
+/// Accumulates the figures of [`Summary`] from every step and event. The real-time section
+/// exists once a step was timed or a real-time event (missed step, lost or returning
+/// controller, stall) happened; its quantiles come from the [`TimingHistograms`] given to
+/// [`SummaryRecorder::summary`].
+#[derive(Debug)]
+pub struct SummaryRecorder {
+    run: String,
+    label: String,
+    model: RobotModel,
+    dt: f64,
+    steps: u64,
+    peak: Vec<f64>,
+    peak_raw: Vec<f64>,
+    sat_count: Vec<u64>,
+    pos: ErrAcc,
+    vel: ErrAcc,
+    rot: ErrAcc,
+    ang: ErrAcc,
+    null: ErrAcc,
+    pos_limit: Vec<u64>,
+    vel_limit: Vec<u64>,
+    not_held: u64,
+    rejected: BTreeMap<String, u64>,
+    stale: u64,
+    foreign: u64,
+    fallback: u64,
+    realtime: Option<RealtimeCounts>,
+    rss_start: u64,
+}
+
+impl SummaryRecorder {
+    /// Nothing recorded yet, for run `run` (shown as `label`) of `model` with period `dt` s.
+    pub fn new(run: &str, label: &str, model: &RobotModel, dt: f64) -> Self {
+        let n = model.dof();
+        Self {
+            run: run.into(),
+            label: label.into(),
+            model: model.clone(),
+            dt,
+            steps: 0,
+            peak: vec![0.0; n],
+            peak_raw: vec![0.0; n],
+            sat_count: vec![0; n],
+            pos: ErrAcc::default(),
+            vel: ErrAcc::default(),
+            rot: ErrAcc::default(),
+            ang: ErrAcc::default(),
+            null: ErrAcc::default(),
+            pos_limit: vec![0; n],
+            vel_limit: vec![0; n],
+            not_held: 0,
+            rejected: BTreeMap::new(),
+            stale: 0,
+            foreign: 0,
+            fallback: 0,
+            realtime: None,
+            rss_start: 0,
+        }
+    }
+
+    /// The summary so far, with `error` for a failed run, the run's wall-clock time and the
+    /// timing histograms of a real-time run. Reads the resident memory now for its second
+    /// entry.
+    pub fn summary(
+        &self,
+        error: Option<String>,
+        wall_time_s: f64,
+        timing: Option<&TimingHistograms>,
+    ) -> Summary {
+        let m = self.model.task_dim();
+        let stats = |pick: fn(&TimingHistograms) -> &super::Histogram| {
+            timing.map(|t| pick(t).stats()).unwrap_or_default()
+        };
+        let realtime = self.realtime.as_ref().map(|a| RealtimeSummary {
+            latency: stats(|t| &t.latency),
+            lateness: stats(|t| &t.lateness),
+            busy: stats(|t| &t.busy),
+            missed_steps: a.missed,
+            // In real time a command for an earlier step is one that came too late.
+            late_commands: self.stale,
+            controller_lost_at: a.lost_at.clone(),
+            controller_back_at: a.back_at.clone(),
+            stalls: a.stalls.clone(),
+        });
+        Summary {
+            run: self.run.clone(),
+            label: self.label.clone(),
+            status: if error.is_none() { "ok" } else { "failed" }.into(),
+            error,
+            steps: self.steps,
+            dt: self.dt,
+            model_hash: format!("{:#018x}", self.model.hash()),
+            peak_abs_tau: self.peak.clone(),
+            peak_abs_tau_raw: self.peak_raw.clone(),
+            saturated_fraction: self
+                .sat_count
+                .iter()
+                .map(|&c| {
+                    if self.steps == 0 {
+                        0.0
+                    } else {
+                        c as f64 / self.steps as f64
+                    }
+                })
+                .collect(),
+            task_space: self.model.task_space().name().into(),
+            position_error: self.pos.stats(),
+            velocity_error: self.vel.stats(),
+            orientation_error: (m == 6).then(|| self.rot.stats()),
+            angular_velocity_error: (m == 6).then(|| self.ang.stats()),
+            task_not_held_steps: self.not_held,
+            position_limit_steps: self.pos_limit.clone(),
+            velocity_limit_steps: self.vel_limit.clone(),
+            null_velocity_error: self.null.stats(),
+            rejected: self.rejected.clone(),
+            stale_commands: self.stale,
+            foreign_messages: self.foreign,
+            fallback_steps: self.fallback,
+            realtime,
+            rss_kib: [self.rss_start, rss_kib()],
+            wall_time_s,
+        }
+    }
+
+    fn realtime(&mut self) -> &mut RealtimeCounts {
+        self.realtime.get_or_insert_with(Default::default)
+    }
+}
+
+impl Recorder for SummaryRecorder {
+    fn record(&mut self, rec: &StepRecord, _write_row: bool) -> std::io::Result<()> {
+        let (n, m, r) = (rec.n, rec.m, rec.r);
+        if self.steps == 0 {
+            self.rss_start = rss_kib();
+        }
+        self.steps += 1;
+        for i in 0..n {
+            self.peak[i] = self.peak[i].max(rec.tau[i].abs());
+            if rec.tau_raw[i].is_finite() {
+                self.peak_raw[i] = self.peak_raw[i].max(rec.tau_raw[i].abs());
+            }
+            if rec.saturated & (1 << i) != 0 {
+                self.sat_count[i] += 1;
+            }
+        }
+        if rec.task_not_held {
+            self.not_held += 1;
+        }
+        let lin = m.min(3);
+        self.pos.add(norm(&rec.p[..lin], &rec.p_d[..lin]));
+        self.vel.add(norm(&rec.v[..lin], &rec.v_d[..lin]));
+        if m == 6 {
+            self.rot
+                .add(orientation_angle(&rec.p[3..6], &rec.p_d[3..6]));
+            self.ang.add(norm(&rec.v[3..6], &rec.v_d[3..6]));
+        }
+        let (pos_out, vel_out) = self.model.state_limit_violations(&rec.q[..n], &rec.qd[..n]);
+        for i in 0..n {
+            if pos_out & (1 << i) != 0 {
+                self.pos_limit[i] += 1;
+            }
+            if vel_out & (1 << i) != 0 {
+                self.vel_limit[i] += 1;
+            }
+        }
+        self.null.add(norm(&rec.vnull[..r], &rec.vnull_d[..r]));
+        Ok(())
+    }
+
+    fn event(&mut self, event: &Event<'_>) -> std::io::Result<()> {
+        match event {
+            Event::Rejected { reason, .. } => {
+                *self.rejected.entry(reason.name().into()).or_default() += 1;
+            }
+            Event::Stale { .. } => self.stale += 1,
+            Event::Missed { .. } => self.realtime().missed += 1,
+            Event::Fallback { .. } => self.fallback += 1,
+            Event::ControllerLost { step, .. } => self.realtime().lost_at.push(*step),
+            Event::ControllerBack { step } => self.realtime().back_at.push(*step),
+            Event::Foreign { .. } => self.foreign += 1,
+            Event::CaughtUp { from, to, .. } => self.realtime().stalls.push([*from, *to]),
+            Event::Warning(_) => {}
+        }
+        Ok(())
+    }
+
+    fn timing(&mut self, _timing: &Timing) -> std::io::Result<()> {
+        self.realtime();
+        Ok(())
+    }
+}
