@@ -5,7 +5,7 @@
 //! them (`--force`); then the earlier files are removed, not overwritten, so a symlink planted
 //! at an output path is removed rather than followed. Two live runs on one directory are
 //! refused through an advisory lock on [`LOCK_FILE`] (`flock`, released by the kernel when the
-//! process ends, however it ends).
+//! process ends, however it ends; taken with `nix`).
 
 use std::fs::{File, OpenOptions};
 use std::io;

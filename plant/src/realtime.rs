@@ -8,7 +8,15 @@
 //! as lost and the plant applies `realtime.on_lost` (damping by default) until a controller
 //! answers its `Hello` again — a controller restarted under the same run id resumes from the
 //! current state. Every step is logged with its timing.
+//!
+//! In its steady state (a step whose command arrives in time, no event) the loop allocates
+//! nothing, recorders included: text is only formatted for events and errors.
+//!
+//! The optional OS knobs ([`apply_os_knobs`]) are why the plant library depends on `nix`
+//! (CPU affinity, `mlockall`) and `thread-priority` (SCHED_FIFO): they act on the thread that
+//! runs the loop, so the loop applies them itself.
 
+use std::borrow::Cow;
 use std::time::{Duration, Instant};
 
 use cosim_common::config::{MissPolicy, RealtimeConfig, RtWait};
@@ -173,14 +181,16 @@ pub fn run_realtime(
             let until = deadline + budget;
             let state = s.plant.observe(&s.hello);
             let mut latency = f64::NAN;
-            let mut reason = String::from("no command in time");
+            // Why the step has no valid command; text is only built when something failed,
+            // so a step that gets its command allocates nothing.
+            let mut reason: Cow<'static, str> = Cow::Borrowed("no command in time");
             let mut peer_gone = false;
             let mut applied = false;
             let mut restart_basis = false;
             if lost_at.is_none() {
                 let sent = Instant::now();
                 if let Err(e) = link.send_state(&state) {
-                    reason = e.to_string();
+                    reason = e.to_string().into();
                     peer_gone = true;
                 }
                 if !peer_gone {
@@ -190,12 +200,13 @@ pub fn run_realtime(
                             s.apply(&state, &cmd, rec)?;
                             applied = true;
                         }
-                        Received::Rejected(detail) => reason = detail,
+                        Received::Rejected(detail) => reason = detail.into(),
                         Received::Aborted(step, why) => {
                             reason = format!(
                                 "the controller aborted at step {step}{}",
                                 why.map(|r| format!(": {r}")).unwrap_or_default()
-                            );
+                            )
+                            .into();
                             misses = rt.lost_after;
                         }
                         Received::Link(TransportError::Timeout { .. }) => {
@@ -205,7 +216,7 @@ pub fn run_realtime(
                             return Err(PlantError::Interrupted { step: k });
                         }
                         Received::Link(e) => {
-                            reason = e.to_string();
+                            reason = e.to_string().into();
                             peer_gone = true;
                         }
                     }
@@ -267,7 +278,7 @@ pub fn run_realtime(
                 if lost_at.is_none() && (peer_gone || misses >= rt.lost_after) {
                     lost_at = Some(k);
                     let detail = if peer_gone {
-                        reason.clone()
+                        reason.to_string()
                     } else {
                         format!("{misses} consecutive steps without a valid command")
                     };
