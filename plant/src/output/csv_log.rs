@@ -202,3 +202,170 @@ pub fn read_log(path: &Path) -> Result<LogTable, String> {
         rows,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::output::test_support::temp_dir;
+
+    #[test]
+    fn the_header_names_every_column_in_row_order() {
+        assert_eq!(
+            csv_header(2, 2, 1),
+            "step,t,q1,q2,qd1,qd2,tau_raw1,tau_raw2,tau_cmd1,tau_cmd2,tau1,tau2,\
+             p1,p2,p_d1,p_d2,v1,v2,v_d1,v_d2,vnull1,vnull_d1,saturated,task_not_held,\
+             task_residual"
+        );
+        assert_eq!(
+            csv_header(1, 1, 0),
+            "step,t,q1,qd1,tau_raw1,tau_cmd1,tau1,p1,p_d1,v1,v_d1,saturated,task_not_held,\
+             task_residual"
+        );
+    }
+
+    /// Values whose text is easy to get wrong: more digits than `{:.15}` keeps, the extremes
+    /// of the range, subnormals, negative zero and the non-finite ones.
+    const AWKWARD: [f64; 12] = [
+        0.1 + 0.2,
+        -1.0 / 3.0,
+        std::f64::consts::PI,
+        1e-300,
+        f64::MIN_POSITIVE,
+        5e-324,
+        f64::MAX,
+        -0.0,
+        1.0 / 7.0,
+        f64::NAN,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    ];
+
+    /// A record of 2 joints, 2 task and 1 null coordinates whose every value is one of
+    /// [`AWKWARD`], shifted by `k`.
+    fn awkward(k: usize) -> StepRecord {
+        let mut next = k;
+        let mut take = || {
+            next += 1;
+            AWKWARD[next % AWKWARD.len()]
+        };
+        let mut r = StepRecord::new(2, 2, 1);
+        r.step = k as u64;
+        r.t = take();
+        for arr in [
+            &mut r.q,
+            &mut r.qd,
+            &mut r.tau_raw,
+            &mut r.tau_cmd,
+            &mut r.tau,
+        ] {
+            arr[..2].iter_mut().for_each(|x| *x = take());
+        }
+        for arr in [&mut r.p, &mut r.p_d, &mut r.v, &mut r.v_d] {
+            arr[..2].iter_mut().for_each(|x| *x = take());
+        }
+        r.vnull[0] = take();
+        r.vnull_d[0] = take();
+        r.saturated = 0b10;
+        r.task_not_held = k % 2 == 1;
+        r.task_residual = take();
+        r
+    }
+
+    /// The cells of `r` in column order, gathered field by field.
+    fn cells(r: &StepRecord) -> Vec<f64> {
+        let mut v = vec![r.step as f64, r.t];
+        for arr in [&r.q, &r.qd, &r.tau_raw, &r.tau_cmd, &r.tau] {
+            v.extend_from_slice(&arr[..2]);
+        }
+        for arr in [&r.p, &r.p_d, &r.v, &r.v_d] {
+            v.extend_from_slice(&arr[..2]);
+        }
+        v.extend([r.vnull[0], r.vnull_d[0], f64::from(r.saturated)]);
+        v.extend([f64::from(u8::from(r.task_not_held)), r.task_residual]);
+        v
+    }
+
+    /// Every value written reads back to the same bits (NaN as NaN), and only the rows asked
+    /// for are written.
+    #[test]
+    fn a_logged_row_reads_back_to_the_same_bits() {
+        let dir = temp_dir("csv-round-trip");
+        let path = dir.join(LOG_FILE);
+        let mut log = CsvLog::create(&path, 2, 2, 1).unwrap();
+        let records: Vec<StepRecord> = (0..AWKWARD.len()).map(awkward).collect();
+        for (k, r) in records.iter().enumerate() {
+            log.record(r, k != 3).unwrap();
+        }
+        log.flush().unwrap();
+        let table = read_log(&path).unwrap();
+        assert_eq!(table.columns.join(","), csv_header(2, 2, 1));
+        let written: Vec<&StepRecord> = records.iter().filter(|r| r.step != 3).collect();
+        assert_eq!(table.rows.len(), written.len());
+        for (row, r) in table.rows.iter().zip(written) {
+            let want = cells(r);
+            assert_eq!(row.len(), want.len(), "step {}", r.step);
+            for (c, (got, want)) in row.iter().zip(&want).enumerate() {
+                let same = got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan());
+                assert!(
+                    same,
+                    "step {}, column {}: wrote {want:?}, read {got:?}",
+                    r.step, table.columns[c]
+                );
+            }
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// The figure's series take every `stride`-th row, the stride being the smallest that
+    /// keeps at most `max_points`; a short row reads NaN; a missing column is named.
+    #[test]
+    fn figure_series_are_decimated_uniformly_and_a_missing_column_is_named() {
+        let columns = csv_header(1, 1, 1).split(',').map(str::to_owned).collect();
+        let mut rows: Vec<Vec<f64>> = (0..10)
+            .map(|k| {
+                let mut row = vec![k as f64; 15];
+                row[1] = k as f64 * 0.5;
+                row
+            })
+            .collect();
+        rows[8].truncate(3);
+        let table = LogTable { columns, rows };
+        let s = table.figure_series(3).unwrap();
+        // ceil(10 / 3) = 4: rows 0, 4 and 8.
+        assert_eq!(s.t, [0.0, 2.0, 4.0]);
+        assert_eq!(s.tau.len(), 1);
+        assert_eq!(s.tau[0][..2], [0.0, 4.0]);
+        assert!(s.tau[0][2].is_nan(), "row 8 has no tau1 cell");
+        assert_eq!(
+            (s.v.len(), s.v_d.len(), s.vnull.len(), s.vnull_d.len()),
+            (1, 1, 1, 1)
+        );
+        assert_eq!(table.figure_series(100).unwrap().t.len(), 10);
+
+        let mut no_vd = table.clone();
+        let i = no_vd.column("v_d1").unwrap();
+        no_vd.columns[i] = "other".into();
+        assert_eq!(no_vd.figure_series(3).unwrap_err(), "no column v_d1");
+    }
+
+    #[test]
+    fn reading_a_missing_or_empty_log_is_an_error_that_names_the_file() {
+        let dir = temp_dir("csv-bad");
+        let missing = dir.join("missing.csv");
+        let e = read_log(&missing).unwrap_err();
+        assert!(e.contains("missing.csv"), "{e}");
+        let empty = dir.join("empty.csv");
+        std::fs::write(&empty, "").unwrap();
+        let e = read_log(&empty).unwrap_err();
+        assert!(e.contains("empty.csv") && e.contains("empty log"), "{e}");
+        let garbage = dir.join("garbage.csv");
+        std::fs::write(&garbage, "step,t\n1,x\n").unwrap();
+        let t = read_log(&garbage).unwrap();
+        assert_eq!(t.rows[0][0], 1.0);
+        assert!(
+            t.rows[0][1].is_nan(),
+            "a cell that is no number reads as NaN"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -112,3 +112,93 @@ impl Recorder for EventsLog {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::output::test_support::temp_dir;
+    use crate::Rejection;
+    use cosim_common::config::MissPolicy;
+
+    #[test]
+    fn a_run_without_events_leaves_no_event_log() {
+        let dir = temp_dir("no-events");
+        let mut log = EventsLog::new(dir.join(EVENTS_FILE));
+        log.flush().unwrap();
+        drop(log);
+        assert!(!dir.join(EVENTS_FILE).exists());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn every_event_is_one_line_and_foreign_messages_beyond_the_cap_are_only_counted() {
+        let dir = temp_dir("events");
+        let path = dir.join(EVENTS_FILE);
+        let mut log = EventsLog::new(path.clone());
+        let events = [
+            Event::Rejected {
+                step: 4,
+                reason: Rejection::WrongDof,
+                detail: "dof 4 (model has 3)",
+            },
+            Event::Stale {
+                step: 5,
+                answered: 3,
+            },
+            Event::Missed { step: 6 },
+            Event::Fallback {
+                step: 6,
+                policy: MissPolicy::Damp,
+            },
+            Event::ControllerLost {
+                step: 7,
+                detail: "20 consecutive steps without a valid command",
+            },
+            Event::ControllerBack { step: 9 },
+            Event::CaughtUp {
+                from: 10,
+                to: 13,
+                max_late_s: 0.0123,
+            },
+            Event::Warning("cannot lock the plant's memory"),
+        ];
+        for e in &events {
+            log.event(e).unwrap();
+        }
+        for _ in 0..FOREIGN_EVENTS_LOGGED + 5 {
+            log.event(&Event::Foreign {
+                step: 11,
+                detail: "kind 2",
+            })
+            .unwrap();
+        }
+        log.flush().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(
+            lines[..8],
+            [
+                "step 4: rejected command (wrong_dof): dof 4 (model has 3)",
+                "step 5: skipped a command for step 3",
+                "step 6: no command within the budget",
+                "step 6: fallback torque \"damp\"",
+                "step 7: controller lost (20 consecutive steps without a valid command)",
+                "step 9: controller connected; its commands apply again",
+                "step 10: fell behind the wall clock by up to 12.3 ms; 3 overdue steps ran back \
+                 to back until step 13 started on time",
+                "warning: cannot lock the plant's memory",
+            ]
+        );
+        let foreign = &lines[8..];
+        assert_eq!(foreign.len() as u64, FOREIGN_EVENTS_LOGGED + 1);
+        assert!(foreign[..foreign.len() - 1]
+            .iter()
+            .all(|l| *l == "step 11: ignored a message not from this run's controller: kind 2"));
+        assert_eq!(
+            foreign[foreign.len() - 1],
+            "step 11: more than 100 foreign messages; further ones are only counted \
+             (summary.json: foreign_messages)"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

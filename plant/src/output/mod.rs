@@ -327,3 +327,194 @@ impl Recorder for RunOutputs {
         files.and(timing)
     }
 }
+
+/// Helpers of the recorder tests: fresh directories and records with chosen values.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use std::path::PathBuf;
+
+    use super::StepRecord;
+
+    /// A fresh, empty directory under the system temp dir, unique to this process and `name`.
+    pub fn temp_dir(name: &str) -> PathBuf {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let dir = std::env::temp_dir().join(format!(
+            "cosim-output-{}-{nanos}-{name}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&dir).expect("create temp dir");
+        dir
+    }
+
+    /// A record of step `k` of the paper's 3R arm (n = 3, m = 2, r = 1) with task position
+    /// error `dp` (p − p_d), applied torque `tau` and the at-limit mask `saturated`.
+    pub fn record(k: u64, dp: [f64; 2], tau: [f64; 3], saturated: u32) -> StepRecord {
+        let mut r = StepRecord::new(3, 2, 1);
+        r.step = k;
+        r.t = k as f64 * 1e-3;
+        r.p[..2].copy_from_slice(&[0.5 + dp[0], 0.25 + dp[1]]);
+        r.p_d[..2].copy_from_slice(&[0.5, 0.25]);
+        r.tau[..3].copy_from_slice(&tau);
+        r.tau_raw[..3].copy_from_slice(&tau);
+        r.tau_cmd[..3].copy_from_slice(&tau);
+        r.saturated = saturated;
+        r
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::{record, temp_dir};
+    use super::*;
+    use crate::Rejection;
+
+    /// A run that fails still leaves every file it wrote flushed, and a summary that says it
+    /// failed and why.
+    #[test]
+    fn a_failing_run_still_leaves_flushed_files_and_a_failed_summary() {
+        let dir = temp_dir("failing");
+        let model = RobotModel::paper_3r();
+        let mut out = RunOutputs::create(&dir, "r1", "label", &model, 1e-3).unwrap();
+        for k in 0..3 {
+            out.record(&record(k, [0.0, 0.0], [1.0, 2.0, 3.0], 0), true)
+                .unwrap();
+        }
+        out.event(&Event::Warning("something odd")).unwrap();
+        out.timing(&Timing {
+            step: 2,
+            lateness: 0.0,
+            latency: 1e-4,
+            busy: 2e-4,
+        })
+        .unwrap();
+        let report = out.finish(Some("run r1: it broke".into()), 0.5).unwrap();
+
+        let log = std::fs::read_to_string(dir.join(LOG_FILE)).unwrap();
+        assert_eq!(log.lines().count(), 1 + 3, "header and three rows:\n{log}");
+        let events = std::fs::read_to_string(dir.join(EVENTS_FILE)).unwrap();
+        assert_eq!(events, "warning: something odd\n");
+        let timing = std::fs::read_to_string(dir.join(TIMING_FILE)).unwrap();
+        assert_eq!(timing.lines().count(), 2, "{timing}");
+        let written: Summary =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(SUMMARY_FILE)).unwrap())
+                .unwrap();
+        assert_eq!(written, report.summary);
+        assert_eq!(written.status, "failed");
+        assert_eq!(written.error.as_deref(), Some("run r1: it broke"));
+        assert_eq!(written.steps, 3);
+        assert_eq!(written.realtime.map(|r| r.latency.count), Some(1));
+        assert_eq!(report.timing.map(|t| t.busy.count()), Some(1));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// Outputs dropped without `finish` (a panic, an early return) still hold every row.
+    #[test]
+    fn outputs_dropped_without_finishing_keep_their_rows() {
+        let dir = temp_dir("dropped");
+        let model = RobotModel::paper_3r();
+        let mut out = RunOutputs::create(&dir, "r2", "r2", &model, 1e-3).unwrap();
+        for k in 0..5 {
+            out.record(&record(k, [0.0, 0.0], [0.0; 3], 0), k % 2 == 0)
+                .unwrap();
+        }
+        drop(out);
+        let log = std::fs::read_to_string(dir.join(LOG_FILE)).unwrap();
+        let steps: Vec<&str> = log.lines().skip(1).map(|l| &l[..1]).collect();
+        assert_eq!(steps, ["0", "2", "4"], "only the rows asked for:\n{log}");
+        assert!(
+            !dir.join(SUMMARY_FILE).exists(),
+            "no summary without finish"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// Keeps what it is given and can be told to fail its flush.
+    struct Probe {
+        steps: Vec<u64>,
+        events: usize,
+        flushed: bool,
+        fail_flush: bool,
+    }
+
+    impl Recorder for std::sync::Arc<std::sync::Mutex<Probe>> {
+        fn record(&mut self, rec: &StepRecord, _write_row: bool) -> std::io::Result<()> {
+            self.lock().unwrap().steps.push(rec.step);
+            Ok(())
+        }
+        fn event(&mut self, _event: &Event<'_>) -> std::io::Result<()> {
+            self.lock().unwrap().events += 1;
+            Ok(())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            let mut p = self.lock().unwrap();
+            p.flushed = true;
+            if p.fail_flush {
+                Err(std::io::Error::other("disk full"))
+            } else {
+                Ok(())
+            }
+        }
+    }
+
+    /// A tee gives every step and event to each recorder, and flushes all of them even when
+    /// the first fails, returning that failure.
+    #[test]
+    fn a_tee_feeds_every_recorder_and_flushes_all_even_after_a_failure() {
+        let probe = |fail_flush| {
+            std::sync::Arc::new(std::sync::Mutex::new(Probe {
+                steps: Vec::new(),
+                events: 0,
+                flushed: false,
+                fail_flush,
+            }))
+        };
+        let (a, b) = (probe(true), probe(false));
+        let mut tee = Tee::new().with(a.clone()).with(b.clone());
+        assert_eq!(tee.len(), 2);
+        for k in [4, 5] {
+            tee.record(&record(k, [0.0, 0.0], [0.0; 3], 0), true)
+                .unwrap();
+        }
+        tee.event(&Event::Missed { step: 5 }).unwrap();
+        let err = tee.flush().unwrap_err();
+        assert_eq!(err.to_string(), "disk full");
+        for p in [&a, &b] {
+            let p = p.lock().unwrap();
+            assert_eq!(p.steps, [4, 5]);
+            assert_eq!(p.events, 1);
+            assert!(p.flushed);
+        }
+        assert!(Tee::new().is_empty());
+    }
+
+    /// The events of a run reach the summary's counts through `RunOutputs` as well as
+    /// `events.log`.
+    #[test]
+    fn events_are_counted_in_the_summary_and_written_to_the_log() {
+        let dir = temp_dir("events-both");
+        let model = RobotModel::paper_3r();
+        let mut out = RunOutputs::create(&dir, "r3", "r3", &model, 1e-3).unwrap();
+        out.event(&Event::Rejected {
+            step: 1,
+            reason: Rejection::WrongDof,
+            detail: "dof 4 (model has 3)",
+        })
+        .unwrap();
+        out.event(&Event::Stale {
+            step: 2,
+            answered: 1,
+        })
+        .unwrap();
+        let report = out.finish(None, 0.0).unwrap();
+        assert_eq!(report.summary.rejected.get("wrong_dof"), Some(&1));
+        assert_eq!(report.summary.stale_commands, 1);
+        assert_eq!(report.summary.status, "ok");
+        assert!(report.timing.is_none() && report.summary.realtime.is_none());
+        let events = std::fs::read_to_string(dir.join(EVENTS_FILE)).unwrap();
+        assert_eq!(events.lines().count(), 2, "{events}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -387,3 +387,158 @@ impl Recorder for SummaryRecorder {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::output::test_support::{record, temp_dir};
+    use crate::output::Histogram;
+    use crate::Rejection;
+    use cosim_common::config::MissPolicy;
+
+    /// Four steps of the paper's 3R arm with position errors of length 5, 0 and 1 and one
+    /// step without a desired motion (NaN, as on a fallback step), joint 1 at its limit twice.
+    fn recorded() -> SummaryRecorder {
+        let model = RobotModel::paper_3r();
+        let mut s = SummaryRecorder::new("run-7", "a label", &model, 1e-3);
+        let mut fallback = record(3, [0.0, 0.0], [-7.0, 0.5, 0.0], 0);
+        fallback.p_d[..2].fill(f64::NAN);
+        fallback.tau_raw[..3].fill(f64::NAN);
+        for r in [
+            record(0, [3.0, 4.0], [200.0, -1.0, 2.0], 0b001),
+            record(1, [0.0, 0.0], [-200.0, 3.0, -2.5], 0b001),
+            record(2, [1.0, 0.0], [10.0, 0.0, 0.0], 0),
+            fallback,
+        ] {
+            s.record(&r, true).unwrap();
+        }
+        s
+    }
+
+    #[test]
+    fn summary_figures_match_values_computed_by_hand() {
+        let s = recorded().summary(None, 2.5, None);
+        assert_eq!((s.run.as_str(), s.label.as_str()), ("run-7", "a label"));
+        assert_eq!((s.status.as_str(), s.error.clone()), ("ok", None));
+        assert_eq!(s.steps, 4);
+        assert_eq!(s.dt, 1e-3);
+        assert_eq!(s.task_space, "planar");
+        assert_eq!(s.peak_abs_tau, [200.0, 3.0, 2.5]);
+        // The fallback step's NaN nominal torque is skipped.
+        assert_eq!(s.peak_abs_tau_raw, [200.0, 3.0, 2.5]);
+        assert_eq!(s.saturated_fraction, [0.5, 0.0, 0.0]);
+        // Errors 5, 0, 1; the NaN step has no desired motion and is skipped.
+        assert_eq!(s.position_error.max, 5.0);
+        assert!((s.position_error.rms - (26.0f64 / 3.0).sqrt()).abs() < 1e-15);
+        assert_eq!(s.velocity_error, ErrorStats { rms: 0.0, max: 0.0 });
+        assert_eq!(
+            s.orientation_error, None,
+            "a planar task has no orientation"
+        );
+        assert_eq!(s.wall_time_s, 2.5);
+        assert_eq!(s.realtime, None, "no step was timed");
+        assert_eq!(
+            s.model_hash,
+            format!("{:#018x}", RobotModel::paper_3r().hash())
+        );
+    }
+
+    #[test]
+    fn events_are_counted_by_kind() {
+        let mut s = recorded();
+        for e in [
+            Event::Rejected {
+                step: 1,
+                reason: Rejection::NonFinite,
+                detail: "",
+            },
+            Event::Rejected {
+                step: 2,
+                reason: Rejection::NonFinite,
+                detail: "",
+            },
+            Event::Rejected {
+                step: 2,
+                reason: Rejection::FutureStep,
+                detail: "",
+            },
+            Event::Stale {
+                step: 3,
+                answered: 2,
+            },
+            Event::Fallback {
+                step: 3,
+                policy: MissPolicy::Hold,
+            },
+            Event::Foreign {
+                step: 3,
+                detail: "",
+            },
+            Event::Warning("not counted"),
+        ] {
+            s.event(&e).unwrap();
+        }
+        let sum = s.summary(Some("it failed".into()), 0.0, None);
+        assert_eq!(sum.status, "failed");
+        assert_eq!(sum.error.as_deref(), Some("it failed"));
+        let rejected: Vec<(&str, u64)> =
+            sum.rejected.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        assert_eq!(rejected, [("future_step", 1), ("non_finite_torque", 2)]);
+        assert_eq!(
+            (sum.stale_commands, sum.fallback_steps, sum.foreign_messages),
+            (1, 1, 1)
+        );
+        assert_eq!(sum.realtime, None, "none of these is a real-time event");
+    }
+
+    /// Real-time events and timed steps open the real-time section; its quantiles are the
+    /// histograms' and late commands are the stale ones.
+    #[test]
+    fn real_time_events_and_histograms_fill_the_real_time_section() {
+        let mut s = recorded();
+        s.event(&Event::Missed { step: 5 }).unwrap();
+        s.event(&Event::Stale {
+            step: 6,
+            answered: 5,
+        })
+        .unwrap();
+        s.event(&Event::ControllerLost {
+            step: 20,
+            detail: "",
+        })
+        .unwrap();
+        s.event(&Event::ControllerBack { step: 31 }).unwrap();
+        s.event(&Event::CaughtUp {
+            from: 40,
+            to: 45,
+            max_late_s: 0.02,
+        })
+        .unwrap();
+        let mut h = TimingHistograms::default();
+        for x in [1e-4, 2e-4, 3e-4] {
+            h.latency.add(x);
+        }
+        let rt = s.summary(None, 0.0, Some(&h)).realtime.unwrap();
+        assert_eq!(rt.latency, h.latency.stats());
+        assert_eq!(rt.latency.count, 3);
+        assert_eq!(rt.lateness, Histogram::default().stats());
+        assert_eq!((rt.missed_steps, rt.late_commands), (1, 1));
+        assert_eq!(rt.controller_lost_at, [20]);
+        assert_eq!(rt.controller_back_at, [31]);
+        assert_eq!(rt.stalls, [[40, 45]]);
+    }
+
+    #[test]
+    fn the_written_summary_reads_back_equal_and_ends_with_a_line_end() {
+        let dir = temp_dir("summary-file");
+        let path = dir.join(SUMMARY_FILE);
+        let s = recorded().summary(None, 1.25, None);
+        write_summary(&path, &s).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.ends_with("}\n"), "{text}");
+        assert_eq!(serde_json::from_str::<Summary>(&text).unwrap(), s);
+        let again = write_summary(&path, &s).unwrap_err();
+        assert!(again.to_string().contains("already exists"), "{again}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

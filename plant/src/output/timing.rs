@@ -217,3 +217,97 @@ impl Recorder for TimingRecorder {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::output::test_support::temp_dir;
+
+    /// The sample 50 ns, 150 ns, …, 99.95 µs (one per 0.1 µs bin, at its centre), 20.055 ms
+    /// (the centre of a 10 µs bin) and 2 s (beyond the last bin), plus a negative value (counts as 0) and a
+    /// NaN (ignored).
+    fn known() -> Histogram {
+        let mut h = Histogram::default();
+        for k in 0..1000 {
+            h.add((k as f64 + 0.5) * 1e-7);
+        }
+        h.add(20.055e-3);
+        h.add(2.0);
+        h.add(-1.0);
+        h.add(f64::NAN);
+        h
+    }
+
+    #[test]
+    fn histogram_quantiles_are_the_upper_edge_of_the_bin_holding_the_rank() {
+        let h = known();
+        assert_eq!(h.count(), 1003);
+        // Sorted: 0, then the 1000 fine samples, then 20.055 ms and 2 s.
+        // Median: rank ceil(0.5 · 1003) = 502 is fine sample 500 (k = 500), bin [50, 50.1) µs.
+        assert_eq!(h.quantile(0.5), 501.0 * 1e-7);
+        // p99: rank 993 is k = 991.
+        assert_eq!(h.quantile(0.99), 992.0 * 1e-7);
+        // p99.9: rank ceil(1001.997) = 1002 is 20.055 ms, in the 10 µs bin [20.05, 20.06) ms.
+        assert_eq!(h.quantile(0.999), 2006.0 * 1e-5);
+        // The maximum is kept exactly, beyond the bins.
+        assert_eq!(h.quantile(1.0), 2.0);
+        assert_eq!(h.quantile(0.0), 1e-7, "the zero sample is in the first bin");
+        let s = h.stats();
+        assert_eq!((s.count, s.median, s.max), (1003, 501.0 * 1e-7, 2.0));
+        assert_eq!(Histogram::default().stats(), QuantileStats::default());
+    }
+
+    #[test]
+    fn histogram_bins_list_the_non_empty_ones_with_their_counts() {
+        let bins = known().bins();
+        // The zero sample shares bin 0 with the first fine sample; 2 s is in no bin.
+        assert_eq!(bins.len(), 1000 + 1);
+        assert_eq!(bins[0], (0.0, 1e-7, 2));
+        assert_eq!(bins[1], (1e-7, 1e-7, 1));
+        assert_eq!(bins[1000], (2005.0 * 1e-5, 1e-5, 1));
+        assert_eq!(bins.iter().map(|b| b.2).sum::<u64>(), 1002);
+    }
+
+    #[test]
+    fn timing_csv_has_one_row_per_timed_step_in_microseconds() {
+        let dir = temp_dir("timing");
+        let path = dir.join(TIMING_FILE);
+        let mut t = TimingRecorder::new(path.clone());
+        t.flush().unwrap();
+        assert!(
+            !path.exists() && t.histograms().is_none(),
+            "nothing timed yet"
+        );
+        let steps = [(0, 2e-6, 3.5e-4, 4e-4), (1, 0.0, f64::NAN, 1.25e-4)];
+        for (step, lateness, latency, busy) in steps {
+            t.timing(&Timing {
+                step,
+                lateness,
+                latency,
+                busy,
+            })
+            .unwrap();
+        }
+        t.flush().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some(TIMING_HEADER));
+        for (line, (step, lateness, latency, busy)) in lines.by_ref().zip(steps) {
+            let cells: Vec<f64> = line.split(',').map(|c| c.parse().unwrap()).collect();
+            assert_eq!(cells[0], step as f64);
+            for (got, s) in cells[1..].iter().zip([lateness, latency, busy]) {
+                let want = s * 1e6;
+                assert!(
+                    (got.is_nan() && want.is_nan()) || (got - want).abs() <= 1e-9 * want.abs(),
+                    "{line}: {got} for {want} µs"
+                );
+            }
+        }
+        assert_eq!(lines.next(), None);
+        let h = t.into_histograms().unwrap();
+        assert_eq!(h.latency.count(), 1, "the NaN latency is no sample");
+        assert_eq!((h.lateness.count(), h.busy.count()), (2, 2));
+        assert_eq!(h.busy.quantile(1.0), 4e-4);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
