@@ -29,9 +29,9 @@ pub enum PlantError {
     /// The link failed: timeout, dead controller, iceoryx2 error.
     #[error("plant at step {step}: {source}")]
     Transport {
-        /// Step being waited for.
+        /// The step whose command was being waited for.
         step: u64,
-        /// What failed.
+        /// The link's error.
         source: TransportError,
     },
     /// The controller runs another robot, period or protocol.
@@ -43,7 +43,7 @@ pub enum PlantError {
         reason.as_deref().map(|r| format!(": {r}")).unwrap_or_default()
     )]
     ControllerAborted {
-        /// Its step.
+        /// The step the controller's `Abort` carried.
         step: u64,
         /// The reason its `Abort` carried, if any.
         reason: Option<String>,
@@ -51,33 +51,33 @@ pub enum PlantError {
     /// A command that cannot be applied.
     #[error("step {step}: rejected command from the controller: {reason}")]
     BadCommand {
-        /// Step.
+        /// The pending step (0 for a configuration the plant cannot be built from).
         step: u64,
-        /// What is wrong.
+        /// What is wrong with it.
         reason: String,
     },
     /// The state became non-finite.
     #[error("step {step}: the state diverged ({reason})")]
     Diverged {
-        /// Step.
+        /// The step whose integration left the bounds.
         step: u64,
-        /// Which value.
+        /// The joint, its position and velocity, and the bounds.
         reason: String,
     },
     /// The dynamics could not be evaluated.
     #[error("step {step}: {source}")]
     Dynamics {
-        /// Step.
+        /// The step being integrated.
         step: u64,
-        /// What failed.
+        /// The dynamics' error.
         source: DynamicsError,
     },
     /// A step had no valid command and the policy is `stop`.
     #[error("step {step}: no valid command ({reason}) and the policy is \"stop\"")]
     Missed {
-        /// Step.
+        /// The step without a valid command.
         step: u64,
-        /// Why.
+        /// Why it had none (rejection detail, timeout, link error).
         reason: String,
     },
     /// The controller was lost in real-time mode and the policy is `stop`, or it was still
@@ -86,21 +86,21 @@ pub enum PlantError {
     ControllerLost {
         /// Step at which it was declared lost.
         step: u64,
-        /// What happened.
+        /// How the loss was noticed.
         detail: String,
     },
     /// SIGINT/SIGTERM asked the plant to stop.
     #[error("interrupted at step {step}")]
     Interrupted {
-        /// Step.
+        /// The step at which the stop request was seen.
         step: u64,
     },
     /// The launcher that started this plant is gone.
     #[error("step {step}: the parent process {parent} is gone; stopping")]
     Orphaned {
-        /// Step.
+        /// The step at which the parent was found gone.
         step: u64,
-        /// Its pid.
+        /// The pid the plant was told to stay with.
         parent: u32,
     },
     /// Writing the outputs failed.
@@ -232,7 +232,7 @@ impl Plant {
             .with_bounds(cfg.plant.max_joint_position, cfg.plant.max_joint_velocity))
     }
 
-    /// The model.
+    /// The robot model being simulated.
     pub fn model(&self) -> &RobotModel {
         &self.model
     }
@@ -242,12 +242,12 @@ impl Plant {
         self.step
     }
 
-    /// Joint positions.
+    /// Joint positions q(t_k), rad.
     pub fn q(&self) -> &DVector<f64> {
         &self.q
     }
 
-    /// Joint velocities.
+    /// Joint velocities q̇(t_k), rad/s.
     pub fn qd(&self) -> &DVector<f64> {
         &self.qd
     }

@@ -13,7 +13,7 @@ use cosim_common::transport::{PlantLink, TransportError};
 use crate::output::{Event, Recorder, StepRecord};
 use crate::{Plant, PlantError};
 
-/// Set by a SIGINT/SIGTERM handler (see `cli`): the plant stops at the next step, or within
+/// Set by a SIGINT/SIGTERM handler (the plant process installs one): the plant stops at the next step, or within
 /// one wait slice of a blocking wait, keeping its outputs.
 pub use cosim_common::transport::STOP;
 

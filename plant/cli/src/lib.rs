@@ -260,3 +260,83 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cosim_plant::output::{Recorder, StepRecord, Timing};
+
+    fn temp_dir(name: &str) -> PathBuf {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let dir = std::env::temp_dir().join(format!(
+            "cosim-plant-cli-{}-{nanos}-{name}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// A finished run's log becomes its figure data (with the model's torque limits), and a
+    /// timed run also gets its latency figure.
+    #[test]
+    fn a_finished_run_gets_its_figures_from_its_own_files() {
+        let dir = temp_dir("figures");
+        let model = RobotModel::paper_3r();
+        let mut out = RunOutputs::create(&dir, "r", "r", &model, 1e-3).unwrap();
+        for k in 0..50u64 {
+            let mut rec = StepRecord::new(3, 2, 1);
+            rec.step = k;
+            rec.t = k as f64 * 1e-3;
+            rec.tau[0] = k as f64;
+            rec.v[1] = 0.5;
+            out.record(&rec, true).unwrap();
+            out.timing(&Timing {
+                step: k,
+                lateness: 1e-6,
+                latency: 1e-4,
+                busy: 2e-4,
+            })
+            .unwrap();
+        }
+        let report = out.finish(None, 0.1).unwrap();
+        let fig =
+            figure_data_from_log(&dir.join(LOG_FILE), "title", &torque_limits(&model)).unwrap();
+        assert_eq!(fig.title, "title");
+        assert_eq!(fig.t.len(), 50);
+        assert_eq!(fig.tau[0][49], 49.0);
+        assert_eq!(fig.v[1], vec![0.5; 50]);
+        assert_eq!(fig.tau_limits, [Some((-200.0, 200.0)), None, None]);
+        assert_eq!(
+            write_figures(&dir, "r", &model, &report),
+            Vec::<String>::new()
+        );
+        assert!(dir.join("figure.png").exists() && dir.join("latency.png").exists());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_run_without_steps_explains_why_it_has_no_figure() {
+        let dir = temp_dir("no-steps");
+        let model = RobotModel::paper_3r();
+        let report = RunOutputs::create(&dir, "r", "r", &model, 1e-3)
+            .unwrap()
+            .finish(None, 0.0)
+            .unwrap();
+        assert_eq!(
+            write_figures(&dir, "r", &model, &report),
+            ["no step recorded"]
+        );
+        assert!(!dir.join("figure.png").exists());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn an_unknown_waiting_strategy_is_a_clear_error() {
+        assert_eq!(parse_wait("spin"), Ok(WaitStrategy::Spin));
+        let e = parse_wait("sometimes").unwrap_err();
+        assert!(e.contains("sometimes"), "{e}");
+    }
+}

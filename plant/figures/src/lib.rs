@@ -1189,6 +1189,36 @@ mod tests {
     }
 
     #[test]
+    fn latency_figure_is_a_png_and_an_empty_one_is_an_error() {
+        let dir = out_dir("latency");
+        let bins = [(1e-5, 1e-7, 40), (2e-4, 1e-7, 5), (2e-2, 1e-5, 1)];
+        let series = |name, bins, count| HistogramSeries {
+            name,
+            bins,
+            count,
+            median: 1e-5,
+            p99: 2e-4,
+            max: 2e-2,
+        };
+        let path = dir.join("latency.png");
+        plot_latency(
+            &path,
+            "run: controller latency and step lateness",
+            &[
+                series("controller latency", &bins, 46),
+                series("step lateness", &[], 0),
+            ],
+        )
+        .expect("plot_latency");
+        assert_eq!(png_size(&path), (900, 500));
+        let empty = dir.join("empty.png");
+        let err = plot_latency(&empty, "nothing", &[series("latency", &[], 0)]).unwrap_err();
+        assert!(matches!(err, FigureError::Empty), "{err}");
+        assert!(!empty.exists());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
     fn ranges_are_padded_and_never_degenerate() {
         let r = padded_range(bounds([0.0, 10.0])).unwrap();
         assert!((r.start + 0.5).abs() < 1e-12 && (r.end - 10.5).abs() < 1e-12);

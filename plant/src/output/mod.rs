@@ -136,48 +136,48 @@ impl StepRecord {
 pub enum Event<'a> {
     /// A command was rejected (see [`crate::classify`]).
     Rejected {
-        /// Pending step.
+        /// The step pending when it arrived.
         step: u64,
-        /// Why.
+        /// The class of the rejection (summary key).
         reason: crate::Rejection,
-        /// Details.
+        /// The offending value, e.g. `dof 4 (model has 3)`.
         detail: &'a str,
     },
     /// A command for an earlier step arrived (duplicate or late) and was skipped.
     Stale {
-        /// Pending step.
+        /// The step pending when it arrived.
         step: u64,
         /// The step it answered.
         answered: u64,
     },
     /// No command arrived within the real-time budget.
     Missed {
-        /// Step.
+        /// The step left without a command.
         step: u64,
     },
     /// The step was integrated with a fallback torque.
     Fallback {
-        /// Step.
+        /// The step integrated with it.
         step: u64,
         /// The policy used.
         policy: cosim_common::config::MissPolicy,
     },
     /// The controller counts as lost from this step on.
     ControllerLost {
-        /// Step.
+        /// The first step of the loss.
         step: u64,
         /// How it was noticed.
         detail: &'a str,
     },
     /// A controller (re)connected; its commands are applied from this step on.
     ControllerBack {
-        /// Step.
+        /// The first step whose command applies again.
         step: u64,
     },
     /// A message that is not from the run's controller (another run token or controller
     /// token: a stale, duplicated, replayed or forged message) was ignored while waiting.
     Foreign {
-        /// Pending step.
+        /// The step pending when it arrived.
         step: u64,
         /// Its kind, step and tokens.
         detail: &'a str,
@@ -199,7 +199,7 @@ pub enum Event<'a> {
 /// Wall-clock timing of one real-time step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Timing {
-    /// Step.
+    /// The step timed.
     pub step: u64,
     /// How late the step started against its deadline start + k·dt, s.
     pub lateness: f64,
@@ -285,7 +285,7 @@ impl RunOutputs {
         })
     }
 
-    /// Output directory.
+    /// The directory the outputs are written to.
     pub fn dir(&self) -> &Path {
         &self.dir
     }

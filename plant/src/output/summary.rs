@@ -98,9 +98,9 @@ pub fn rss_kib() -> u64 {
 /// RMS and maximum of an error norm over the run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 pub struct ErrorStats {
-    /// Root mean square.
+    /// Root mean square over the steps with a desired motion.
     pub rms: f64,
-    /// Maximum.
+    /// Largest error over those steps.
     pub max: f64,
 }
 

@@ -129,15 +129,15 @@ impl Histogram {
 /// Quantiles of a timing figure, s.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 pub struct QuantileStats {
-    /// Samples.
+    /// Number of samples.
     pub count: u64,
-    /// Median.
+    /// Median (upper edge of its bin).
     pub median: f64,
-    /// 99th percentile.
+    /// 99th percentile (upper edge of its bin).
     pub p99: f64,
-    /// 99.9th percentile.
+    /// 99.9th percentile (upper edge of its bin).
     pub p999: f64,
-    /// Maximum.
+    /// Largest sample, exact.
     pub max: f64,
 }
 
