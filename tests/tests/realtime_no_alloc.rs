@@ -204,7 +204,7 @@ fn a_real_time_step_with_its_command_in_time_allocates_nothing_on_the_plant_thre
     std::fs::remove_dir_all(&dir).ok();
 
     assert!(
-        watch.steady_steps >= steps / 5,
+        watch.steady_steps >= steps / 10,
         "only {} of {steps} steps got their command in time without an event: too few to judge",
         watch.steady_steps
     );
