@@ -8,8 +8,6 @@
 //! floating point.
 #![warn(missing_docs)]
 
-pub mod cli;
-pub mod figures;
 pub mod out_dir;
 pub mod output;
 pub mod realtime;
@@ -31,9 +29,9 @@ pub enum PlantError {
     /// The link failed: timeout, dead controller, iceoryx2 error.
     #[error("plant at step {step}: {source}")]
     Transport {
-        /// Step being waited for.
+        /// The step whose command was being waited for.
         step: u64,
-        /// What failed.
+        /// The link's error.
         source: TransportError,
     },
     /// The controller runs another robot, period or protocol.
@@ -45,7 +43,7 @@ pub enum PlantError {
         reason.as_deref().map(|r| format!(": {r}")).unwrap_or_default()
     )]
     ControllerAborted {
-        /// Its step.
+        /// The step the controller's `Abort` carried.
         step: u64,
         /// The reason its `Abort` carried, if any.
         reason: Option<String>,
@@ -53,33 +51,33 @@ pub enum PlantError {
     /// A command that cannot be applied.
     #[error("step {step}: rejected command from the controller: {reason}")]
     BadCommand {
-        /// The step at which it happened (k of t_k = k·dt).
+        /// The pending step (0 for a configuration the plant cannot be built from).
         step: u64,
-        /// What is wrong.
+        /// What is wrong with it.
         reason: String,
     },
     /// The state became non-finite.
     #[error("step {step}: the state diverged ({reason})")]
     Diverged {
-        /// The step at which it happened (k of t_k = k·dt).
+        /// The step whose integration left the bounds.
         step: u64,
-        /// Which value.
+        /// The joint, its position and velocity, and the bounds.
         reason: String,
     },
     /// The dynamics could not be evaluated.
     #[error("step {step}: {source}")]
     Dynamics {
-        /// The step at which it happened (k of t_k = k·dt).
+        /// The step being integrated.
         step: u64,
-        /// What failed.
+        /// The dynamics' error.
         source: DynamicsError,
     },
     /// A step had no valid command and the policy is `stop`.
     #[error("step {step}: no valid command ({reason}) and the policy is \"stop\"")]
     Missed {
-        /// The step at which it happened (k of t_k = k·dt).
+        /// The step without a valid command.
         step: u64,
-        /// What the plant did not accept or could not read.
+        /// Why it had none (rejection detail, timeout, link error).
         reason: String,
     },
     /// The controller was lost in real-time mode and the policy is `stop`, or it was still
@@ -88,21 +86,21 @@ pub enum PlantError {
     ControllerLost {
         /// Step at which it was declared lost.
         step: u64,
-        /// What happened.
+        /// How the loss was noticed.
         detail: String,
     },
     /// SIGINT/SIGTERM asked the plant to stop.
     #[error("interrupted at step {step}")]
     Interrupted {
-        /// The step at which it happened (k of t_k = k·dt).
+        /// The step at which the stop request was seen.
         step: u64,
     },
     /// The launcher that started this plant is gone.
     #[error("step {step}: the parent process {parent} is gone; stopping")]
     Orphaned {
-        /// The step at which it happened (k of t_k = k·dt).
+        /// The step at which the parent was found gone.
         step: u64,
-        /// Its pid.
+        /// The pid the plant was told to stay with.
         parent: u32,
     },
     /// Writing the outputs failed.
@@ -236,7 +234,7 @@ impl Plant {
             .with_bounds(cfg.plant.max_joint_position, cfg.plant.max_joint_velocity))
     }
 
-    /// The model.
+    /// The robot model being simulated.
     pub fn model(&self) -> &RobotModel {
         &self.model
     }
@@ -246,12 +244,12 @@ impl Plant {
         self.step
     }
 
-    /// Joint positions.
+    /// Joint positions q(t_k), rad.
     pub fn q(&self) -> &DVector<f64> {
         &self.q
     }
 
-    /// Joint velocities.
+    /// Joint velocities q̇(t_k), rad/s.
     pub fn qd(&self) -> &DVector<f64> {
         &self.qd
     }
@@ -419,11 +417,21 @@ mod tests {
         assert!((a.q() - b.q()).amax() < 1e-15 && (a.qd() - b.qd()).amax() < 1e-15);
         assert_eq!(a.step(), 10);
         assert_eq!(a.time(), 0.01);
+        // Ten thousand real steps of 1 ms: adding 0.001 s up that often drifts away from 10 s
+        // (checked below, so the comparison can tell the two rules apart), the integer clock
+        // does not.
         let mut c = Plant::new(model, DVector::zeros(3), DVector::zeros(3), 1_000_000, 1);
-        for _ in 0..3_000_000 {
-            c.step += 1;
+        let mut accumulated = 0.0_f64;
+        for _ in 0..10_000 {
+            c.advance(&[0.0; 3]).unwrap();
+            accumulated += 0.001;
         }
-        assert_eq!(c.time(), 3000.0, "no drift from accumulating dt");
+        assert_eq!(c.step(), 10_000);
+        assert_ne!(
+            accumulated, 10.0,
+            "accumulating dt must drift for this check to mean anything"
+        );
+        assert_eq!(c.time(), 10.0, "no drift from accumulating dt");
     }
 
     /// After `restart_null_basis` the logged null velocity uses the basis a freshly started
