@@ -39,7 +39,6 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use clap::Parser;
 use cosim_common::config::RunConfig;
 use cosim_common::dynamics::{crba, forward_dynamics, nonlinear_effects, rnea, RobotData};
 use cosim_common::model::RobotModel;
@@ -1559,17 +1558,14 @@ fn paper_row(env: &Env, reps: u32) -> anyhow::Result<PaperRow> {
     let mut wall_s = Vec::new();
     for i in 0..reps.max(1) {
         let out = env.work.join(format!("paper-{i}"));
-        let cli = crate::cli::Cli::try_parse_from([
-            "cosim".to_string(),
-            "paper".into(),
-            "--out".into(),
-            out.display().to_string(),
-        ])?;
-        let crate::cli::Cmd::Paper(pa) = cli.cmd else {
-            bail!("`cosim paper` arguments did not parse as the paper command");
+        let options = crate::paper::PaperOptions {
+            out,
+            config: None,
+            transport: crate::supervisor::TransportKind::Ipc,
+            force: false,
         };
         let t0 = Instant::now();
-        let report = crate::paper::run_paper(&pa)?;
+        let report = crate::paper::run_paper(&options)?;
         wall_s.push(t0.elapsed().as_secs_f64());
         if !report.figure_errors.is_empty() {
             eprintln!(
@@ -2015,6 +2011,7 @@ pub fn render_markdown(r: &BenchReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::Parser;
 
     #[test]
     fn stats_and_exponent() {

@@ -1,8 +1,14 @@
-//! Command-line interface of `cosim`.
+//! Command-line interface of `cosim`: parses the arguments and turns them into the plain
+//! types of [`crate::supervisor`], [`crate::paper`] and the benchmark harness; it runs nothing
+//! itself.
 
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand, ValueEnum};
+use cosim_common::transport::iox2::{validate_run_id, WaitStrategy};
+
+use crate::paper::PaperOptions;
+use crate::supervisor::{fresh_run_id, Mode, RunSpec, TransportKind};
 
 /// Co-simulation of robot manipulators: a plant process integrates the dynamics, a controller
 /// process computes joint torques, exchanging state and torque over iceoryx2 shared memory in
@@ -35,13 +41,22 @@ pub enum Cmd {
     Controller(cosim_controller::cli::ControllerArgs),
 }
 
-/// How plant and controller talk.
+/// How plant and controller talk (`--transport`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Transport {
     /// Two processes over iceoryx2 shared memory.
     Ipc,
     /// One process, the plant calling the controller directly (the determinism reference).
     InProcess,
+}
+
+impl From<Transport> for TransportKind {
+    fn from(t: Transport) -> Self {
+        match t {
+            Transport::Ipc => Self::Ipc,
+            Transport::InProcess => Self::InProcess,
+        }
+    }
 }
 
 /// Arguments of `cosim paper`.
@@ -88,8 +103,49 @@ pub struct RunArgs {
     pub mode: cosim_plant::cli::Mode,
     /// How both processes wait for each other: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value = "hybrid", value_parser = cosim_plant::cli::parse_wait)]
-    pub wait: cosim_common::transport::iox2::WaitStrategy,
+    pub wait: WaitStrategy,
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]
     pub force: bool,
+}
+
+impl PaperArgs {
+    /// The options of [`crate::paper::run_paper`].
+    pub fn options(&self) -> PaperOptions {
+        PaperOptions {
+            out: self.out.clone(),
+            config: self.config.clone(),
+            transport: self.transport.into(),
+            force: self.force,
+        }
+    }
+}
+
+impl RunArgs {
+    /// The run these arguments describe: the controller name checked, the run id generated
+    /// (or the given one checked) and the output directory defaulted.
+    pub fn resolve(&self) -> anyhow::Result<RunSpec> {
+        let controller = cosim_controller::cli::parse_kind(&self.controller)?;
+        let run_id = self.run_id.clone().unwrap_or_else(|| fresh_run_id("run"));
+        validate_run_id(&run_id)?;
+        let out = self
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("out").join(&run_id));
+        Ok(RunSpec {
+            run_id,
+            config: self.config.clone(),
+            controller,
+            out,
+            label: format!("{} ({})", controller.name(), self.config.display()),
+            no_torque_limits: self.no_torque_limits,
+            transport: self.transport.into(),
+            mode: match self.mode {
+                cosim_plant::cli::Mode::Lockstep => Mode::Lockstep,
+                cosim_plant::cli::Mode::Realtime => Mode::Realtime,
+            },
+            wait: self.wait,
+            force: self.force,
+        })
+    }
 }

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Parser;
 use cosim_launch::cli::{Cli, Cmd};
-use cosim_launch::supervisor::{self, fresh_run_id, RunSpec};
+use cosim_launch::supervisor;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -33,38 +33,21 @@ fn main() -> ExitCode {
 }
 
 fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
-    let controller = cosim_controller::cli::parse_kind(&a.controller)?;
-    let run_id = a.run_id.clone().unwrap_or_else(|| fresh_run_id("run"));
-    cosim_common::transport::iox2::validate_run_id(&run_id)?;
-    let out = a
-        .out
-        .clone()
-        .unwrap_or_else(|| std::path::PathBuf::from("out").join(&run_id));
-    let spec = RunSpec {
-        run_id: run_id.clone(),
-        config: a.config.clone(),
-        controller,
-        out: out.clone(),
-        label: format!("{} ({})", controller.name(), a.config.display()),
-        no_torque_limits: a.no_torque_limits,
-        transport: a.transport,
-        mode: a.mode,
-        wait: a.wait,
-        force: a.force,
-    };
-    let s = supervisor::run(&spec).with_context(|| format!("run {run_id}"))?;
+    let spec = a.resolve()?;
+    let s = supervisor::run(&spec).with_context(|| format!("run {}", spec.run_id))?;
     println!(
-        "run {run_id}: {} steps; task velocity error RMS {:.3e} m/s, null velocity error RMS {:.3e} rad/s; outputs in {}",
+        "run {}: {} steps; task velocity error RMS {:.3e} m/s, null velocity error RMS {:.3e} rad/s; outputs in {}",
+        spec.run_id,
         s.steps,
         s.velocity_error.rms,
         s.null_velocity_error.rms,
-        out.display()
+        spec.out.display()
     );
     Ok(())
 }
 
 fn paper(a: &cosim_launch::cli::PaperArgs) -> anyhow::Result<()> {
-    let report = cosim_launch::paper::run_paper(a)?;
+    let report = cosim_launch::paper::run_paper(&a.options())?;
     print!("{}", report.table);
     for e in &report.figure_errors {
         eprintln!("cosim paper: warning: figure not written: {e}");

@@ -11,8 +11,7 @@ use cosim_plant::figures::plot_comparison;
 use cosim_plant::out_dir;
 use cosim_plant::output::{figure_data_from_log, Summary};
 
-use crate::cli::{PaperArgs, Transport};
-use crate::supervisor::{self, fresh_run_id, RunSpec};
+use crate::supervisor::{self, fresh_run_id, Mode, RunSpec, TransportKind};
 
 /// Files `cosim paper` writes at the top of its output directory.
 pub const PAPER_FILES: [&str; 3] = ["config.toml", "summary.md", "comparison.png"];
@@ -56,6 +55,19 @@ pub const SCENARIOS: [Scenario; 3] = [
     },
 ];
 
+/// What `cosim paper` is asked to do.
+#[derive(Debug, Clone)]
+pub struct PaperOptions {
+    /// Output directory.
+    pub out: PathBuf,
+    /// Configuration to use instead of [`PAPER_TOML`].
+    pub config: Option<PathBuf>,
+    /// Transport of the three runs.
+    pub transport: TransportKind,
+    /// Replace the outputs of an earlier `cosim paper` in `out` (refused otherwise).
+    pub force: bool,
+}
+
 /// What `cosim paper` produced.
 #[derive(Debug, Clone)]
 pub struct PaperReport {
@@ -72,7 +84,7 @@ pub struct PaperReport {
 }
 
 /// Runs the three scenarios and writes every output under `args.out`.
-pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
+pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
     let start = Instant::now();
     let out = &args.out;
     // Keep the exact configuration with the results.
@@ -124,7 +136,7 @@ pub fn run_paper(args: &PaperArgs) -> anyhow::Result<PaperReport> {
             label: title(&sc),
             no_torque_limits: sc.no_torque_limits,
             transport: args.transport,
-            mode: cosim_plant::cli::Mode::Lockstep,
+            mode: Mode::Lockstep,
             wait: Default::default(),
             force: args.force,
         };
@@ -230,7 +242,7 @@ pub fn reported_joint(
 pub fn table(
     summaries: &[(Scenario, Summary)],
     joint: usize,
-    transport: Transport,
+    transport: TransportKind,
     wall: f64,
 ) -> String {
     let mut s = String::new();
@@ -252,8 +264,8 @@ pub fn table(
         ));
     }
     let t = match transport {
-        Transport::Ipc => "two processes over iceoryx2",
-        Transport::InProcess => "in one process",
+        TransportKind::Ipc => "two processes over iceoryx2",
+        TransportKind::InProcess => "in one process",
     };
     s.push_str(&format!(
         "\n{} steps of {} s per scenario, plant and controller {t}; total wall time {wall:.2} s.\n",

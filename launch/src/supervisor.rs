@@ -11,9 +11,27 @@ use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::ControllerKind;
 use cosim_plant::output::Summary;
 
-use crate::cli::Transport;
-use cosim_plant::cli::Mode;
+use cosim_common::transport::iox2::WaitStrategy;
 use std::sync::atomic::Ordering;
+
+/// How plant and controller talk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TransportKind {
+    /// Two processes over iceoryx2 shared memory.
+    Ipc,
+    /// One process, the plant calling the controller directly (the determinism reference).
+    InProcess,
+}
+
+/// How the plant paces its steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Mode {
+    /// Wait for the command answering each step (deterministic).
+    #[default]
+    Lockstep,
+    /// Step against the wall clock (two processes only).
+    Realtime,
+}
 
 /// One fully resolved run.
 #[derive(Debug, Clone)]
@@ -31,11 +49,11 @@ pub struct RunSpec {
     /// Remove the actuator limits on both sides.
     pub no_torque_limits: bool,
     /// Transport.
-    pub transport: Transport,
+    pub transport: TransportKind,
     /// Lockstep or real time.
     pub mode: Mode,
     /// How the two processes wait for each other.
-    pub wait: cosim_common::transport::iox2::WaitStrategy,
+    pub wait: WaitStrategy,
     /// Replace the outputs of an earlier run in `out`.
     pub force: bool,
 }
@@ -55,11 +73,11 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     if spec.no_torque_limits {
         cfg.remove_torque_limits();
     }
-    if spec.mode == Mode::Realtime && spec.transport == Transport::InProcess {
+    if spec.mode == Mode::Realtime && spec.transport == TransportKind::InProcess {
         bail!("real-time mode needs plant and controller in two processes: drop --transport in-process (or use --mode lockstep)");
     }
     match spec.transport {
-        Transport::InProcess => {
+        TransportKind::InProcess => {
             let model = cfg.model()?;
             let runtime = ControllerRuntime::new(&cfg, &model, spec.controller)?;
             let mut link = InProcessLink::new(runtime, spec.run_id.clone());
@@ -72,7 +90,7 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
                 &mut link,
             )
         }
-        Transport::Ipc => run_processes(spec, &cfg),
+        TransportKind::Ipc => run_processes(spec, &cfg),
     }
 }
 
