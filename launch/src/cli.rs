@@ -1,10 +1,14 @@
 //! Command-line interface of `cosim`: parses the arguments and turns them into the plain
-//! types of [`crate::supervisor`], [`crate::paper`] and the benchmark harness; it runs nothing
+//! types of [`crate::supervisor`], [`crate::paper`] and [`cosim_bench`]; it runs nothing
 //! itself.
 
 use std::path::PathBuf;
 
+use std::time::Duration;
+
+use anyhow::{bail, Context};
 use clap::{Parser, Subcommand, ValueEnum};
+use cosim_bench::{BenchOptions, ChildCommand};
 use cosim_common::transport::iox2::{validate_run_id, WaitStrategy};
 
 use crate::paper::PaperOptions;
@@ -32,7 +36,7 @@ pub enum Cmd {
     Run(RunArgs),
     /// Benchmarks of whole lockstep runs: in-process vs two processes, waiting strategies,
     /// scaling with the number of joints.
-    Bench(crate::bench::BenchArgs),
+    Bench(BenchArgs),
     /// The plant process (same as `cosim-plant`).
     #[command(hide = true)]
     Plant(cosim_plant::cli::PlantArgs),
@@ -147,5 +151,267 @@ impl RunArgs {
             wait: self.wait,
             force: self.force,
         })
+    }
+}
+
+/// A part of the benchmark (`--only`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Section {
+    /// Whole lockstep runs: in-process vs two processes per waiting strategy.
+    Lockstep,
+    /// The lockstep runs again, with the plant writing `log.csv` as `cosim run` does.
+    LockstepLog,
+    /// Where the time of a lockstep step goes: plant busy, controller busy, the rest.
+    Breakdown,
+    /// The transport alone: state/command round trips with an answer-at-once peer.
+    Pingpong,
+    /// Per-step work on the paper's arm and the Panda-like 7-DOF arm (pose and position task).
+    Steps,
+    /// Cost growth with the number of joints.
+    Scaling,
+    /// `cosim paper` end to end.
+    Paper,
+}
+
+impl From<Section> for cosim_bench::Section {
+    fn from(s: Section) -> Self {
+        match s {
+            Section::Lockstep => Self::Lockstep,
+            Section::LockstepLog => Self::LockstepLog,
+            Section::Breakdown => Self::Breakdown,
+            Section::Pingpong => Self::Pingpong,
+            Section::Steps => Self::Steps,
+            Section::Scaling => Self::Scaling,
+            Section::Paper => Self::Paper,
+        }
+    }
+}
+
+/// Which pinning variants of the multi-process measurements to run (`--pin`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Pinning {
+    /// Let the scheduler place the processes.
+    Off,
+    /// Pin the plant side to CPU 0 and the controller side to CPU 1 (with `taskset`).
+    On,
+    /// Both of the above, one row each.
+    Both,
+}
+
+impl From<Pinning> for cosim_bench::Pinning {
+    fn from(p: Pinning) -> Self {
+        match p {
+            Pinning::Off => Self::Off,
+            Pinning::On => Self::On,
+            Pinning::Both => Self::Both,
+        }
+    }
+}
+
+/// Arguments of `cosim bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Configuration of the lockstep runs [default: the built-in configs/paper.toml].
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Controller of the lockstep runs.
+    #[arg(long, value_name = "NAME", default_value = "reconstruct")]
+    pub controller: String,
+    /// Rounds: each round runs every lockstep row once (a whole run of the configuration, every
+    /// step timed) and every ping-pong row for 1/N of its round trips.
+    #[arg(long, value_name = "N", default_value_t = 5)]
+    pub reps: u32,
+    /// Waiting strategies of the two-process rows (comma-separated: spin, hybrid, block).
+    #[arg(
+        long,
+        value_name = "LIST",
+        value_delimiter = ',',
+        default_value = "spin,hybrid,block",
+        value_parser = cosim_plant::cli::parse_wait
+    )]
+    pub wait: Vec<WaitStrategy>,
+    /// Pinning of the multi-process rows (needs `taskset` and two CPUs; otherwise off).
+    #[arg(long, value_enum, default_value = "both")]
+    pub pin: Pinning,
+    /// Sections to run (comma-separated).
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "lockstep,lockstep-log,breakdown,pingpong,steps,scaling,paper"
+    )]
+    pub only: Vec<Section>,
+    /// Round trips per ping-pong row (over all rounds).
+    #[arg(long, value_name = "N", default_value_t = 20_000)]
+    pub pingpong_trips: u64,
+    /// Runs of `cosim paper` in the paper section.
+    #[arg(long, value_name = "N", default_value_t = 3)]
+    pub paper_reps: u32,
+    /// Time spent measuring each function of the steps and scaling sections, s (0.01 to 10).
+    #[arg(long, value_name = "S", default_value_t = 0.2)]
+    pub fn_time: f64,
+    /// Write the results as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Write the Markdown tables to this file (they are printed either way).
+    #[arg(long, value_name = "FILE")]
+    pub markdown: Option<PathBuf>,
+    /// Scratch directory (configuration copy, child results, `cosim paper` outputs)
+    /// [default: a fresh directory under the system's temp dir, removed at the end].
+    #[arg(long, value_name = "DIR")]
+    pub work_dir: Option<PathBuf>,
+    /// Internal: run as a measured child of `cosim bench`, doing the work this JSON spec
+    /// describes.
+    #[arg(long, value_name = "SPEC", hide = true)]
+    pub child: Option<String>,
+}
+
+/// The arguments that start a child of `cosim bench` after the executable.
+pub const BENCH_CHILD_ARGS: [&str; 2] = ["bench", "--child"];
+
+impl BenchArgs {
+    /// The options of [`cosim_bench::run`]: the controller name and `--fn-time` checked, the
+    /// children started as `cosim bench --child SPEC` from this executable.
+    pub fn options(&self) -> anyhow::Result<BenchOptions> {
+        let controller = cosim_controller::cli::parse_kind(&self.controller)?;
+        if !(self.fn_time.is_finite() && self.fn_time > 0.0) {
+            bail!(
+                "--fn-time {}: need a positive number of seconds",
+                self.fn_time
+            );
+        }
+        let fn_time =
+            Duration::from_secs_f64(self.fn_time.min(cosim_bench::MAX_FN_TIME.as_secs_f64()));
+        Ok(BenchOptions {
+            config: self.config.clone(),
+            controller,
+            reps: self.reps,
+            wait: self.wait.clone(),
+            pin: self.pin.into(),
+            only: self.only.iter().map(|&s| s.into()).collect(),
+            pingpong_trips: self.pingpong_trips,
+            paper_reps: self.paper_reps,
+            fn_time,
+            work_dir: self.work_dir.clone(),
+            command: std::env::args().collect::<Vec<_>>().join(" "),
+            child: ChildCommand {
+                exe: std::env::current_exe().context("cannot locate the cosim executable")?,
+                args: BENCH_CHILD_ARGS.map(String::from).to_vec(),
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> Result<Cmd, clap::Error> {
+        Cli::try_parse_from(std::iter::once("cosim").chain(args.iter().copied())).map(|c| c.cmd)
+    }
+
+    #[test]
+    fn bench_arguments_resolve_into_harness_options() {
+        let Cmd::Bench(b) = parse(&[
+            "bench",
+            "--wait",
+            "spin,block",
+            "--only",
+            "lockstep,paper",
+            "--pin",
+            "off",
+            "--fn-time",
+            "0.05",
+            "--controller",
+            "clip",
+        ])
+        .unwrap() else {
+            panic!("not the bench command")
+        };
+        let o = b.options().unwrap();
+        assert_eq!(o.wait, [WaitStrategy::Spin, WaitStrategy::Block]);
+        assert_eq!(
+            o.only,
+            [cosim_bench::Section::Lockstep, cosim_bench::Section::Paper]
+        );
+        assert_eq!(o.pin, cosim_bench::Pinning::Off);
+        assert_eq!(o.fn_time, Duration::from_millis(50));
+        assert_eq!(o.controller, cosim_controller::ControllerKind::Clip);
+        assert_eq!(o.child.args, ["bench", "--child"]);
+    }
+
+    #[test]
+    fn an_unknown_waiting_strategy_is_refused_by_the_parser() {
+        let e = parse(&["bench", "--wait", "poll"]).unwrap_err();
+        assert!(e.to_string().contains("poll"), "{e}");
+    }
+
+    #[test]
+    fn bench_options_refuse_an_unknown_controller_and_a_time_that_is_not_positive() {
+        let Cmd::Bench(b) = parse(&["bench", "--controller", "pid"]).unwrap() else {
+            panic!("not the bench command")
+        };
+        let e = b.options().unwrap_err().to_string();
+        assert!(e.contains("pid") && e.contains("reconstruct"), "{e}");
+        for t in ["0", "-1", "NaN"] {
+            let Cmd::Bench(b) = parse(&["bench", &format!("--fn-time={t}")]).unwrap() else {
+                panic!("not the bench command")
+            };
+            let e = b.options().unwrap_err().to_string();
+            assert!(e.contains("--fn-time"), "{t}: {e}");
+        }
+    }
+
+    #[test]
+    fn run_arguments_resolve_into_a_run_spec() {
+        let Cmd::Run(r) = parse(&[
+            "run",
+            "--config",
+            "configs/paper.toml",
+            "--controller",
+            "clip",
+            "--run-id",
+            "r1",
+            "--transport",
+            "in-process",
+            "--mode",
+            "realtime",
+        ])
+        .unwrap() else {
+            panic!("not the run command")
+        };
+        let s = r.resolve().unwrap();
+        assert_eq!(s.run_id, "r1");
+        assert_eq!(s.out, PathBuf::from("out/r1"));
+        assert_eq!(s.label, "clip (configs/paper.toml)");
+        assert_eq!(s.transport, TransportKind::InProcess);
+        assert_eq!(s.mode, Mode::Realtime);
+        assert_eq!(s.wait, WaitStrategy::default());
+    }
+
+    #[test]
+    fn run_arguments_with_a_bad_controller_or_run_id_are_refused_by_name() {
+        let Cmd::Run(r) = parse(&["run", "--config", "c.toml", "--controller", "pid"]).unwrap()
+        else {
+            panic!("not the run command")
+        };
+        assert!(r.resolve().unwrap_err().to_string().contains("\"pid\""));
+        let Cmd::Run(r) = parse(&["run", "--config", "c.toml", "--run-id", "a b"]).unwrap() else {
+            panic!("not the run command")
+        };
+        assert!(r.resolve().is_err());
+    }
+
+    #[test]
+    fn paper_arguments_become_paper_options() {
+        let Cmd::Paper(p) = parse(&["paper", "--transport", "in-process", "--force"]).unwrap()
+        else {
+            panic!("not the paper command")
+        };
+        let o = p.options();
+        assert_eq!(o.out, PathBuf::from("out/paper"));
+        assert_eq!(o.config, None);
+        assert_eq!(o.transport, TransportKind::InProcess);
+        assert!(o.force);
     }
 }

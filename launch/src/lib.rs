@@ -4,10 +4,13 @@
 //! `cosim` is a multi-call binary: `cosim plant …` and `cosim controller …` are the same
 //! programs as `cosim-plant` and `cosim-controller` (they call the same library functions), so
 //! the launcher spawns its own executable for both children and never depends on where cargo
-//! put the other binaries.
+//! put the other binaries. `cosim bench` runs the harness of the `cosim-bench` crate, whose
+//! child processes are `cosim bench --child …` again.
+//!
+//! [`cli`] parses the arguments into the plain types of [`supervisor`] (one run), [`paper`]
+//! (the paper's three scenarios) and `cosim_bench`; it is the only module that knows clap.
 #![warn(missing_docs)]
 
-pub mod bench;
 pub mod cli;
 pub mod paper;
 pub mod supervisor;

@@ -21,7 +21,7 @@ fn main() -> ExitCode {
         ),
         Cmd::Run(a) => ("cosim run", run(a)),
         Cmd::Paper(a) => ("cosim paper", paper(a)),
-        Cmd::Bench(a) => ("cosim bench", cosim_launch::bench::main_with(a)),
+        Cmd::Bench(a) => ("cosim bench", bench(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -58,5 +58,31 @@ fn paper(a: &cosim_launch::cli::PaperArgs) -> anyhow::Result<()> {
         report.out.display(),
         report.out.display()
     );
+    Ok(())
+}
+
+fn bench(a: &cosim_launch::cli::BenchArgs) -> anyhow::Result<()> {
+    if let Some(spec) = &a.child {
+        return cosim_bench::run_child(spec);
+    }
+    let run_paper = |out: &std::path::Path| {
+        let options = cosim_launch::paper::PaperOptions {
+            out: out.to_path_buf(),
+            config: None,
+            transport: cosim_launch::supervisor::TransportKind::Ipc,
+            force: false,
+        };
+        cosim_launch::paper::run_paper(&options).map(|r| r.figure_errors)
+    };
+    let report = cosim_bench::run(&a.options()?, &run_paper)?;
+    let md = cosim_bench::render_markdown(&report);
+    print!("{md}");
+    if let Some(p) = &a.markdown {
+        std::fs::write(p, &md).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    if let Some(p) = &a.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(p, text).with_context(|| format!("cannot write {}", p.display()))?;
+    }
     Ok(())
 }
