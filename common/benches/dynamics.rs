@@ -2,62 +2,30 @@
 //! dynamics (RNEA), forward dynamics (CRBA + RNEA + Cholesky), the task kinematics and the
 //! manipulability gradient, for the paper's arm, the Panda-like 7-DOF arm of
 //! `models/panda_like.urdf` (pose task, m = 6, and position task, m = 3; gravity (0, 0, −9.81))
-//! and for planar chains of n = 3, 7, 14, 28 and 64 links (the scaling study of issue 5;
+//! and for planar chains of n = 3, 7, 14, 28 and 64 links (the scaling study;
 //! docs/performance.md quotes the medians).
 //!
 //! `cargo bench -p cosim-common --bench dynamics` (add `-- --quick` for a faster, rougher run).
 
 use std::hint::black_box;
-use std::time::Duration;
 
+use cosim_bench_support::{chain, panda, state, CHAIN_DOFS};
 use cosim_common::dynamics::{
     crba, forward_dynamics, manipulability, nonlinear_effects, rnea, task_kinematics, RobotData,
 };
 use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::urdf::{load, UrdfChain};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use nalgebra::{DVector, Vector3};
-
-/// Chain lengths of the scaling study.
-const CHAIN_DOFS: [usize; 5] = [3, 7, 14, 28, 64];
-
-/// A planar chain of `n` equal links whose total reach is 0.75 m (the paper arm's reach).
-fn chain(n: usize) -> RobotModel {
-    RobotModel::uniform_chain(n).expect("valid chain")
-}
-
-/// A deterministic, non-singular state for `n` joints.
-fn state(n: usize) -> (DVector<f64>, DVector<f64>, DVector<f64>) {
-    let q = DVector::from_fn(n, |i, _| 0.3 + 0.7 * ((i as f64) * 1.3).sin());
-    let qd = DVector::from_fn(n, |i, _| 0.5 * ((i as f64) * 0.7 + 0.2).cos());
-    let x = DVector::from_fn(n, |i, _| 2.0 * ((i as f64) * 0.9 + 0.4).sin());
-    (q, qd, x)
-}
-
-/// The shipped Panda-like arm, base `panda_link0`, tip `panda_hand_tcp`.
-fn panda(task: TaskSpace) -> RobotModel {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/panda_like.urdf");
-    load(
-        &path,
-        &UrdfChain {
-            base: "panda_link0",
-            tip: "panda_hand_tcp",
-            task,
-            gravity: Vector3::new(0.0, 0.0, -9.81),
-        },
-    )
-    .expect("the shipped Panda-like URDF loads")
-}
+use nalgebra::DVector;
 
 /// (name, model, whether to time the task-independent dynamics too).
 fn models() -> Vec<(String, RobotModel, bool)> {
     let mut v = vec![
         ("paper-3r".to_string(), RobotModel::paper_3r(), true),
-        ("panda-like".to_string(), panda(TaskSpace::Pose), true),
+        ("panda-like".to_string(), panda(TaskSpace::Pose, 9.81), true),
         // M, h, RNEA and forward dynamics do not depend on the task space.
         (
             "panda-like-position".to_string(),
-            panda(TaskSpace::Position),
+            panda(TaskSpace::Position, 9.81),
             false,
         ),
     ];
@@ -126,16 +94,9 @@ fn bench_dynamics(c: &mut Criterion) {
     g.finish();
 }
 
-fn config() -> Criterion {
-    Criterion::default()
-        .warm_up_time(Duration::from_millis(300))
-        .measurement_time(Duration::from_millis(800))
-        .sample_size(40)
-}
-
 criterion_group! {
     name = benches;
-    config = config();
+    config = cosim_bench_support::criterion();
     targets = bench_dynamics
 }
 criterion_main!(benches);

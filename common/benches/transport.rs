@@ -50,16 +50,9 @@ fn bench_transport(c: &mut Criterion) {
     round_trips::<local::Service>(c, "local");
 }
 
-fn config() -> Criterion {
-    Criterion::default()
-        .warm_up_time(Duration::from_millis(300))
-        .measurement_time(Duration::from_millis(800))
-        .sample_size(40)
-}
-
 criterion_group! {
     name = benches;
-    config = config();
+    config = cosim_bench_support::criterion();
     targets = bench_transport
 }
 criterion_main!(benches);

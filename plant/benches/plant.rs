@@ -1,30 +1,18 @@
-//! Per-step cost of the plant (issue 5): one RK4 step (four forward dynamics) for the paper's
+//! Per-step cost of the plant: one RK4 step (four forward dynamics) for the paper's
 //! arm and planar chains of n = 3, 7, 14, 28 links; and for the paper's arm the whole
 //! `Plant::advance` (clamp + RK4 + finiteness check), `Plant::observe` (the state message) and
 //! `Plant::task_state` (p, ṗ, Nᵀq̇ for the log), i.e. everything the plant computes per step.
 //! `cargo bench -p cosim-plant --bench plant`.
 
 use std::hint::black_box;
-use std::time::Duration;
 
+use cosim_bench_support::{chain, state};
 use cosim_common::dynamics::RobotData;
 use cosim_common::model::RobotModel;
 use cosim_common::msg::Header;
 use cosim_plant::{Plant, Rk4};
 use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion};
 use nalgebra::DVector;
-
-/// A planar chain of `n` equal links whose total reach is 0.75 m (as the paper arm's).
-fn chain(n: usize) -> RobotModel {
-    RobotModel::uniform_chain(n).expect("valid chain")
-}
-
-fn state(n: usize) -> (DVector<f64>, DVector<f64>, DVector<f64>) {
-    let q = DVector::from_fn(n, |i, _| 0.3 + 0.7 * ((i as f64) * 1.3).sin());
-    let qd = DVector::from_fn(n, |i, _| 0.5 * ((i as f64) * 0.7 + 0.2).cos());
-    let tau = DVector::from_fn(n, |i, _| 2.0 * ((i as f64) * 0.9 + 0.4).sin());
-    (q, qd, tau)
-}
 
 fn bench_rk4(c: &mut Criterion) {
     let mut g = c.benchmark_group("plant_rk4_step");
@@ -71,16 +59,9 @@ fn bench_plant(c: &mut Criterion) {
     g.finish();
 }
 
-fn config() -> Criterion {
-    Criterion::default()
-        .warm_up_time(Duration::from_millis(300))
-        .measurement_time(Duration::from_millis(800))
-        .sample_size(40)
-}
-
 criterion_group! {
     name = benches;
-    config = config();
+    config = cosim_bench_support::criterion();
     targets = bench_rk4, bench_plant
 }
 criterion_main!(benches);

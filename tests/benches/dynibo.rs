@@ -6,12 +6,13 @@
 
 use std::hint::black_box;
 
+use std::time::Duration;
+
+use cosim_bench_support::panda;
 use cosim_common::dynamics::{crba, forward_dynamics, rnea, RobotData};
 use cosim_common::model::{RobotModel, TaskSpace};
-use cosim_common::urdf::{load, UrdfChain};
 use cosim_tests::{random_vec, rng, workspace_file};
 use criterion::{criterion_group, criterion_main, Criterion};
-use nalgebra::Vector3;
 
 /// dynibo's gravity (fixed at standard gravity along −z).
 const DYNIBO_G: f64 = 9.80665;
@@ -95,22 +96,27 @@ fn compare_arm(
 fn compare(c: &mut Criterion) {
     compare_arm(c, "paper_arm", &RobotModel::paper_3r(), &paper_urdf(), 31);
     let urdf = workspace_file("models/panda_like.urdf");
-    let panda = load(
+    compare_arm(
+        c,
+        "panda_like",
+        &panda(TaskSpace::Pose, DYNIBO_G),
         &urdf,
-        &UrdfChain {
-            base: "panda_link0",
-            tip: "panda_hand_tcp",
-            task: TaskSpace::Pose,
-            gravity: Vector3::new(0.0, 0.0, -DYNIBO_G),
-        },
-    )
-    .unwrap();
-    compare_arm(c, "panda_like", &panda, &urdf, 33);
+        33,
+    );
+}
+
+/// The shared configuration, measured longer and with criterion's default 100 samples: the
+/// two libraries' medians are compared with each other, not only tracked over time.
+fn config() -> Criterion {
+    cosim_bench_support::criterion()
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(2))
+        .sample_size(100)
 }
 
 criterion_group! {
     name = benches;
-    config = Criterion::default().warm_up_time(std::time::Duration::from_secs(1)).measurement_time(std::time::Duration::from_secs(2));
+    config = config();
     targets = compare
 }
 criterion_main!(benches);
