@@ -3,7 +3,7 @@
 //! (the paper arm, the Panda-like 7-DOF arm, planar chains) and the states they time them at,
 //! so that the figures of different benches are taken the same way on the same inputs.
 //!
-//! With the `visited` feature, [`visited::paper_states`] gives states that a run of the paper
+//! With the `visited` feature, `visited::paper_states` gives states that a run of the paper
 //! scenario really visits, saturated and not.
 #![warn(missing_docs)]
 
