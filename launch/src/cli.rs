@@ -1,8 +1,19 @@
-//! Command-line interface of `cosim`.
+//! Command-line interface of `cosim`: parses the arguments and turns them into the plain
+//! types of [`crate::supervisor`], [`crate::paper`] and [`cosim_bench`]; it runs nothing
+//! itself.
 
 use std::path::PathBuf;
 
-use clap::{Parser, Subcommand, ValueEnum};
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use clap::{Parser, Subcommand};
+use cosim_bench::{BenchOptions, ChildCommand, Pinning, Section};
+use cosim_common::transport::iox2::validate_run_id;
+use cosim_common::wait::WaitStrategy;
+
+use crate::paper::PaperOptions;
+use crate::supervisor::{fresh_run_id, Mode, RunSpec, RunTransport};
 
 /// Co-simulation of robot manipulators: a plant process integrates the dynamics, a controller
 /// process computes joint torques, exchanging state and torque over iceoryx2 shared memory in
@@ -26,22 +37,13 @@ pub enum Cmd {
     Run(RunArgs),
     /// Benchmarks of whole lockstep runs: in-process vs two processes, waiting strategies,
     /// scaling with the number of joints.
-    Bench(crate::bench::BenchArgs),
+    Bench(BenchArgs),
     /// The plant process (same as `cosim-plant`).
     #[command(hide = true)]
     Plant(cosim_plant_cli::PlantArgs),
     /// The controller process (same as `cosim-controller`).
     #[command(hide = true)]
     Controller(cosim_controller::cli::ControllerArgs),
-}
-
-/// How plant and controller talk.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Transport {
-    /// Two processes over iceoryx2 shared memory.
-    Ipc,
-    /// One process, the plant calling the controller directly (the determinism reference).
-    InProcess,
 }
 
 /// Arguments of `cosim paper`.
@@ -53,9 +55,10 @@ pub struct PaperArgs {
     /// Configuration to use instead of the built-in copy of configs/paper.toml.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Transport of the three runs.
-    #[arg(long, value_enum, default_value = "ipc")]
-    pub transport: Transport,
+    /// Transport of the three runs: ipc (two processes over the default transport), a
+    /// transport's name, or in-process.
+    #[arg(long, value_name = "NAME", default_value = "ipc")]
+    pub transport: RunTransport,
     /// Replace the outputs of an earlier `cosim paper` in the output directory (refused
     /// otherwise).
     #[arg(long)]
@@ -74,9 +77,10 @@ pub struct RunArgs {
     /// Output directory [default: out/RUN_ID].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
-    /// Transport between plant and controller.
-    #[arg(long, value_enum, default_value = "ipc")]
-    pub transport: Transport,
+    /// Transport between plant and controller: ipc (two processes over the default
+    /// transport), a transport's name, or in-process (one process).
+    #[arg(long, value_name = "NAME", default_value = "ipc")]
+    pub transport: RunTransport,
     /// Run id naming the iceoryx2 services [default: generated, unique per invocation].
     #[arg(long = "run-id", value_name = "ID")]
     pub run_id: Option<String>,
@@ -84,12 +88,284 @@ pub struct RunArgs {
     #[arg(long)]
     pub no_torque_limits: bool,
     /// Lockstep (deterministic) or real time against the wall clock (two processes only).
-    #[arg(long, value_enum, default_value = "lockstep")]
-    pub mode: cosim_plant_cli::Mode,
+    #[arg(long, value_name = "MODE", default_value_t)]
+    pub mode: Mode,
     /// How both processes wait for each other: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value_t)]
-    pub wait: cosim_common::wait::WaitStrategy,
+    pub wait: WaitStrategy,
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]
     pub force: bool,
+}
+
+impl PaperArgs {
+    /// The options of [`crate::paper::run_paper`].
+    pub fn options(&self) -> PaperOptions {
+        PaperOptions {
+            out: self.out.clone(),
+            config: self.config.clone(),
+            transport: self.transport,
+            force: self.force,
+        }
+    }
+}
+
+impl RunArgs {
+    /// The run these arguments describe: the controller name checked, the run id generated
+    /// (or the given one checked) and the output directory defaulted.
+    pub fn resolve(&self) -> anyhow::Result<RunSpec> {
+        let controller = cosim_controller::cli::parse_kind(&self.controller)?;
+        let run_id = self.run_id.clone().unwrap_or_else(|| fresh_run_id("run"));
+        validate_run_id(&run_id)?;
+        let out = self
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("out").join(&run_id));
+        Ok(RunSpec {
+            run_id,
+            config: self.config.clone(),
+            controller,
+            out,
+            label: format!("{} ({})", controller.name(), self.config.display()),
+            no_torque_limits: self.no_torque_limits,
+            transport: self.transport,
+            mode: self.mode,
+            wait: self.wait,
+            force: self.force,
+        })
+    }
+}
+
+/// Arguments of `cosim bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Configuration of the lockstep runs [default: the built-in configs/paper.toml].
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Controller of the lockstep runs.
+    #[arg(long, value_name = "NAME", default_value = "reconstruct")]
+    pub controller: String,
+    /// Rounds: each round runs every lockstep row once (a whole run of the configuration, every
+    /// step timed) and every ping-pong row for 1/N of its round trips.
+    #[arg(long, value_name = "N", default_value_t = 5)]
+    pub reps: u32,
+    /// Waiting strategies of the two-process rows (comma-separated: spin, hybrid, block).
+    #[arg(
+        long,
+        value_name = "LIST",
+        value_delimiter = ',',
+        default_value = "spin,hybrid,block"
+    )]
+    pub wait: Vec<WaitStrategy>,
+    /// Pinning of the multi-process rows: off, on (plant on CPU 0, controller on CPU 1, with
+    /// `taskset`; needs two CPUs, otherwise off) or both, one row each.
+    #[arg(long, value_name = "WHICH", default_value = "both")]
+    pub pin: Pinning,
+    /// Sections to run (comma-separated): lockstep, lockstep-log (the same with `log.csv`
+    /// written), breakdown (where a step's time goes), pingpong (the transport alone), steps
+    /// (per-step work), scaling (with the number of joints), paper (`cosim paper` end to end).
+    #[arg(
+        long,
+        value_name = "LIST",
+        value_delimiter = ',',
+        default_value = "lockstep,lockstep-log,breakdown,pingpong,steps,scaling,paper"
+    )]
+    pub only: Vec<Section>,
+    /// Round trips per ping-pong row (over all rounds).
+    #[arg(long, value_name = "N", default_value_t = 20_000)]
+    pub pingpong_trips: u64,
+    /// Runs of `cosim paper` in the paper section.
+    #[arg(long, value_name = "N", default_value_t = 3)]
+    pub paper_reps: u32,
+    /// Time spent measuring each function of the steps and scaling sections, s (0.01 to 10).
+    #[arg(long, value_name = "S", default_value_t = 0.2)]
+    pub fn_time: f64,
+    /// Write the results as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Write the Markdown tables to this file (they are printed either way).
+    #[arg(long, value_name = "FILE")]
+    pub markdown: Option<PathBuf>,
+    /// Scratch directory (configuration copy, child results, `cosim paper` outputs)
+    /// [default: a fresh directory under the system's temp dir, removed at the end].
+    #[arg(long, value_name = "DIR")]
+    pub work_dir: Option<PathBuf>,
+    /// Internal: run as a measured child of `cosim bench`, doing the work this JSON spec
+    /// describes.
+    #[arg(long, value_name = "SPEC", hide = true)]
+    pub child: Option<String>,
+}
+
+/// The arguments that start a child of `cosim bench` after the executable.
+pub const BENCH_CHILD_ARGS: [&str; 2] = ["bench", "--child"];
+
+impl BenchArgs {
+    /// The options of [`cosim_bench::run`]: the controller name and `--fn-time` checked, the
+    /// children started as `cosim bench --child SPEC` from this executable.
+    pub fn options(&self) -> anyhow::Result<BenchOptions> {
+        let controller = cosim_controller::cli::parse_kind(&self.controller)?;
+        if !(self.fn_time.is_finite() && self.fn_time > 0.0) {
+            bail!(
+                "--fn-time {}: need a positive number of seconds",
+                self.fn_time
+            );
+        }
+        let fn_time =
+            Duration::from_secs_f64(self.fn_time.min(cosim_bench::MAX_FN_TIME.as_secs_f64()));
+        Ok(BenchOptions {
+            config: self.config.clone(),
+            controller,
+            reps: self.reps,
+            wait: self.wait.clone(),
+            pin: self.pin,
+            only: self.only.clone(),
+            pingpong_trips: self.pingpong_trips,
+            paper_reps: self.paper_reps,
+            fn_time,
+            work_dir: self.work_dir.clone(),
+            command: std::env::args().collect::<Vec<_>>().join(" "),
+            child: ChildCommand {
+                exe: std::env::current_exe().context("cannot locate the cosim executable")?,
+                args: BENCH_CHILD_ARGS.map(String::from).to_vec(),
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> Result<Cmd, clap::Error> {
+        Cli::try_parse_from(std::iter::once("cosim").chain(args.iter().copied())).map(|c| c.cmd)
+    }
+
+    #[test]
+    fn bench_arguments_resolve_into_harness_options() {
+        let Cmd::Bench(b) = parse(&[
+            "bench",
+            "--wait",
+            "spin,block",
+            "--only",
+            "lockstep,paper",
+            "--pin",
+            "off",
+            "--fn-time",
+            "0.05",
+            "--controller",
+            "clip",
+        ])
+        .unwrap() else {
+            panic!("not the bench command")
+        };
+        let o = b.options().unwrap();
+        assert_eq!(o.wait, [WaitStrategy::Spin, WaitStrategy::Block]);
+        assert_eq!(
+            o.only,
+            [cosim_bench::Section::Lockstep, cosim_bench::Section::Paper]
+        );
+        assert_eq!(o.pin, cosim_bench::Pinning::Off);
+        assert_eq!(o.fn_time, Duration::from_millis(50));
+        assert_eq!(o.controller, cosim_controller::ControllerKind::Clip);
+        assert_eq!(o.child.args, ["bench", "--child"]);
+    }
+
+    #[test]
+    fn an_unknown_waiting_strategy_is_refused_by_the_parser() {
+        let e = parse(&["bench", "--wait", "poll"]).unwrap_err();
+        assert!(e.to_string().contains("poll"), "{e}");
+    }
+
+    #[test]
+    fn bench_options_refuse_an_unknown_controller_and_a_time_that_is_not_positive() {
+        let Cmd::Bench(b) = parse(&["bench", "--controller", "pid"]).unwrap() else {
+            panic!("not the bench command")
+        };
+        let e = b.options().unwrap_err().to_string();
+        assert!(e.contains("pid") && e.contains("reconstruct"), "{e}");
+        for t in ["0", "-1", "NaN"] {
+            let Cmd::Bench(b) = parse(&["bench", &format!("--fn-time={t}")]).unwrap() else {
+                panic!("not the bench command")
+            };
+            let e = b.options().unwrap_err().to_string();
+            assert!(e.contains("--fn-time"), "{t}: {e}");
+        }
+    }
+
+    #[test]
+    fn run_arguments_resolve_into_a_run_spec() {
+        let Cmd::Run(r) = parse(&[
+            "run",
+            "--config",
+            "configs/paper.toml",
+            "--controller",
+            "clip",
+            "--run-id",
+            "r1",
+            "--transport",
+            "in-process",
+            "--mode",
+            "realtime",
+        ])
+        .unwrap() else {
+            panic!("not the run command")
+        };
+        let s = r.resolve().unwrap();
+        assert_eq!(s.run_id, "r1");
+        assert_eq!(s.out, PathBuf::from("out/r1"));
+        assert_eq!(s.label, "clip (configs/paper.toml)");
+        assert_eq!(s.transport, RunTransport::InProcess);
+        assert_eq!(s.mode, Mode::Realtime);
+        assert_eq!(s.wait, WaitStrategy::default());
+    }
+
+    #[test]
+    fn run_arguments_with_a_bad_controller_or_run_id_are_refused_by_name() {
+        let Cmd::Run(r) = parse(&["run", "--config", "c.toml", "--controller", "pid"]).unwrap()
+        else {
+            panic!("not the run command")
+        };
+        assert!(r.resolve().unwrap_err().to_string().contains("\"pid\""));
+        let Cmd::Run(r) = parse(&["run", "--config", "c.toml", "--run-id", "a b"]).unwrap() else {
+            panic!("not the run command")
+        };
+        assert!(r.resolve().is_err());
+    }
+
+    #[test]
+    fn transport_names_ipc_and_the_transport_itself_mean_two_processes_over_it() {
+        for name in ["ipc", "iceoryx2", "IceOryx2"] {
+            let Cmd::Run(r) = parse(&["run", "--config", "c.toml", "--transport", name]).unwrap()
+            else {
+                panic!("not the run command")
+            };
+            assert_eq!(
+                r.resolve().unwrap().transport,
+                RunTransport::Processes(cosim_common::transport::TransportKind::Iceoryx2),
+                "{name}"
+            );
+        }
+        let e = parse(&["run", "--config", "c.toml", "--transport", "tcp"]).unwrap_err();
+        let e = e.to_string();
+        assert!(
+            e.contains("\"tcp\"") && e.contains("iceoryx2") && e.contains("in-process"),
+            "{e}"
+        );
+        let e = parse(&["run", "--config", "c.toml", "--mode", "warp"]).unwrap_err();
+        let e = e.to_string();
+        assert!(e.contains("\"warp\"") && e.contains("realtime"), "{e}");
+    }
+
+    #[test]
+    fn paper_arguments_become_paper_options() {
+        let Cmd::Paper(p) = parse(&["paper", "--transport", "in-process", "--force"]).unwrap()
+        else {
+            panic!("not the paper command")
+        };
+        let o = p.options();
+        assert_eq!(o.out, PathBuf::from("out/paper"));
+        assert_eq!(o.config, None);
+        assert_eq!(o.transport, RunTransport::InProcess);
+        assert!(o.force);
+    }
 }

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Parser;
 use cosim_launch::cli::{Cli, Cmd};
-use cosim_launch::supervisor::{self, fresh_run_id, RunSpec};
+use cosim_launch::supervisor;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -21,7 +21,7 @@ fn main() -> ExitCode {
         ),
         Cmd::Run(a) => ("cosim run", run(a)),
         Cmd::Paper(a) => ("cosim paper", paper(a)),
-        Cmd::Bench(a) => ("cosim bench", cosim_launch::bench::main_with(a)),
+        Cmd::Bench(a) => ("cosim bench", bench(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -33,38 +33,21 @@ fn main() -> ExitCode {
 }
 
 fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
-    let controller = cosim_controller::cli::parse_kind(&a.controller)?;
-    let run_id = a.run_id.clone().unwrap_or_else(|| fresh_run_id("run"));
-    cosim_common::transport::iox2::validate_run_id(&run_id)?;
-    let out = a
-        .out
-        .clone()
-        .unwrap_or_else(|| std::path::PathBuf::from("out").join(&run_id));
-    let spec = RunSpec {
-        run_id: run_id.clone(),
-        config: a.config.clone(),
-        controller,
-        out: out.clone(),
-        label: format!("{} ({})", controller.name(), a.config.display()),
-        no_torque_limits: a.no_torque_limits,
-        transport: a.transport,
-        mode: a.mode,
-        wait: a.wait,
-        force: a.force,
-    };
-    let s = supervisor::run(&spec).with_context(|| format!("run {run_id}"))?;
+    let spec = a.resolve()?;
+    let s = supervisor::run(&spec).with_context(|| format!("run {}", spec.run_id))?;
     println!(
-        "run {run_id}: {} steps; task velocity error RMS {:.3e} m/s, null velocity error RMS {:.3e} rad/s; outputs in {}",
+        "run {}: {} steps; task velocity error RMS {:.3e} m/s, null velocity error RMS {:.3e} rad/s; outputs in {}",
+        spec.run_id,
         s.steps,
         s.velocity_error.rms,
         s.null_velocity_error.rms,
-        out.display()
+        spec.out.display()
     );
     Ok(())
 }
 
 fn paper(a: &cosim_launch::cli::PaperArgs) -> anyhow::Result<()> {
-    let report = cosim_launch::paper::run_paper(a)?;
+    let report = cosim_launch::paper::run_paper(&a.options())?;
     print!("{}", report.table);
     for e in &report.figure_errors {
         eprintln!("cosim paper: warning: figure not written: {e}");
@@ -75,5 +58,31 @@ fn paper(a: &cosim_launch::cli::PaperArgs) -> anyhow::Result<()> {
         report.out.display(),
         report.out.display()
     );
+    Ok(())
+}
+
+fn bench(a: &cosim_launch::cli::BenchArgs) -> anyhow::Result<()> {
+    if let Some(spec) = &a.child {
+        return cosim_bench::run_child(spec);
+    }
+    let run_paper = |out: &std::path::Path| {
+        let options = cosim_launch::paper::PaperOptions {
+            out: out.to_path_buf(),
+            config: None,
+            transport: cosim_launch::supervisor::RunTransport::default(),
+            force: false,
+        };
+        cosim_launch::paper::run_paper(&options).map(|r| r.figure_errors)
+    };
+    let report = cosim_bench::run(&a.options()?, &run_paper)?;
+    let md = cosim_bench::render_markdown(&report);
+    print!("{md}");
+    if let Some(p) = &a.markdown {
+        std::fs::write(p, &md).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    if let Some(p) = &a.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(p, text).with_context(|| format!("cannot write {}", p.display()))?;
+    }
     Ok(())
 }

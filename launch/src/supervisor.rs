@@ -6,14 +6,60 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use cosim_common::formats::config::RunConfig;
+use cosim_common::transport::TransportKind;
+use cosim_common::wait::WaitStrategy;
 use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::ControllerKind;
 use cosim_plant::output::Summary;
-
-use crate::cli::Transport;
-use cosim_plant_cli::Mode;
+pub use cosim_plant::Mode;
 use std::sync::atomic::Ordering;
+
+/// Where the controller runs and, in its own process, how the plant reaches it
+/// (`--transport`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunTransport {
+    /// One process, the plant calling the controller directly (the determinism reference).
+    InProcess,
+    /// Plant and controller as two processes over this transport.
+    Processes(TransportKind),
+}
+
+impl Default for RunTransport {
+    fn default() -> Self {
+        RunTransport::Processes(TransportKind::default())
+    }
+}
+
+impl std::fmt::Display for RunTransport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RunTransport::InProcess => f.write_str("in-process"),
+            RunTransport::Processes(kind) => kind.fmt(f),
+        }
+    }
+}
+
+impl std::str::FromStr for RunTransport {
+    type Err = String;
+
+    /// `in-process`, `ipc` (the default inter-process transport) or a transport's name.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "in-process" | "inprocess" => Ok(RunTransport::InProcess),
+            "ipc" => Ok(RunTransport::default()),
+            other => other
+                .parse()
+                .map(RunTransport::Processes)
+                .map_err(|e: String| {
+                    format!(
+                        "{e}, in-process (one process) or ipc (the default, {})",
+                        TransportKind::default()
+                    )
+                }),
+        }
+    }
+}
 
 /// One fully resolved run.
 #[derive(Debug, Clone)]
@@ -30,12 +76,12 @@ pub struct RunSpec {
     pub label: String,
     /// Remove the actuator limits on both sides.
     pub no_torque_limits: bool,
-    /// Transport.
-    pub transport: Transport,
+    /// One process, or two and the transport between them.
+    pub transport: RunTransport,
     /// Lockstep or real time.
     pub mode: Mode,
     /// How the two processes wait for each other.
-    pub wait: cosim_common::wait::WaitStrategy,
+    pub wait: WaitStrategy,
     /// Replace the outputs of an earlier run in `out`.
     pub force: bool,
 }
@@ -55,11 +101,11 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     if spec.no_torque_limits {
         cfg.remove_torque_limits();
     }
-    if spec.mode == Mode::Realtime && spec.transport == Transport::InProcess {
+    if spec.mode == Mode::Realtime && spec.transport == RunTransport::InProcess {
         bail!("real-time mode needs plant and controller in two processes: drop --transport in-process (or use --mode lockstep)");
     }
     match spec.transport {
-        Transport::InProcess => {
+        RunTransport::InProcess => {
             let model = cfg.model()?;
             let runtime = ControllerRuntime::new(&cfg, &model, spec.controller)?;
             let mut link = InProcessLink::new(runtime, spec.run_id.clone());
@@ -72,7 +118,7 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
                 &mut link,
             )
         }
-        Transport::Ipc => run_processes(spec, &cfg),
+        RunTransport::Processes(kind) => run_processes(spec, kind, &cfg),
     }
 }
 
@@ -87,7 +133,11 @@ fn child(exe: &Path, args: &[String]) -> anyhow::Result<Child> {
 /// Spawns `cosim plant` and `cosim controller` for the run and waits for both. If one fails,
 /// the other is given the configured step timeout to notice and stop by itself, then killed,
 /// so no child outlives the launcher.
-fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
+fn run_processes(
+    spec: &RunSpec,
+    transport: TransportKind,
+    cfg: &RunConfig,
+) -> anyhow::Result<Summary> {
     // Refuse outputs that cannot be written before any process starts (the plant claims the
     // directory itself, again before its link opens).
     cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;
@@ -126,6 +176,7 @@ fn run_processes(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Summary> {
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
     for args in [&mut plant_args, &mut ctrl_args] {
         args.extend(["--wait".into(), spec.wait.as_str().into()]);
+        args.extend(["--transport".into(), transport.as_str().into()]);
     }
     let mut children = [
         ("plant", child(&exe, &plant_args)?),

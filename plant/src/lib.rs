@@ -23,6 +23,53 @@ use cosim_common::physics::null_space::NullSpace;
 use cosim_common::transport::TransportError;
 use nalgebra::DVector;
 
+/// How the plant paces its steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Mode {
+    /// Wait for the command answering each step (deterministic; the default).
+    #[default]
+    Lockstep,
+    /// Step against the wall clock; late or missing commands get the fallback policies (two
+    /// processes only).
+    Realtime,
+}
+
+impl Mode {
+    /// Every mode, in the order of the help texts.
+    pub const ALL: [Mode; 2] = [Mode::Lockstep, Mode::Realtime];
+
+    /// Lower-case name, as a command-line value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Lockstep => "lockstep",
+            Mode::Realtime => "realtime",
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+
+    /// Parses a mode's name (case-insensitive, `real-time` accepted); the error lists the
+    /// known ones.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let s = s.trim();
+        if s.eq_ignore_ascii_case("real-time") {
+            return Ok(Mode::Realtime);
+        }
+        Self::ALL
+            .into_iter()
+            .find(|m| m.as_str().eq_ignore_ascii_case(s))
+            .ok_or_else(|| format!("unknown mode {s:?}; known: lockstep, realtime"))
+    }
+}
+
 /// Why a plant run stopped early.
 #[derive(Debug, thiserror::Error)]
 pub enum PlantError {

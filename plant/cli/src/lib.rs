@@ -19,15 +19,7 @@ use cosim_plant::output::{read_log, Histogram, RunOutputs, RunReport, Summary, L
 use cosim_plant::realtime::run_realtime;
 use cosim_plant::session::{run, PlantSpec, STOP};
 
-/// How the plant paces its steps.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
-pub enum Mode {
-    /// Wait for the command answering each step (deterministic; the default).
-    #[default]
-    Lockstep,
-    /// Step against the wall clock; late or missing commands get the fallback policies.
-    Realtime,
-}
+pub use cosim_plant::Mode;
 
 /// Arguments of the plant process.
 #[derive(Debug, Clone, clap::Args)]
@@ -47,8 +39,8 @@ pub struct PlantArgs {
     /// Remove every actuator torque limit from the configuration (must match the controller).
     #[arg(long)]
     pub no_torque_limits: bool,
-    /// Lockstep (deterministic) or real time against the wall clock.
-    #[arg(long, value_enum, default_value = "lockstep")]
+    /// lockstep (deterministic) or realtime (against the wall clock).
+    #[arg(long, value_name = "MODE", default_value_t)]
     pub mode: Mode,
     /// How the plant waits for each command: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value_t)]
