@@ -1,4 +1,4 @@
-//! Per-step cost of the controllers: one `Controller::compute` for `nolimit`, `clip`,
+//! Per-step cost of the controllers: one `Controller::compute` for `clip`,
 //! `reconstruct` (at a state where joint 1 saturates and at one where nothing does) and
 //! `resolved-acceleration` on the paper's arm; the pieces of the reconstruct step (eq. 5 alone,
 //! eqs. 14–21 alone, the wire round of `ControllerRuntime::respond`); and the
@@ -27,8 +27,8 @@ fn bench_paper(c: &mut Criterion) {
     let (sat, unsat) = paper_states(&cfg);
     let mut g = c.benchmark_group("controller_step/paper-3r");
     let cases: [(&str, ControllerKind, &Visited); 5] = [
-        ("nolimit", ControllerKind::Nolimit, &unsat),
-        ("clip", ControllerKind::Clip, &sat),
+        ("clip-unsaturated", ControllerKind::Clip, &unsat),
+        ("clip-saturated", ControllerKind::Clip, &sat),
         (
             "reconstruct-unsaturated",
             ControllerKind::Reconstruct,

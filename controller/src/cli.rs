@@ -20,7 +20,7 @@ pub struct ControllerArgs {
     #[arg(long, value_name = "FILE", required_unless_present = "list")]
     pub config: Option<PathBuf>,
     /// Controller to run (see --list).
-    #[arg(long, value_name = "NAME", default_value = "reconstruct")]
+    #[arg(long, value_name = "NAME", default_value = "reconstruct", help = controller_help())]
     pub controller: String,
     /// Remove every actuator torque limit from the configuration (must match the plant).
     #[arg(long)]
@@ -44,18 +44,26 @@ pub fn list_text() -> String {
         .collect()
 }
 
-/// Parses a controller name, with the list of valid names in the error.
+/// Help text of a `--controller` option: the built-in names, from [`ControllerKind::ALL`].
+pub fn controller_help() -> String {
+    format!(
+        "Controller to run: {} (see --list)",
+        ControllerKind::names()
+    )
+}
+
+/// Parses a controller name, with the list of valid names in the error (and the replacement
+/// of a name that is gone).
 pub fn parse_kind(name: &str) -> anyhow::Result<ControllerKind> {
     match ControllerKind::from_name(name) {
         Some(k) => Ok(k),
-        None => bail!(
-            "unknown controller {name:?}; available: {}",
-            ControllerKind::ALL
-                .iter()
-                .map(|k| k.name())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
+        None => match ControllerKind::replacement_hint(name) {
+            Some(hint) => bail!("unknown controller {name:?}: {hint}"),
+            None => bail!(
+                "unknown controller {name:?}; available: {}",
+                ControllerKind::names()
+            ),
+        },
     }
 }
 

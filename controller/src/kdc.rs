@@ -12,7 +12,7 @@ use nalgebra::{DVector, Matrix3};
 
 use crate::params::{BuiltinParams, NullGoal};
 use crate::reconstruct::Reconstruction;
-use crate::{ControlError, ControlInput, ControlOutput, Controller};
+use crate::{ControlError, ControlInput, ControlOutput, Controller, ControllerKind};
 
 /// Gains of the outer loops (diagonal matrices as vectors).
 #[derive(Debug, Clone, PartialEq)]
@@ -298,16 +298,13 @@ pub fn initial_orientation(
 /// How [`KdcController`] treats actuator limits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TorqueHandling {
-    /// Send eq. 5 unchanged, no saturation reported.
-    AsComputed,
     /// Send eq. 5 unchanged and report which joints it drives past their limits.
     Clip,
     /// Reconstruct the torque under saturation (eqs. 14–21).
     Reconstruct,
 }
 
-/// [`Kdc`] composed with a [`TorqueHandling`]: the `nolimit`, `clip` and `reconstruct`
-/// controllers.
+/// [`Kdc`] composed with a [`TorqueHandling`]: the `clip` and `reconstruct` controllers.
 #[derive(Debug, Clone)]
 pub struct KdcController {
     kdc: Kdc,
@@ -344,9 +341,8 @@ impl KdcController {
 impl Controller for KdcController {
     fn name(&self) -> &'static str {
         match self.handling {
-            TorqueHandling::AsComputed => "nolimit",
-            TorqueHandling::Clip => "clip",
-            TorqueHandling::Reconstruct => "reconstruct",
+            TorqueHandling::Clip => ControllerKind::Clip.name(),
+            TorqueHandling::Reconstruct => ControllerKind::Reconstruct.name(),
         }
     }
 
@@ -363,10 +359,6 @@ impl Controller for KdcController {
         out.task_not_held = false;
         out.task_residual = 0.0;
         match self.handling {
-            TorqueHandling::AsComputed => {
-                out.tau.copy_from(&out.tau_raw);
-                out.saturated = 0;
-            }
             TorqueHandling::Clip => {
                 out.tau.copy_from(&out.tau_raw);
                 out.saturated = self.kdc.model.limit_violations(out.tau.as_slice());

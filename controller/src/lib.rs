@@ -2,9 +2,9 @@
 //! connects a controller to a plant through a [`cosim_common::transport::ControllerLink`].
 //!
 //! Built-in controllers ([`ControllerKind`]):
-//! - `nolimit`: the kinematically decomposed dynamic controller (eq. 5 with eqs. 22–24), sent as is;
-//! - `clip`: the same torque, flagged where it exceeds a limit; the plant's actuators clip it
-//!   (the paper's Fig. 2);
+//! - `clip`: the kinematically decomposed dynamic controller (eq. 5 with eqs. 22–24), sent as
+//!   computed and flagged where it exceeds a limit; the plant's actuators clip it (the paper's
+//!   Fig. 2; with the limits removed it is the paper's Fig. 1);
 //! - `reconstruct`: eq. 5 followed by the torque reconstruction of eqs. 14–21 (Fig. 3);
 //! - `resolved-acceleration`: a conventional resolved-acceleration controller with joint damping
 //!   of the null motion, to compare against.
@@ -125,11 +125,10 @@ pub trait Controller: Send {
 }
 
 /// The built-in controllers, selectable by name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ControllerKind {
-    /// Kinematically decomposed dynamic controller (eq. 5), torque sent as computed.
-    Nolimit,
-    /// Eq. 5 sent as computed; the plant's actuator limits clip it (saturation flagged).
+    /// Kinematically decomposed dynamic controller (eq. 5) sent as computed; the plant's
+    /// actuator limits clip it (saturation flagged).
     Clip,
     /// Eq. 5, then the saturated torque is reconstructed with the redundancy (eqs. 14–21).
     Reconstruct,
@@ -139,17 +138,12 @@ pub enum ControllerKind {
 
 impl ControllerKind {
     /// All built-in controllers.
-    pub const ALL: [ControllerKind; 4] = [
-        Self::Nolimit,
-        Self::Clip,
-        Self::Reconstruct,
-        Self::ResolvedAcceleration,
-    ];
+    pub const ALL: [ControllerKind; 3] =
+        [Self::Clip, Self::Reconstruct, Self::ResolvedAcceleration];
 
     /// Command-line name.
     pub fn name(self) -> &'static str {
         match self {
-            Self::Nolimit => "nolimit",
             Self::Clip => "clip",
             Self::Reconstruct => "reconstruct",
             Self::ResolvedAcceleration => "resolved-acceleration",
@@ -159,8 +153,7 @@ impl ControllerKind {
     /// One-line description for `--list`.
     pub fn describe(self) -> &'static str {
         match self {
-            Self::Nolimit => "kinematically decomposed dynamic controller (eq. 5, eqs. 22-24), torque sent as computed",
-            Self::Clip => "eq. 5 sent as computed; the plant's actuator limits clip it (paper Fig. 2)",
+            Self::Clip => "kinematically decomposed dynamic controller (eq. 5, eqs. 22-24) sent as computed; the plant's actuator limits clip it (paper Fig. 2; Fig. 1 with --no-torque-limits)",
             Self::Reconstruct => "eq. 5 with the saturated torque reconstructed through the redundancy (eqs. 14-21, paper Fig. 3)",
             Self::ResolvedAcceleration => "resolved-acceleration control, null motion only damped (baseline)",
         }
@@ -171,6 +164,19 @@ impl ControllerKind {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
 
+    /// The names, comma-separated, for help texts and errors.
+    pub fn names() -> String {
+        Self::ALL.map(Self::name).join(", ")
+    }
+
+    /// What to use instead of a name that once named a built-in controller.
+    pub fn replacement_hint(name: &str) -> Option<&'static str> {
+        (name == "nolimit").then_some(
+            "`nolimit` sent the same torque as `clip`: use --controller clip --no-torque-limits \
+             (the paper's Fig. 1)",
+        )
+    }
+
     /// Builds the controller for a configuration.
     pub fn build(
         self,
@@ -178,11 +184,6 @@ impl ControllerKind {
         model: &RobotModel,
     ) -> Result<Box<dyn Controller>, ControlError> {
         Ok(match self {
-            Self::Nolimit => Box::new(kdc::KdcController::new(
-                cfg,
-                model,
-                kdc::TorqueHandling::AsComputed,
-            )?),
             Self::Clip => Box::new(kdc::KdcController::new(
                 cfg,
                 model,

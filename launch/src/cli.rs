@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
 use cosim_bench::{BenchOptions, ChildCommand, Pinning, Section};
-use cosim_common::transport::iox2::validate_run_id;
+use cosim_common::transport::validate_run_id;
 use cosim_common::wait::WaitStrategy;
 
 use crate::paper::PaperOptions;
@@ -29,7 +29,8 @@ pub struct Cli {
 /// Subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Cmd {
-    /// Reproduce the paper's Figures 1-3: runs the nolimit, clip and reconstruct scenarios
+    /// Reproduce the paper's Figures 1-3: runs the nolimit (clip without torque limits), clip
+    /// and reconstruct scenarios
     /// (plant and controller as two processes each) and writes logs, summaries, figures and a
     /// comparison table.
     Paper(PaperArgs),
@@ -71,8 +72,8 @@ pub struct RunArgs {
     /// Run configuration (TOML); see configs/paper.toml for every field.
     #[arg(long, value_name = "FILE")]
     pub config: PathBuf,
-    /// Controller (nolimit, clip, reconstruct, resolved-acceleration).
-    #[arg(long, value_name = "NAME", default_value = "reconstruct")]
+    /// Controller (see `cosim controller --list`).
+    #[arg(long, value_name = "NAME", default_value = "reconstruct", help = cosim_controller::cli::controller_help())]
     pub controller: String,
     /// Output directory [default: out/RUN_ID].
     #[arg(long, value_name = "DIR")]

@@ -38,7 +38,7 @@ pub struct Scenario {
 pub const SCENARIOS: [Scenario; 3] = [
     Scenario {
         name: "nolimit",
-        controller: ControllerKind::Nolimit,
+        controller: ControllerKind::Clip,
         no_torque_limits: true,
         title: "nolimit: no torque limit (Fig. 1)",
     },

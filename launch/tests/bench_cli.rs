@@ -67,7 +67,7 @@ fn bench_runs_and_writes_json_and_markdown() {
             "M(q), CRBA",
             "forward dynamics (prepare + solve)",
             "plant RK4 step",
-            "controller nolimit",
+            "controller clip, unsaturated",
             "controller reconstruct, saturated",
         ] {
             assert!(

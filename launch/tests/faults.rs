@@ -425,7 +425,7 @@ fn eight_concurrent_runs_do_not_cross_talk() {
         &[("duration = 2.0      # s, a", "duration = 0.3      # s, a")],
     );
     let cfgs = cfg.to_str().unwrap();
-    let names = ["nolimit", "clip", "reconstruct", "resolved-acceleration"];
+    let names = ["clip", "reconstruct", "resolved-acceleration"];
     let children: Vec<_> = (0..8)
         .map(|i| {
             let out = dir.join(format!("run{i}"));
@@ -434,7 +434,7 @@ fn eight_concurrent_runs_do_not_cross_talk() {
                 "--config",
                 cfgs,
                 "--controller",
-                names[i % 4],
+                names[i % names.len()],
                 "--out",
                 out.to_str().unwrap(),
                 "--run-id",
@@ -452,7 +452,7 @@ fn eight_concurrent_runs_do_not_cross_talk() {
             "--config",
             cfgs,
             "--controller",
-            names[i % 4],
+            names[i % names.len()],
             "--out",
             solo.to_str().unwrap(),
             "--transport",

@@ -276,7 +276,12 @@ pub(crate) fn step_rows(
     // eq. 5 exceeds joint 1's limit.
     let (sat, unsat) = run_states(cfg, 100)?;
     let mut cases: Vec<Case<'_>> = vec![
-        ("controller nolimit", ControllerKind::Nolimit, cfg, &unsat),
+        (
+            "controller clip, unsaturated",
+            ControllerKind::Clip,
+            cfg,
+            &unsat,
+        ),
         (
             "controller reconstruct, unsaturated",
             ControllerKind::Reconstruct,
@@ -317,7 +322,7 @@ pub(crate) fn step_rows(
         let (_, state) = run_states(&base, PANDA_STEP)?;
         let model = base.model()?;
         let mut out = ControlOutput::new(&model);
-        ControllerKind::Nolimit.build(&base, &model)?.compute(
+        ControllerKind::Clip.build(&base, &model)?.compute(
             &ControlInput {
                 step: state.step,
                 t: state.step as f64 * base.dt_ns() as f64 * 1e-9,
@@ -332,7 +337,12 @@ pub(crate) fn step_rows(
             Some(("panda_joint2", 0.8 * out.tau_raw[1].abs())),
         )?;
         let cases: Vec<Case<'_>> = vec![
-            ("controller nolimit", ControllerKind::Nolimit, &base, &state),
+            (
+                "controller clip, unsaturated",
+                ControllerKind::Clip,
+                &base,
+                &state,
+            ),
             (
                 "controller clip, saturated",
                 ControllerKind::Clip,
