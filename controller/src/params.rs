@@ -141,6 +141,24 @@ mod tests {
     }
 
     #[test]
+    fn a_value_of_the_wrong_type_names_its_line_key_and_element() {
+        let e = paper_with("kv = [10.0, 10.0]", "kv = [10.0, \"ten\"]").unwrap_err();
+        let line = line_of("kv = ");
+        assert!(
+            e.contains("edited.toml")
+                && e.contains(&format!("line {line}, controller.kv[1]"))
+                && e.contains("expected f64"),
+            "{e}"
+        );
+        let e = paper_with("kappa = 30.0", "kappa = \"high\"").unwrap_err();
+        let line = line_of("kappa = ");
+        assert!(
+            e.contains(&format!("line {line}, controller.kappa:")),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn gain_counts_follow_the_task_and_the_redundancy() {
         let e = paper_with("knull = [100.0]", "knull = [100.0, 1.0]").unwrap_err();
         assert!(

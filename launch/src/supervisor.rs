@@ -138,6 +138,12 @@ fn run_processes(
     transport: TransportKind,
     cfg: &RunConfig,
 ) -> anyhow::Result<Summary> {
+    // Refuse a model or controller parameters the controller would refuse, with the
+    // configuration's own message, before anything is created or started.
+    let model = cfg.model()?;
+    spec.controller
+        .build(cfg, &model)
+        .with_context(|| format!("controller {}", spec.controller.name()))?;
     // Refuse outputs that cannot be written before any process starts (the plant claims the
     // directory itself, again before its link opens).
     cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;

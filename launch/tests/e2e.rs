@@ -249,6 +249,25 @@ fn handshake_mismatch_is_refused_at_start() {
     assert!(all.matches("0x").count() >= 2, "both values named: {all}");
 }
 
+/// A controller parameter the controller refuses stops `cosim run` before any process starts:
+/// the error names the file, line and key, and no output directory is created.
+#[test]
+fn a_bad_controller_parameter_is_refused_before_the_processes_start() {
+    let (dir, id) = scratch("badparam");
+    let cfg = config_with(&dir, &[("kv = [10.0, 10.0]", "kv = [10.0, \"ten\"]")]);
+    let out = dir.join("out");
+    for controller in ["clip", "reconstruct"] {
+        let o = run_cmd(&cfg, controller, &out, "ipc", &id);
+        let e = stderr(&o);
+        assert!(!o.status.success(), "{e}");
+        assert!(
+            e.contains("config.toml") && e.contains("kv") && e.contains("line 74"),
+            "{e}"
+        );
+        assert!(!out.exists(), "{controller}: an output directory was made");
+    }
+}
+
 /// Two runs at the same time under different run ids do not see each other: each log equals
 /// its solo run.
 #[test]
@@ -354,9 +373,22 @@ fn help_documents_every_command_and_bad_arguments_are_refused() {
     }
     let o = cosim(&["controller", "--list"]);
     let list = String::from_utf8_lossy(&o.stdout);
-    for name in ["nolimit", "clip", "reconstruct", "resolved-acceleration"] {
+    for name in ["clip", "reconstruct", "resolved-acceleration"] {
         assert!(list.contains(name), "{list}");
     }
+    assert!(!list.contains("nolimit"), "{list}");
+    let o = cosim(&[
+        "run",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--controller",
+        "nolimit",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--controller clip --no-torque-limits"),
+        "{}",
+        stderr(&o)
+    );
     let o = cosim(&[
         "run",
         "--config",

@@ -223,27 +223,41 @@ impl ControllerSection {
 
     /// Reads the section into `T`. A key `T` does not know, a missing one or a value of the
     /// wrong type is a [`ConfigError::Parse`] naming the file, the line of the key (or of the
-    /// `[controller]` header) and the key.
+    /// `[controller]` header) and the key, with the element of an array that is wrong
+    /// (`controller.kv[1]`).
     pub fn parse<T: serde::de::DeserializeOwned>(&self) -> Result<T, ConfigError> {
-        T::deserialize(toml::Value::Table(self.table.clone())).map_err(|e| {
-            let message = e.message().trim_end().to_string();
+        serde_path_to_error::deserialize(toml::Value::Table(self.table.clone())).map_err(|e| {
+            let message = e.inner().message().trim_end().to_string();
+            // The key the error is at (empty for an unknown or missing key: the message names
+            // it in backticks).
+            let at = e.path().to_string();
+            let at = at.trim_start_matches('.');
+            let key = match e.path().iter().next() {
+                Some(serde_path_to_error::Segment::Map { key }) => Some(key.as_str()),
+                _ => None,
+            };
             let (path, line) = match &self.origin {
-                Some(o) => (o.0.clone(), self.line_of(&o.1, &message)),
+                Some(o) => (o.0.clone(), self.line_of(&o.1, key, &message)),
                 None => (PathBuf::new(), None),
+            };
+            let place = if at.is_empty() {
+                "[controller]".to_string()
+            } else {
+                format!("controller.{at}")
             };
             ConfigError::Parse {
                 path,
                 message: match line {
-                    Some(l) => format!("line {l}, [controller]: {message}"),
-                    None => format!("[controller]: {message}"),
+                    Some(l) => format!("line {l}, {place}: {message}"),
+                    None => format!("{place}: {message}"),
                 },
             }
         })
     }
 
-    /// The 1-based line of the key an error message names in backticks (`unknown field
-    /// \`ki\``), or of the `[controller]` header when it names none that is written there.
-    fn line_of(&self, text: &str, message: &str) -> Option<usize> {
+    /// The 1-based line of `key`, else of the key an error message names in backticks
+    /// (`unknown field \`ki\``), or of the `[controller]` header when neither is written there.
+    fn line_of(&self, text: &str, key: Option<&str>, message: &str) -> Option<usize> {
         let lines: Vec<&str> = text.lines().collect();
         let header = lines
             .iter()
@@ -252,7 +266,7 @@ impl ControllerSection {
             .iter()
             .position(|l| l.trim_start().starts_with('['))
             .map_or(lines.len(), |i| header + 1 + i);
-        let key = message.split('`').nth(1).filter(|k| !k.is_empty());
+        let key = key.or_else(|| message.split('`').nth(1).filter(|k| !k.is_empty()));
         let at = key.and_then(|k| {
             (header + 1..end).find(|&i| {
                 let l = lines[i].trim_start();
