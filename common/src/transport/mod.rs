@@ -32,6 +32,38 @@ pub fn stop_requested() -> bool {
     STOP.load(Ordering::Relaxed)
 }
 
+/// Longest accepted run id, in bytes.
+pub const MAX_RUN_ID_LEN: usize = 64;
+
+/// Checks that `run` is a run id every transport accepts (it names services, nodes and
+/// topics): 1 to [`MAX_RUN_ID_LEN`] characters out of `A-Z a-z 0-9 _ -`.
+pub fn validate_run_id(run: &str) -> Result<(), TransportError> {
+    let fail = |reason: String| {
+        Err(TransportError::InvalidRunId {
+            run: run.to_owned(),
+            reason,
+        })
+    };
+    if run.is_empty() {
+        return fail("it is empty".into());
+    }
+    if run.len() > MAX_RUN_ID_LEN {
+        return fail(format!(
+            "it has {} bytes, at most {MAX_RUN_ID_LEN} are allowed",
+            run.len()
+        ));
+    }
+    if let Some(c) = run
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || *c == '_' || *c == '-'))
+    {
+        return fail(format!(
+            "character {c:?} is not allowed (only A-Z, a-z, 0-9, '_' and '-')"
+        ));
+    }
+    Ok(())
+}
+
 /// Which side of a run a process plays.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Role {

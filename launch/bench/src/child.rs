@@ -10,14 +10,15 @@ use anyhow::Context;
 use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState};
 use cosim_common::physics::model::RobotModel;
-use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, Iox2PlantLink};
-use cosim_common::transport::{ControllerLink, PlantLink, TransportError};
+use cosim_common::transport::{
+    open_controller_link, open_plant_link, ControllerLink, LinkOptions, PlantLink, TransportError,
+    TransportKind,
+};
 use cosim_common::wait::WaitStrategy;
 use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::{ControllerRuntime, Timeouts};
 use cosim_plant::output::{Event, Recorder, RunOutputs, StepRecord};
 use cosim_plant::PlantSpec;
-use iceoryx2::prelude::ipc;
 use serde::{Deserialize, Serialize};
 
 /// What a child process does.
@@ -101,7 +102,9 @@ fn measure(spec: &ChildSpec) -> anyhow::Result<ChildResult> {
         .wait
         .parse()
         .map_err(|e| anyhow::anyhow!("bench child: {e}"))?;
-    let opts = Iox2Options::with_wait(wait);
+    // The links the product opens: the transport factory's, over iceoryx2 between processes.
+    let opts = LinkOptions { wait };
+    let transport = TransportKind::Iceoryx2;
     let id = spec.run.clone();
     let mut result = ChildResult::default();
     match spec.role {
@@ -111,15 +114,15 @@ fn measure(spec: &ChildSpec) -> anyhow::Result<ChildResult> {
             let kind = cosim_controller::cli::parse_kind(&spec.controller)?;
             if spec.role == ChildRole::Controller {
                 let mut rt = ControllerRuntime::new(&cfg, &model, kind)?;
-                let mut link = Iox2ControllerLink::<ipc::Service>::open_with(&id, &opts)?;
+                let mut link = open_controller_link(transport, &id, &opts)?;
                 let timeouts = Timeouts::from_config(&cfg);
                 let answered = if spec.timed_links {
-                    let mut timed = TimedControllerLink::new(&mut link, cfg.steps());
+                    let mut timed = TimedControllerLink::new(&mut *link, cfg.steps());
                     let r = cosim_controller::runtime::run(&mut rt, &mut timed, timeouts);
                     result.busy_ns.extend(timed.busy_ns);
                     r
                 } else {
-                    cosim_controller::runtime::run(&mut rt, &mut link, timeouts)
+                    cosim_controller::runtime::run(&mut rt, &mut *link, timeouts)
                 };
                 answered.map_err(|e| anyhow::anyhow!("{e}"))?;
             } else {
@@ -130,8 +133,8 @@ fn measure(spec: &ChildSpec) -> anyhow::Result<ChildResult> {
                     inproc = InProcessLink::new(rt, id.clone());
                     &mut inproc
                 } else {
-                    iox = Iox2PlantLink::<ipc::Service>::open_with(&id, &opts)?;
-                    &mut iox
+                    iox = open_plant_link(transport, &id, &opts)?;
+                    &mut *iox
                 };
                 let log = spec.log_dir.as_ref().map(|d| d.join(&id));
                 let mut rec = TimingRecorder::new(&cfg, log.as_deref(), &id)?;
@@ -150,12 +153,12 @@ fn measure(spec: &ChildSpec) -> anyhow::Result<ChildResult> {
             result.samples_ns = echo_in_process(spec.pingpong_trips);
         }
         ChildRole::EchoPlant => {
-            let mut link = Iox2PlantLink::<ipc::Service>::open_with(&id, &opts)?;
-            result.samples_ns = echo_plant(&mut link, spec.pingpong_trips.max(1))?;
+            let mut link = open_plant_link(transport, &id, &opts)?;
+            result.samples_ns = echo_plant(&mut *link, spec.pingpong_trips.max(1))?;
         }
         ChildRole::EchoController => {
-            let mut link = Iox2ControllerLink::<ipc::Service>::open_with(&id, &opts)?;
-            echo_controller(&mut link)?;
+            let mut link = open_controller_link(transport, &id, &opts)?;
+            echo_controller(&mut *link)?;
         }
     }
     Ok(result)

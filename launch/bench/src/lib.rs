@@ -32,9 +32,8 @@
 //! The lockstep and ping-pong rows are measured in child processes ([`run_child`], started as
 //! [`BenchOptions::child`] says: `cosim bench --child SPEC`), optionally under `taskset` for
 //! pinning, so that in-process and two-process figures are taken the same way. The two-process
-//! children use the real [`Iox2PlantLink`](cosim_common::transport::iox2::Iox2PlantLink) and
-//! [`Iox2ControllerLink`](cosim_common::transport::iox2::Iox2ControllerLink) over
-//! `ipc::Service`. Rows are measured in rounds ([`BenchOptions::reps`]), every round visiting
+//! children open the links the plant and controller processes open (the transport factory's,
+//! iceoryx2 between processes). Rows are measured in rounds ([`BenchOptions::reps`]), every round visiting
 //! every row, so that a noisy moment of a shared machine is spread over all rows; ratios are
 //! only ever taken between rows of one invocation.
 //!

@@ -46,8 +46,7 @@ use crate::wait::WaitStrategy;
 type PubSubFactory<S, T> = publish_subscribe::PortFactory<S, T, ()>;
 type EventFactory<S> = event::PortFactory<S>;
 
-/// Longest accepted run id, in bytes.
-pub const MAX_RUN_ID_LEN: usize = 64;
+pub use super::{validate_run_id, MAX_RUN_ID_LEN};
 
 /// Upper bound of one blocking wait; the peer's liveness is checked whenever one expires idle.
 pub const MAX_WAIT_SLICE: Duration = Duration::from_millis(50);
@@ -209,35 +208,6 @@ impl Iox2Names {
             Role::Controller => &self.controller_node,
         }
     }
-}
-
-/// Checks that `run` is usable in service names: 1 to [`MAX_RUN_ID_LEN`] characters out of
-/// `A-Z a-z 0-9 _ -`.
-pub fn validate_run_id(run: &str) -> Result<(), TransportError> {
-    let fail = |reason: String| {
-        Err(TransportError::InvalidRunId {
-            run: run.to_owned(),
-            reason,
-        })
-    };
-    if run.is_empty() {
-        return fail("it is empty".into());
-    }
-    if run.len() > MAX_RUN_ID_LEN {
-        return fail(format!(
-            "it has {} bytes, at most {MAX_RUN_ID_LEN} are allowed",
-            run.len()
-        ));
-    }
-    if let Some(c) = run
-        .chars()
-        .find(|c| !(c.is_ascii_alphanumeric() || *c == '_' || *c == '-'))
-    {
-        return fail(format!(
-            "character {c:?} is not allowed (only A-Z, a-z, 0-9, '_' and '-')"
-        ));
-    }
-    Ok(())
 }
 
 /// The iceoryx2 configuration every link uses: the built-in defaults (`Config::default()`), so
