@@ -13,6 +13,9 @@
 //!
 //! [`plot_latency`] draws timing histograms. The crate takes plain data ([`FigureData`],
 //! [`HistogramSeries`]) and knows nothing of how a run produced it.
+//!
+//! (About 1,000 lines of drawing and 250 of tests in one file on purpose: the panels, legends,
+//! ranges and the font share private types, and the crate is only this.)
 #![warn(missing_docs)]
 
 use std::error::Error;
