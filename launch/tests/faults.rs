@@ -298,9 +298,17 @@ fn realtime_restart_with_two_null_coordinates_recovers_null_tracking() {
         );
         return;
     }
+    // The recovery can wrap joints by whole turns (seen: q3 at -8 rad); the joint-centre goal
+    // then pulls them back with a steady null speed of about 1 rad/s, which K_null tracks with
+    // a lag of about 1 % of that speed. So the error is judged against the desired null speed:
+    // a null basis that differed between plant and controller (a rotation within the null
+    // space) would give an error of the order of the speed itself.
+    let speed = worst(from..4000, &|r: &Vec<f64>| r[d1].hypot(r[d2]));
+    let allowed = 5e-3_f64.max(0.03 * speed);
     assert!(
-        before < 1e-3 && after < 5e-3 && tip < 1e-3,
-        "null tracking error before the loss {before:e}, from step {from} {after:e}; \
+        before < 1e-3 && after < allowed && tip < 1e-3,
+        "null tracking error before the loss {before:e}, from step {from} {after:e} \
+         (allowed {allowed:e}: desired null speed up to {speed:e} rad/s); \
          tip error from step {from} {tip:e} m"
     );
 }
