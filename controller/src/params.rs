@@ -141,6 +141,37 @@ mod tests {
     }
 
     #[test]
+    fn the_table_of_another_controller_is_passed_over_and_read_on_its_own() {
+        let extra = "null_goal = \"manipulability\"\n\n[controller.mine]\ngain = 2.5\n";
+        let p = paper_with("null_goal = \"manipulability\"\n", extra).unwrap();
+        assert_eq!(p.kappa, 30.0);
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper.toml");
+        let text = std::fs::read_to_string(&path).unwrap().replacen(
+            "null_goal = \"manipulability\"\n",
+            extra,
+            1,
+        );
+        let cfg = RunConfig::from_toml_str(&text, Path::new("edited.toml")).unwrap();
+        #[derive(serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Mine {
+            gain: f64,
+        }
+        let mine = cfg.controller.sub("mine").unwrap().unwrap();
+        assert_eq!(mine.parse::<Mine>().unwrap().gain, 2.5);
+        assert!(cfg.controller.sub("yours").unwrap().is_none());
+        let bad = text.replacen("gain = 2.5", "gain = 2.5\ngian = 1.0", 1);
+        let cfg = RunConfig::from_toml_str(&bad, Path::new("edited.toml")).unwrap();
+        let e = cfg.controller.sub("mine").unwrap().unwrap().parse::<Mine>();
+        let e = e.err().unwrap().to_string();
+        let line = bad.lines().position(|l| l.starts_with("gian")).unwrap() + 1;
+        assert!(
+            e.contains(&format!("line {line}, controller.mine.gian:")) && e.contains("`gian`"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn a_value_of_the_wrong_type_names_its_line_key_and_element() {
         let e = paper_with("kv = [10.0, 10.0]", "kv = [10.0, \"ten\"]").unwrap_err();
         let line = line_of("kv = ");

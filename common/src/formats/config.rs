@@ -181,6 +181,11 @@ fn one() -> u32 {
 /// not interpret. The plant never reads them; each controller reads its own keys with
 /// [`ControllerSection::parse`] into a type of its own that refuses unknown keys, and its
 /// errors name the file, the line and the key as the configuration's own errors do.
+///
+/// The keys of `[controller]` itself are the built-in laws'. A controller of your own keeps its
+/// keys in a table of its own name, `[controller.NAME]`, read with
+/// [`ControllerSection::sub`]; [`ControllerSection::parse`] of `[controller]` passes over
+/// such tables, so one file can hold the parameters of several controllers.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(transparent)]
 pub struct ControllerSection {
@@ -188,6 +193,10 @@ pub struct ControllerSection {
     /// The file and its text, to point an error at the line of the key.
     #[serde(skip)]
     origin: Option<std::sync::Arc<(PathBuf, String)>>,
+    /// The table's dotted name in messages and its header: empty for `controller`, else
+    /// the name of the sub-table.
+    #[serde(skip)]
+    sub: String,
 }
 
 impl PartialEq for ControllerSection {
@@ -203,6 +212,29 @@ impl ControllerSection {
         &self.table
     }
 
+    /// The dotted name of this table: `controller` or `controller.NAME`.
+    pub fn name(&self) -> String {
+        if self.sub.is_empty() {
+            "controller".into()
+        } else {
+            format!("controller.{}", self.sub)
+        }
+    }
+
+    /// `[controller.NAME]`, the section of the controller called `name`: `None` where the file
+    /// has none. A value of `controller.NAME` that is not a table is an error.
+    pub fn sub(&self, name: &str) -> Result<Option<ControllerSection>, ConfigError> {
+        match self.table.get(name) {
+            None => Ok(None),
+            Some(toml::Value::Table(t)) => Ok(Some(ControllerSection {
+                table: t.clone(),
+                origin: self.origin.clone(),
+                sub: name.to_owned(),
+            })),
+            Some(_) => Err(self.invalid(name, "must be a table ([controller.NAME])")),
+        }
+    }
+
     /// Sets (or replaces) parameter `key`.
     pub fn set(&mut self, key: &str, value: impl Into<toml::Value>) {
         self.table.insert(key.to_owned(), value.into());
@@ -216,7 +248,7 @@ impl ControllerSection {
                 .as_ref()
                 .map(|o| o.0.clone())
                 .unwrap_or_default(),
-            field: format!("controller.{key}"),
+            field: format!("{}.{key}", self.name()),
             rule: rule.into(),
         }
     }
@@ -226,7 +258,14 @@ impl ControllerSection {
     /// `[controller]` header) and the key, with the element of an array that is wrong
     /// (`controller.kv[1]`).
     pub fn parse<T: serde::de::DeserializeOwned>(&self) -> Result<T, ConfigError> {
-        serde_path_to_error::deserialize(toml::Value::Table(self.table.clone())).map_err(|e| {
+        // `[controller]` passes over the tables of other controllers ([`Self::sub`]).
+        let keys: toml::Table = self
+            .table
+            .iter()
+            .filter(|(_, v)| !(self.sub.is_empty() && v.is_table()))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        serde_path_to_error::deserialize(toml::Value::Table(keys)).map_err(|e| {
             let message = e.inner().message().trim_end().to_string();
             // The key the error is at (empty for an unknown or missing key: the message names
             // it in backticks).
@@ -241,9 +280,9 @@ impl ControllerSection {
                 None => (PathBuf::new(), None),
             };
             let place = if at.is_empty() {
-                "[controller]".to_string()
+                format!("[{}]", self.name())
             } else {
-                format!("controller.{at}")
+                format!("{}.{at}", self.name())
             };
             ConfigError::Parse {
                 path,
@@ -259,9 +298,10 @@ impl ControllerSection {
     /// (`unknown field \`ki\``), or of the `[controller]` header when neither is written there.
     fn line_of(&self, text: &str, key: Option<&str>, message: &str) -> Option<usize> {
         let lines: Vec<&str> = text.lines().collect();
+        let header_text = format!("[{}]", self.name());
         let header = lines
             .iter()
-            .position(|l| l.trim_start().starts_with("[controller]"))?;
+            .position(|l| l.trim_start().starts_with(&header_text))?;
         let end = lines[header + 1..]
             .iter()
             .position(|l| l.trim_start().starts_with('['))
