@@ -283,9 +283,16 @@ pub fn run(
     }
     loop {
         let next = runtime.answered();
-        let state = link
-            .recv_state(Instant::now() + timeouts.step)
-            .map_err(transport(next))?;
+        let state = match link.recv_state(Instant::now() + timeouts.step) {
+            Ok(state) => state,
+            Err(e @ TransportError::Interrupted { .. }) => {
+                // An orderly goodbye: the plant ends the run at once and keeps its outputs,
+                // instead of waiting for a controller that is gone.
+                abort(link, next, &"stopped by a signal (SIGINT or SIGTERM)");
+                return Err(transport(next)(e));
+            }
+            Err(e) => return Err(transport(next)(e)),
+        };
         match runtime.origin(&state.header) {
             Origin::Own => {}
             Origin::Foreign => {

@@ -13,7 +13,7 @@ use cosim_common::transport::validate_run_id;
 use cosim_common::wait::WaitStrategy;
 
 use crate::paper::PaperOptions;
-use crate::supervisor::{fresh_run_id, Mode, RunSpec, RunTransport};
+use crate::supervisor::{fresh_run_id, ControllerChoice, Mode, RunSpec, RunTransport};
 
 /// Co-simulation of robot manipulators: a plant process integrates the dynamics, a controller
 /// process computes joint torques, exchanging state and torque over iceoryx2 shared memory in
@@ -75,6 +75,11 @@ pub struct RunArgs {
     /// Controller (see `cosim controller --list`).
     #[arg(long, value_name = "NAME", default_value = "reconstruct", help = cosim_controller::cli::controller_help())]
     pub controller: String,
+    /// A controller program of your own instead of a built-in one: its command line, split
+    /// as a shell splits words; the launcher appends `--run ID --config FILE` (and
+    /// `--no-torque-limits`, `--wait`, `--transport`). See docs/controllers.md.
+    #[arg(long, value_name = "COMMAND", conflicts_with = "controller")]
+    pub controller_cmd: Option<String>,
     /// Output directory [default: out/RUN_ID].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -115,7 +120,17 @@ impl RunArgs {
     /// The run these arguments describe: the controller name checked, the run id generated
     /// (or the given one checked) and the output directory defaulted.
     pub fn resolve(&self) -> anyhow::Result<RunSpec> {
-        let controller = cosim_controller::cli::parse_kind(&self.controller)?;
+        let controller = match &self.controller_cmd {
+            None => ControllerChoice::Builtin(cosim_controller::cli::parse_kind(&self.controller)?),
+            Some(cmd) => match shlex::split(cmd) {
+                Some(argv) if !argv.is_empty() => ControllerChoice::Command(argv),
+                Some(_) => bail!("--controller-cmd is empty"),
+                None => {
+                    bail!("--controller-cmd {cmd:?}: unbalanced quotes or a trailing backslash")
+                }
+            },
+        };
+        let label = format!("{} ({})", controller.describe(), self.config.display());
         let run_id = self.run_id.clone().unwrap_or_else(|| fresh_run_id("run"));
         validate_run_id(&run_id)?;
         let out = self
@@ -127,7 +142,7 @@ impl RunArgs {
             config: self.config.clone(),
             controller,
             out,
-            label: format!("{} ({})", controller.name(), self.config.display()),
+            label,
             no_torque_limits: self.no_torque_limits,
             transport: self.transport,
             mode: self.mode,
@@ -355,6 +370,51 @@ mod tests {
         let e = parse(&["run", "--config", "c.toml", "--mode", "warp"]).unwrap_err();
         let e = e.to_string();
         assert!(e.contains("\"warp\"") && e.contains("realtime"), "{e}");
+    }
+
+    #[test]
+    fn a_controller_command_is_split_as_a_shell_splits_it() {
+        let Cmd::Run(r) = parse(&[
+            "run",
+            "--config",
+            "c.toml",
+            "--controller-cmd",
+            "python3 'my ctl.py' --gain 3",
+        ])
+        .unwrap() else {
+            panic!("not the run command")
+        };
+        let s = r.resolve().unwrap();
+        assert_eq!(
+            s.controller,
+            ControllerChoice::Command(vec![
+                "python3".into(),
+                "my ctl.py".into(),
+                "--gain".into(),
+                "3".into()
+            ])
+        );
+        assert_eq!(s.label, "python3 my ctl.py --gain 3 (c.toml)");
+        for bad in ["python3 'open", "", "  "] {
+            let Cmd::Run(r) =
+                parse(&["run", "--config", "c.toml", "--controller-cmd", bad]).unwrap()
+            else {
+                panic!("not the run command")
+            };
+            let e = r.resolve().unwrap_err().to_string();
+            assert!(e.contains("--controller-cmd"), "{bad:?}: {e}");
+        }
+        let e = parse(&[
+            "run",
+            "--config",
+            "c.toml",
+            "--controller",
+            "clip",
+            "--controller-cmd",
+            "x",
+        ])
+        .unwrap_err();
+        assert!(e.to_string().contains("cannot be used with"), "{e}");
     }
 
     #[test]

@@ -132,7 +132,7 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
         let spec = RunSpec {
             run_id: fresh_run_id(&format!("paper-{}", sc.name)),
             config: config.clone(),
-            controller: sc.controller,
+            controller: sc.controller.into(),
             out: out.join(sc.name),
             label: title(&sc),
             no_torque_limits: sc.no_torque_limits,

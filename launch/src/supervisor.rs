@@ -61,6 +61,33 @@ impl std::str::FromStr for RunTransport {
     }
 }
 
+/// Which controller a run uses.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ControllerChoice {
+    /// A built-in law, run by `cosim controller` (or in this process).
+    Builtin(ControllerKind),
+    /// A program of the user's: `argv[0]` and its arguments, to which the launcher appends the
+    /// flags every controller process takes (`--run ID --config FILE`, `--no-torque-limits`
+    /// when asked, `--wait`, `--transport`); see docs/controllers.md.
+    Command(Vec<String>),
+}
+
+impl ControllerChoice {
+    /// How the run's label and messages name it: the built-in name, or the command line.
+    pub fn describe(&self) -> String {
+        match self {
+            ControllerChoice::Builtin(kind) => kind.name().to_string(),
+            ControllerChoice::Command(argv) => argv.join(" "),
+        }
+    }
+}
+
+impl From<ControllerKind> for ControllerChoice {
+    fn from(kind: ControllerKind) -> Self {
+        ControllerChoice::Builtin(kind)
+    }
+}
+
 /// One fully resolved run.
 #[derive(Debug, Clone)]
 pub struct RunSpec {
@@ -68,8 +95,8 @@ pub struct RunSpec {
     pub run_id: String,
     /// Configuration file given to both sides.
     pub config: PathBuf,
-    /// Controller.
-    pub controller: ControllerKind,
+    /// Controller: built-in or a command of the user's.
+    pub controller: ControllerChoice,
     /// Output directory.
     pub out: PathBuf,
     /// Label in summary and figure.
@@ -106,8 +133,11 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     }
     match spec.transport {
         RunTransport::InProcess => {
+            let ControllerChoice::Builtin(kind) = spec.controller else {
+                bail!("a controller command runs as a process of its own: drop --transport in-process");
+            };
             let model = cfg.model()?;
-            let runtime = ControllerRuntime::new(&cfg, &model, spec.controller)?;
+            let runtime = ControllerRuntime::new(&cfg, &model, kind)?;
             let mut link = InProcessLink::new(runtime, spec.run_id.clone());
             cosim_plant_cli::run_with_outputs(
                 &spec.run_id,
@@ -141,9 +171,10 @@ fn run_processes(
     // Refuse a model or controller parameters the controller would refuse, with the
     // configuration's own message, before anything is created or started.
     let model = cfg.model()?;
-    spec.controller
-        .build(cfg, &model)
-        .with_context(|| format!("controller {}", spec.controller.name()))?;
+    if let ControllerChoice::Builtin(kind) = spec.controller {
+        kind.build(cfg, &model)
+            .with_context(|| format!("controller {}", kind.name()))?;
+    }
     // Refuse outputs that cannot be written before any process starts (the plant claims the
     // directory itself, again before its link opens).
     cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;
@@ -160,15 +191,30 @@ fn run_processes(
         "--label".into(),
         spec.label.clone(),
     ];
-    let mut ctrl_args = vec![
-        "controller".to_string(),
+    // The built-in controllers run as `cosim controller --controller NAME`, a command as
+    // given; both get the flags of every controller process.
+    let (ctrl_exe, mut ctrl_args) = match &spec.controller {
+        ControllerChoice::Builtin(kind) => (
+            exe.clone(),
+            vec![
+                "controller".to_string(),
+                "--controller".into(),
+                kind.name().into(),
+            ],
+        ),
+        ControllerChoice::Command(argv) => {
+            let Some((program, args)) = argv.split_first() else {
+                bail!("the controller command is empty");
+            };
+            (PathBuf::from(program), args.to_vec())
+        }
+    };
+    ctrl_args.extend([
         "--run".into(),
         spec.run_id.clone(),
         "--config".into(),
         config,
-        "--controller".into(),
-        spec.controller.name().into(),
-    ];
+    ]);
     if spec.no_torque_limits {
         plant_args.push("--no-torque-limits".into());
         ctrl_args.push("--no-torque-limits".into());
@@ -184,10 +230,17 @@ fn run_processes(
         args.extend(["--wait".into(), spec.wait.as_str().into()]);
         args.extend(["--transport".into(), transport.as_str().into()]);
     }
-    let mut children = [
-        ("plant", child(&exe, &plant_args)?),
-        ("controller", child(&exe, &ctrl_args)?),
-    ];
+    let mut plant = child(&exe, &plant_args)?;
+    let controller = match child(&ctrl_exe, &ctrl_args) {
+        Ok(c) => c,
+        Err(e) => {
+            // No plant may be left waiting for a controller that never started.
+            let _ = plant.kill();
+            let _ = plant.wait();
+            return Err(e);
+        }
+    };
+    let mut children = [("plant", plant), ("controller", controller)];
     let grace = Duration::from_secs_f64(cfg.transport.step_timeout) + Duration::from_secs(2);
     let mut status: [Option<ExitStatus>; 2] = [None, None];
     let mut first_failure: Option<Instant> = None;

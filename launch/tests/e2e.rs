@@ -249,6 +249,81 @@ fn handshake_mismatch_is_refused_at_start() {
     assert!(all.matches("0x").count() >= 2, "both values named: {all}");
 }
 
+/// `--controller-cmd` runs a program of the user's as the controller process, with the flags
+/// of every controller process appended; here that program is the built-in controller
+/// process itself, so the log must equal the built-in run's to the byte. In one process, or as
+/// a program that does not exist, it is refused by name.
+#[test]
+fn a_controller_command_runs_as_the_controller_process() {
+    let (dir, id) = scratch("cmd");
+    let cfg = paper_toml();
+    let cfgs = cfg.to_str().unwrap();
+    let own = dir.join("own");
+    let cmd = format!("'{COSIM}' controller --controller reconstruct");
+    let o = cosim(&[
+        "run",
+        "--config",
+        cfgs,
+        "--controller-cmd",
+        &cmd,
+        "--out",
+        own.to_str().unwrap(),
+        "--run-id",
+        &id,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let builtin = dir.join("builtin");
+    let o = run_cmd(
+        &cfg,
+        "reconstruct",
+        &builtin,
+        "in-process",
+        &format!("{id}-b"),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_logs_equal(&own.join("log.csv"), &builtin.join("log.csv"));
+    assert!(
+        summary(&own)["label"]
+            .as_str()
+            .unwrap()
+            .contains("controller --controller reconstruct"),
+        "{}",
+        summary(&own)
+    );
+
+    let o = cosim(&[
+        "run",
+        "--config",
+        cfgs,
+        "--controller-cmd",
+        &cmd,
+        "--transport",
+        "in-process",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("drop --transport in-process"),
+        "{}",
+        stderr(&o)
+    );
+    let missing = dir.join("no-such-controller");
+    let o = cosim(&[
+        "run",
+        "--config",
+        cfgs,
+        "--controller-cmd",
+        missing.to_str().unwrap(),
+        "--out",
+        dir.join("missing").to_str().unwrap(),
+        "--run-id",
+        &format!("{id}-m"),
+    ]);
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("cannot start") && e.contains("no-such-controller"),
+        "{e}"
+    );
+}
+
 /// A controller parameter the controller refuses stops `cosim run` before any process starts:
 /// the error names the file, line and key, and no output directory is created.
 #[test]

@@ -1,0 +1,207 @@
+//! The `joint-pd` binary as the controller process of a real plant over iceoryx2: the plant
+//! runs in this test's process (the `cosim-plant` library), the controller is the example's
+//! own binary, started the way a user starts it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cosim_plant::output::read_log;
+use cosim_plant_cli::{main_with, Mode, PlantArgs};
+
+const JOINT_PD: &str = env!("CARGO_BIN_EXE_joint-pd");
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// A fresh directory and run id.
+fn scratch(name: &str) -> (PathBuf, String) {
+    let id = format!("t-jpd-{name}-{}", std::process::id());
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(&id);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    (dir, id)
+}
+
+/// configs/planar-4r.toml with `extra` appended, in `dir` (the URDF path made absolute).
+fn config(dir: &Path, edits: &[(&str, &str)], extra: &str) -> PathBuf {
+    let mut text = std::fs::read_to_string(workspace().join("configs/planar-4r.toml")).unwrap();
+    let urdf = workspace().join("models/planar_4r.urdf");
+    text = text.replacen(
+        "urdf = \"../models/planar_4r.urdf\"",
+        &format!("urdf = {:?}", urdf.to_str().unwrap()),
+        1,
+    );
+    for (from, to) in edits {
+        assert!(text.contains(from), "{from:?} not in planar-4r.toml");
+        text = text.replacen(from, to, 1);
+    }
+    text.push_str(extra);
+    let p = dir.join("config.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn plant_args(id: &str, cfg: &Path, out: &Path) -> PlantArgs {
+    PlantArgs {
+        run: id.into(),
+        config: cfg.to_path_buf(),
+        out: Some(out.to_path_buf()),
+        label: None,
+        no_torque_limits: false,
+        mode: Mode::Lockstep,
+        wait: Default::default(),
+        transport: Default::default(),
+        force: false,
+        exit_with_parent: None,
+    }
+}
+
+fn controller(id: &str, cfg: &Path) -> Child {
+    Command::new(JOINT_PD)
+        .args(["--run", id, "--config", cfg.to_str().unwrap()])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("joint-pd starts")
+}
+
+fn finish(mut c: Child, limit: Duration) -> std::process::Output {
+    let start = Instant::now();
+    while c.try_wait().unwrap().is_none() {
+        if start.elapsed() > limit {
+            let _ = c.kill();
+            panic!("joint-pd still running after {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    c.wait_with_output().unwrap()
+}
+
+/// Gravity-compensated PD holding the start: with the arm at rest in a vertical plane, the
+/// gravity term cancels the weight, so the joints stay where they are to rounding. Without the
+/// compensation (or with its sign wrong) the arm would sag by g/K_p, about 0.01 rad and more.
+#[test]
+fn joint_pd_holds_a_vertical_arm_at_its_start_against_gravity() {
+    let (dir, id) = scratch("hold");
+    let cfg = config(&dir, &[], "\n[controller.joint-pd]\nomega = 25.0\n");
+    let out = dir.join("out");
+    let ctrl = controller(&id, &cfg);
+    let summary = main_with(&plant_args(&id, &cfg, &out)).expect("the run completes");
+    let o = finish(ctrl, Duration::from_secs(30));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(summary.steps, 2000);
+    let log = read_log(&out.join("log.csv")).unwrap();
+    let q: Vec<usize> = (1..=4)
+        .map(|i| log.column(&format!("q{i}")).expect("q columns"))
+        .collect();
+    let first = &log.rows[0];
+    let drift = log
+        .rows
+        .iter()
+        .flat_map(|row| q.iter().map(move |&c| (row[c] - first[c]).abs()))
+        .fold(0.0, f64::max);
+    assert!(drift < 1e-9, "the arm moved by {drift} rad");
+    let tau1 = log.column("tau1").unwrap();
+    assert!(
+        first[tau1].abs() > 1.0,
+        "joint 1 carries the arm's weight: {}",
+        first[tau1]
+    );
+}
+
+/// A goal away from the start: the PD pulls the arm there (it settles within a few K_d/K_p
+/// time constants), and an unknown key in its section is refused by name and line.
+#[test]
+fn joint_pd_reaches_its_goal_and_refuses_an_unknown_parameter() {
+    let (dir, id) = scratch("goal");
+    let goal = [0.8, 0.2, 0.9, -0.3];
+    let cfg = config(
+        &dir,
+        &[("torque_limits = \"urdf\"", "torque_limits = \"none\"")],
+        &format!("\n[controller.joint-pd]\nq_goal = {goal:?}\n"),
+    );
+    let out = dir.join("out");
+    let ctrl = controller(&id, &cfg);
+    main_with(&plant_args(&id, &cfg, &out)).expect("the run completes");
+    let o = finish(ctrl, Duration::from_secs(30));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log = read_log(&out.join("log.csv")).unwrap();
+    let last = log.rows.last().unwrap();
+    let first = &log.rows[0];
+    for (i, goal) in goal.into_iter().enumerate() {
+        let c = log.column(&format!("q{}", i + 1)).unwrap();
+        assert!(
+            (first[c] - goal).abs() > 0.1,
+            "joint {}: the start is already at the goal",
+            i + 1
+        );
+        assert!(
+            (last[c] - goal).abs() < 1e-3,
+            "joint {}: {} rad, goal {goal}",
+            i + 1,
+            last[c]
+        );
+    }
+
+    let (dir, id) = scratch("unknown");
+    let cfg = config(&dir, &[], "\n[controller.joint-pd]\nki = [1.0]\n");
+    let o = finish(controller(&id, &cfg), Duration::from_secs(30));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        e.starts_with("joint-pd: error:") && e.contains("`ki`") && e.contains("config.toml"),
+        "{e}"
+    );
+}
+
+/// SIGTERM to the controller mid-run: it says goodbye, and the plant ends the run with the
+/// reason and keeps the rows it had.
+#[test]
+fn a_stopped_joint_pd_tells_the_plant_which_keeps_its_outputs() {
+    let (dir, id) = scratch("stop");
+    let cfg = config(
+        &dir,
+        &[
+            ("duration = 2.0\n", "duration = 600.0\n"),
+            (
+                "duration = 2.0          # s",
+                "duration = 600.0          # s",
+            ),
+        ],
+        "",
+    );
+    let out = dir.join("out");
+    let ctrl = controller(&id, &cfg);
+    let pid = ctrl.id();
+    let plant = {
+        let (id, cfg, out) = (id.clone(), cfg.clone(), out.clone());
+        std::thread::spawn(move || main_with(&plant_args(&id, &cfg, &out)))
+    };
+    // Wait until the run is under way, then stop the controller.
+    let start = Instant::now();
+    while std::fs::metadata(out.join("log.csv")).map_or(0, |m| m.len()) < 100_000 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the run did not start"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let status = Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let o = finish(ctrl, Duration::from_secs(30));
+    assert!(!o.status.success());
+    let e = plant
+        .join()
+        .unwrap()
+        .expect_err("the plant reports the stop");
+    let e = format!("{e:#}");
+    assert!(e.contains("stopped by a signal"), "{e}");
+    let log = read_log(&out.join("log.csv")).unwrap();
+    assert!(log.rows.len() > 100, "{} rows kept", log.rows.len());
+}
