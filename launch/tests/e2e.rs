@@ -282,14 +282,30 @@ fn a_controller_command_runs_as_the_controller_process() {
     );
     assert!(o.status.success(), "{}", stderr(&o));
     assert_logs_equal(&own.join("log.csv"), &builtin.join("log.csv"));
+    let s = summary(&own);
     assert!(
-        summary(&own)["label"]
+        s["label"]
             .as_str()
             .unwrap()
             .contains("controller --controller reconstruct"),
-        "{}",
-        summary(&own)
+        "{s}"
     );
+    // What ran: cosim's version and commit, and the parameters the controller was given.
+    assert_eq!(s["cosim"]["version"], env!("CARGO_PKG_VERSION"), "{s}");
+    let head = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(workspace())
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map_or("unknown".to_string(), |o| {
+            String::from_utf8_lossy(&o.stdout).trim().to_string()
+        });
+    assert_eq!(s["cosim"]["revision"], head.as_str(), "{s}");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let table: toml::Table = toml::from_str(&text).unwrap();
+    let params = serde_json::to_value(&table["controller"]).unwrap();
+    assert_eq!(s["controller_params"], params, "{s}");
 
     let o = cosim(&[
         "run",

@@ -112,6 +112,10 @@ fn with_outputs(
     let model = spec.cfg.model()?;
     let mut outputs = RunOutputs::create(out, run_id, label, &model, spec.cfg.sim.dt)
         .with_context(|| format!("cannot create outputs in {}", out.display()))?;
+    outputs.set_controller_params(
+        serde_json::to_value(spec.cfg.controller.table())
+            .context("the [controller] table as JSON")?,
+    );
     let start = Instant::now();
     let result = body(spec, &mut outputs);
     let wall = start.elapsed().as_secs_f64();

@@ -285,6 +285,11 @@ impl RunOutputs {
         })
     }
 
+    /// Records in `summary.json` the `[controller]` table the run's controller was given.
+    pub fn set_controller_params(&mut self, params: serde_json::Value) {
+        self.summary.set_controller_params(params);
+    }
+
     /// The directory the outputs are written to.
     pub fn dir(&self) -> &Path {
         &self.dir

@@ -16,13 +16,41 @@ use crate::out_dir::create_file;
 /// Name of the summary in a run's output directory.
 pub const SUMMARY_FILE: &str = "summary.json";
 
+/// What produced a run: cosim's version and the commit its plant was built from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct BuildInfo {
+    /// The package version (`cosim --version`).
+    pub version: String,
+    /// `git rev-parse HEAD` when the plant was built ("unknown" outside a git checkout;
+    /// uncommitted changes are not detected).
+    pub revision: String,
+}
+
+impl BuildInfo {
+    /// This build's.
+    pub fn current() -> Self {
+        Self {
+            version: env!("CARGO_PKG_VERSION").into(),
+            revision: env!("COSIM_REVISION").into(),
+        }
+    }
+}
+
 /// Per-run figures written to `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     /// Run id.
     pub run: String,
-    /// Label of the run (scenario or controller name).
+    /// Label of the run (scenario or controller name; for `cosim run --controller-cmd`, the
+    /// command).
     pub label: String,
+    /// The cosim that ran the plant.
+    #[serde(default)]
+    pub cosim: BuildInfo,
+    /// The configuration's `[controller]` table, which the controller was given (the plant
+    /// does not read it).
+    #[serde(default)]
+    pub controller_params: serde_json::Value,
     /// `"ok"` or `"failed"`.
     pub status: String,
     /// The error of a failed run.
@@ -204,6 +232,7 @@ struct RealtimeCounts {
 pub struct SummaryRecorder {
     run: String,
     label: String,
+    controller_params: serde_json::Value,
     model: RobotModel,
     dt: f64,
     steps: u64,
@@ -233,6 +262,7 @@ impl SummaryRecorder {
         Self {
             run: run.into(),
             label: label.into(),
+            controller_params: serde_json::Value::Null,
             model: model.clone(),
             dt,
             steps: 0,
@@ -254,6 +284,11 @@ impl SummaryRecorder {
             realtime: None,
             rss_start: 0,
         }
+    }
+
+    /// Records the `[controller]` table the run's controller was given.
+    pub fn set_controller_params(&mut self, params: serde_json::Value) {
+        self.controller_params = params;
     }
 
     /// The summary so far, with `error` for a failed run, the run's wall-clock time and the
@@ -283,6 +318,8 @@ impl SummaryRecorder {
         Summary {
             run: self.run.clone(),
             label: self.label.clone(),
+            cosim: BuildInfo::current(),
+            controller_params: self.controller_params.clone(),
             status: if error.is_none() { "ok" } else { "failed" }.into(),
             error,
             steps: self.steps,
