@@ -39,12 +39,26 @@ pub enum Cmd {
     /// Benchmarks of whole lockstep runs: in-process vs two processes, waiting strategies,
     /// scaling with the number of joints.
     Bench(BenchArgs),
+    /// Print the robot model of a configuration as JSON (model.json: joints, bodies, limits,
+    /// gravity, task, dt and the identity both sides compare; docs/protocol.md, section 3.1).
+    Model(ModelArgs),
     /// The plant process (same as `cosim-plant`).
     #[command(hide = true)]
     Plant(cosim_plant_cli::PlantArgs),
     /// The controller process (same as `cosim-controller`).
     #[command(hide = true)]
     Controller(cosim_controller::cli::ControllerArgs),
+}
+
+/// Arguments of `cosim model`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ModelArgs {
+    /// Run configuration (TOML).
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// The model with every actuator torque limit removed (as `cosim run --no-torque-limits`).
+    #[arg(long)]
+    pub no_torque_limits: bool,
 }
 
 /// Arguments of `cosim paper`.

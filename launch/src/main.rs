@@ -22,6 +22,7 @@ fn main() -> ExitCode {
         Cmd::Run(a) => ("cosim run", run(a)),
         Cmd::Paper(a) => ("cosim paper", paper(a)),
         Cmd::Bench(a) => ("cosim bench", bench(a)),
+        Cmd::Model(a) => ("cosim model", model(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -43,6 +44,18 @@ fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
         s.null_velocity_error.rms,
         spec.out.display()
     );
+    Ok(())
+}
+
+fn model(a: &cosim_launch::cli::ModelArgs) -> anyhow::Result<()> {
+    let mut cfg = cosim_common::formats::config::RunConfig::from_file(&a.config)?;
+    if a.no_torque_limits {
+        cfg.remove_torque_limits();
+    }
+    let model = cfg.model()?;
+    let description =
+        cosim_common::formats::model_json::ModelDescription::of(&model, Some(cfg.dt_ns()));
+    print!("{}", description.to_json());
     Ok(())
 }
 

@@ -710,38 +710,88 @@ impl RobotModel {
         (pos, vel)
     }
 
-    /// A 64-bit FNV-1a hash of the model (joint kinds, placements, axes and limits, bodies, tip,
-    /// gravity, task space, torque limits; not the names), computed over its canonical bincode
-    /// encoding. Both sides of a run compare it at the handshake.
+    /// The model's identity, compared by both sides of a run at the handshake: 64-bit FNV-1a
+    /// ([`fnv1a`]) over [`RobotModel::identity_bytes`]. Equal for equal dynamics, kinematics,
+    /// limits, gravity and task, whatever the name or how the model was described (a planar
+    /// `[[robot.link]]` arm and the same arm from URDF have one identity).
     pub fn hash(&self) -> u64 {
-        let joints: Vec<_> = self
+        fnv1a(&self.identity_bytes())
+    }
+
+    /// The canonical rendering of the model that [`RobotModel::hash`] hashes, defined to the
+    /// byte in docs/protocol.md (section 3.1), so that a peer in any language can compute it
+    /// from the model description: the ASCII text `cosim-model-1` and a NUL byte; the number
+    /// of joints as u32; per joint (base outwards) its kind (u8: 0 revolute, 1 prismatic), its
+    /// rotation (9 × f64, row-major), translation (3), axis (3), position limit (u8 present,
+    /// then lower and upper, 0 when absent), velocity limit (u8, then the value), the body's
+    /// mass, centre of mass (3) and inertia (9, row-major), the torque limit (u8, lower,
+    /// upper); then the tip rotation (9) and translation (3), gravity (3) and the task (u8: 0
+    /// planar, 1 position, 2 pose). Integers and f64 (IEEE 754 bits) are little-endian.
+    pub fn identity_bytes(&self) -> Vec<u8> {
+        fn f(out: &mut Vec<u8>, xs: &[f64]) {
+            for x in xs {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        fn mat(out: &mut Vec<u8>, m: &Matrix3<f64>) {
+            for r in 0..3 {
+                f(out, &[m[(r, 0)], m[(r, 1)], m[(r, 2)]]);
+            }
+        }
+        fn opt(out: &mut Vec<u8>, v: Option<&[f64]>, len: usize) {
+            match v {
+                Some(v) => {
+                    out.push(1);
+                    f(out, v);
+                }
+                None => {
+                    out.push(0);
+                    f(out, &vec![0.0; len]);
+                }
+            }
+        }
+        let mut out = Vec::with_capacity(64 + self.dof() * 220);
+        out.extend_from_slice(IDENTITY_MAGIC);
+        out.extend_from_slice(&(self.dof() as u32).to_le_bytes());
+        for ((j, b), lim) in self
             .joints
             .iter()
-            .map(|j| {
-                (
-                    j.kind,
-                    j.rotation,
-                    j.translation,
-                    j.axis,
-                    j.position_limit,
-                    j.velocity_limit,
-                )
-            })
-            .collect();
-        let canonical = (
-            joints,
-            &self.bodies,
-            self.tip_rotation,
-            self.tip_translation,
-            self.gravity,
-            self.task,
-            &self.torque_limits,
-        );
-        let bytes = bincode::serde::encode_to_vec(canonical, bincode::config::standard())
-            .expect("encoding plain numbers into a Vec cannot fail");
-        fnv1a(&bytes)
+            .zip(&self.bodies)
+            .zip(&self.torque_limits)
+        {
+            out.push(match j.kind {
+                JointKind::Revolute => 0,
+                JointKind::Prismatic => 1,
+            });
+            mat(&mut out, &j.rotation);
+            f(&mut out, j.translation.as_slice());
+            f(&mut out, j.axis.as_slice());
+            opt(&mut out, j.position_limit.as_ref().map(|l| &l[..]), 2);
+            opt(
+                &mut out,
+                j.velocity_limit.as_ref().map(std::slice::from_ref),
+                1,
+            );
+            f(&mut out, &[b.mass]);
+            f(&mut out, b.com.as_slice());
+            mat(&mut out, &b.inertia);
+            let lim = lim.map(|l| [l.lower, l.upper]);
+            opt(&mut out, lim.as_ref().map(|l| &l[..]), 2);
+        }
+        mat(&mut out, &self.tip_rotation);
+        f(&mut out, self.tip_translation.as_slice());
+        f(&mut out, self.gravity.as_slice());
+        out.push(match self.task {
+            TaskSpace::Planar => 0,
+            TaskSpace::Position => 1,
+            TaskSpace::Pose => 2,
+        });
+        out
     }
 }
+
+/// The first bytes of [`RobotModel::identity_bytes`]: the rendering's name and version.
+pub const IDENTITY_MAGIC: &[u8] = b"cosim-model-1\0";
 
 /// 64-bit FNV-1a over `bytes`.
 pub fn fnv1a(bytes: &[u8]) -> u64 {
