@@ -306,6 +306,18 @@ fn a_controller_command_runs_as_the_controller_process() {
     let table: toml::Table = toml::from_str(&text).unwrap();
     let params = serde_json::to_value(&table["controller"]).unwrap();
     assert_eq!(s["controller_params"], params, "{s}");
+    // The model beside the outputs, for controllers that do not read TOML: its identity is
+    // the run's, and it reads back into the same model.
+    let text = std::fs::read_to_string(own.join("model.json")).unwrap();
+    let d: cosim_common::formats::model_json::ModelDescription =
+        serde_json::from_str(&text).unwrap();
+    assert_eq!(d.identity, s["model_hash"].as_str().unwrap());
+    assert_eq!(d.dt_ns, Some(1_000_000));
+    let model = cosim_common::formats::config::RunConfig::from_file(&cfg)
+        .unwrap()
+        .model()
+        .unwrap();
+    assert_eq!(d.to_model().unwrap().hash(), model.hash());
 
     let o = cosim(&[
         "run",

@@ -15,9 +15,10 @@ use std::path::{Path, PathBuf};
 use nix::fcntl::{Flock, FlockArg, OFlag};
 
 /// Files a run writes into its output directory.
-pub const RUN_FILES: [&str; 6] = [
+pub const RUN_FILES: [&str; 7] = [
     "log.csv",
     "summary.json",
+    "model.json",
     "events.log",
     "timing.csv",
     "figure.png",

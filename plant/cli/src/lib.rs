@@ -112,6 +112,8 @@ fn with_outputs(
     let model = spec.cfg.model()?;
     let mut outputs = RunOutputs::create(out, run_id, label, &model, spec.cfg.sim.dt)
         .with_context(|| format!("cannot create outputs in {}", out.display()))?;
+    cosim_plant::output::write_model_file(out, &model, spec.cfg.dt_ns())
+        .with_context(|| format!("cannot write the model description in {}", out.display()))?;
     outputs.set_controller_params(
         serde_json::to_value(spec.cfg.controller.table())
             .context("the [controller] table as JSON")?,

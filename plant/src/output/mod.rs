@@ -25,6 +25,22 @@ pub use summary::{
     rss_kib, write_summary, ErrorStats, RealtimeSummary, Summary, SummaryRecorder, SUMMARY_FILE,
 };
 pub use tee::Tee;
+
+/// Name of the model description in a run's output directory.
+pub const MODEL_FILE: &str = "model.json";
+
+/// Writes `dir/model.json`, the model the run integrates in the JSON schema of
+/// [`cosim_common::formats::model_json`] (with its identity and `dt_ns`), created anew
+/// ([`crate::out_dir::create_file`]), so that a controller in any language can read the robot
+/// it controls and compute the identity it must send.
+pub fn write_model_file(dir: &Path, model: &RobotModel, dt_ns: u64) -> std::io::Result<()> {
+    use std::io::Write as _;
+    let text =
+        cosim_common::formats::model_json::ModelDescription::of(model, Some(dt_ns)).to_json();
+    let mut f = crate::out_dir::create_file(&dir.join(MODEL_FILE))?;
+    f.write_all(text.as_bytes())?;
+    f.sync_data()
+}
 pub use timing::{Histogram, QuantileStats, TimingHistograms, TimingRecorder, TIMING_FILE};
 
 /// Everything recorded about one control step.
