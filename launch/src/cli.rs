@@ -74,10 +74,24 @@ pub struct PaperArgs {
     /// transport's name, or in-process.
     #[arg(long, value_name = "NAME", default_value = "ipc")]
     pub transport: RunTransport,
+    /// Also run a controller program of your own, as a fourth scenario `own` under the
+    /// configuration's torque limits, compared with the paper's in the table and the figure
+    /// (the command as for `cosim run --controller-cmd`).
+    #[arg(long, value_name = "COMMAND")]
+    pub controller_cmd: Option<String>,
     /// Replace the outputs of an earlier `cosim paper` in the output directory (refused
     /// otherwise).
     #[arg(long)]
     pub force: bool,
+}
+
+/// A `--controller-cmd` split as a shell splits words (quotes, backslashes), not empty.
+fn split_command(cmd: &str) -> anyhow::Result<Vec<String>> {
+    match shlex::split(cmd) {
+        Some(argv) if !argv.is_empty() => Ok(argv),
+        Some(_) => bail!("--controller-cmd is empty"),
+        None => bail!("--controller-cmd {cmd:?}: unbalanced quotes or a trailing backslash"),
+    }
 }
 
 /// Arguments of `cosim run`.
@@ -119,14 +133,19 @@ pub struct RunArgs {
 }
 
 impl PaperArgs {
-    /// The options of [`crate::paper::run_paper`].
-    pub fn options(&self) -> PaperOptions {
-        PaperOptions {
+    /// The options of [`crate::paper::run_paper`] (the controller command split).
+    pub fn options(&self) -> anyhow::Result<PaperOptions> {
+        Ok(PaperOptions {
             out: self.out.clone(),
             config: self.config.clone(),
             transport: self.transport,
+            controller_cmd: self
+                .controller_cmd
+                .as_deref()
+                .map(split_command)
+                .transpose()?,
             force: self.force,
-        }
+        })
     }
 }
 
@@ -136,13 +155,7 @@ impl RunArgs {
     pub fn resolve(&self) -> anyhow::Result<RunSpec> {
         let controller = match &self.controller_cmd {
             None => ControllerChoice::Builtin(cosim_controller::cli::parse_kind(&self.controller)?),
-            Some(cmd) => match shlex::split(cmd) {
-                Some(argv) if !argv.is_empty() => ControllerChoice::Command(argv),
-                Some(_) => bail!("--controller-cmd is empty"),
-                None => {
-                    bail!("--controller-cmd {cmd:?}: unbalanced quotes or a trailing backslash")
-                }
-            },
+            Some(cmd) => ControllerChoice::Command(split_command(cmd)?),
         };
         let label = format!("{} ({})", controller.describe(), self.config.display());
         let run_id = self.run_id.clone().unwrap_or_else(|| fresh_run_id("run"));
@@ -437,7 +450,7 @@ mod tests {
         else {
             panic!("not the paper command")
         };
-        let o = p.options();
+        let o = p.options().unwrap();
         assert_eq!(o.out, PathBuf::from("out/paper"));
         assert_eq!(o.config, None);
         assert_eq!(o.transport, RunTransport::InProcess);

@@ -60,7 +60,7 @@ fn model(a: &cosim_launch::cli::ModelArgs) -> anyhow::Result<()> {
 }
 
 fn paper(a: &cosim_launch::cli::PaperArgs) -> anyhow::Result<()> {
-    let report = cosim_launch::paper::run_paper(&a.options())?;
+    let report = cosim_launch::paper::run_paper(&a.options()?)?;
     print!("{}", report.table);
     for e in &report.figure_errors {
         eprintln!("cosim paper: warning: figure not written: {e}");
@@ -83,6 +83,7 @@ fn bench(a: &cosim_launch::cli::BenchArgs) -> anyhow::Result<()> {
             out: out.to_path_buf(),
             config: None,
             transport: cosim_launch::supervisor::RunTransport::default(),
+            controller_cmd: None,
             force: false,
         };
         cosim_launch::paper::run_paper(&options).map(|r| r.figure_errors)

@@ -12,7 +12,7 @@ use cosim_plant::out_dir;
 use cosim_plant::output::Summary;
 use cosim_plant_cli::figure_data_from_log;
 
-use crate::supervisor::{self, fresh_run_id, Mode, RunSpec, RunTransport};
+use crate::supervisor::{self, fresh_run_id, ControllerChoice, Mode, RunSpec, RunTransport};
 
 /// Files `cosim paper` writes at the top of its output directory.
 pub const PAPER_FILES: [&str; 3] = ["config.toml", "summary.md", "comparison.png"];
@@ -63,8 +63,12 @@ pub struct PaperOptions {
     pub out: PathBuf,
     /// Configuration to use instead of [`PAPER_TOML`].
     pub config: Option<PathBuf>,
-    /// Transport of the three runs.
+    /// Transport of the runs.
     pub transport: RunTransport,
+    /// A controller program of the user's, run as a fourth scenario `own` under the
+    /// configuration's torque limits beside the paper's three (see `cosim run
+    /// --controller-cmd`).
+    pub controller_cmd: Option<Vec<String>>,
     /// Replace the outputs of an earlier `cosim paper` in `out` (refused otherwise).
     pub force: bool,
 }
@@ -72,8 +76,8 @@ pub struct PaperOptions {
 /// What `cosim paper` produced.
 #[derive(Debug, Clone)]
 pub struct PaperReport {
-    /// Summaries in scenario order.
-    pub summaries: Vec<(Scenario, Summary)>,
+    /// Summaries in scenario order (the paper's three, then `own` if asked).
+    pub summaries: Vec<(Run, Summary)>,
     /// The comparison table (Markdown).
     pub table: String,
     /// Output directory.
@@ -84,8 +88,55 @@ pub struct PaperReport {
     pub figure_errors: Vec<String>,
 }
 
-/// Runs the three scenarios and writes every output under `args.out`.
+/// One run of `cosim paper`: a scenario of the paper, or the user's own controller.
+#[derive(Debug, Clone)]
+pub struct Run {
+    /// Directory and row name.
+    pub name: String,
+    /// Controller.
+    pub controller: ControllerChoice,
+    /// Whether the actuators are unlimited.
+    pub no_torque_limits: bool,
+    /// Figure title, with `{limits}` as in [`Scenario::title`].
+    pub title: String,
+}
+
+/// The runs of `cosim paper`: [`SCENARIOS`], then `own` for a controller command.
+pub fn runs(controller_cmd: Option<&[String]>) -> Vec<Run> {
+    let mut runs: Vec<Run> = SCENARIOS
+        .iter()
+        .map(|sc| Run {
+            name: sc.name.into(),
+            controller: sc.controller.into(),
+            no_torque_limits: sc.no_torque_limits,
+            title: sc.title.into(),
+        })
+        .collect();
+    if let Some(argv) = controller_cmd {
+        runs.push(Run {
+            name: "own".into(),
+            controller: ControllerChoice::Command(argv.to_vec()),
+            no_torque_limits: false,
+            // The program by its file name: a full path would not fit a figure's title.
+            title: {
+                let program = argv.first().map(|p| {
+                    std::path::Path::new(p)
+                        .file_name()
+                        .map_or(p.clone(), |f| f.to_string_lossy().into_owned())
+                });
+                let rest = argv.iter().skip(1).cloned();
+                let shown: Vec<String> = program.into_iter().chain(rest).collect();
+                format!("own: {} under {{limits}}", shown.join(" "))
+            },
+        });
+    }
+    runs
+}
+
+/// Runs the three scenarios (and the user's controller, if asked) and writes every output
+/// under `args.out`.
 pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
+    let runs = runs(args.controller_cmd.as_deref());
     let start = Instant::now();
     let out = &args.out;
     // Keep the exact configuration with the results.
@@ -117,8 +168,8 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
     // Every output directory is checked before the first run starts, so that a refusal
     // (earlier outputs without --force, another live run) leaves nothing half done.
     let _claim = out_dir::claim(out, &PAPER_FILES, args.force)?;
-    for sc in SCENARIOS {
-        out_dir::check(&out.join(sc.name), &out_dir::RUN_FILES, args.force)?;
+    for sc in &runs {
+        out_dir::check(&out.join(&sc.name), &out_dir::RUN_FILES, args.force)?;
     }
     out_dir::create_file(&config)
         .and_then(|mut f| f.write_all(text.as_bytes()))
@@ -126,14 +177,14 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
     let cfg = RunConfig::from_file(&config)?;
     let model = cfg.model()?;
     let limits_text = limits_phrase(&model);
-    let title = |sc: &Scenario| sc.title.replace("{limits}", &limits_text);
+    let title = |sc: &Run| sc.title.replace("{limits}", &limits_text);
     let mut summaries = Vec::new();
-    for sc in SCENARIOS {
+    for sc in runs {
         let spec = RunSpec {
             run_id: fresh_run_id(&format!("paper-{}", sc.name)),
             config: config.clone(),
-            controller: sc.controller.into(),
-            out: out.join(sc.name),
+            controller: sc.controller.clone(),
+            out: out.join(&sc.name),
             label: title(&sc),
             no_torque_limits: sc.no_torque_limits,
             transport: args.transport,
@@ -151,18 +202,18 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
         .map(|l| l.map(|l| (l.lower, l.upper)))
         .collect();
     let mut figs = Vec::new();
-    for sc in SCENARIOS {
+    for (sc, _) in &summaries {
         let lim = if sc.no_torque_limits {
             vec![None; limits.len()]
         } else {
             limits.clone()
         };
-        match figure_data_from_log(&out.join(sc.name).join("log.csv"), &title(&sc), &lim) {
+        match figure_data_from_log(&out.join(&sc.name).join("log.csv"), &title(sc), &lim) {
             Ok(f) => figs.push(f),
             Err(e) => figure_errors.push(format!("{}: {e}", sc.name)),
         }
     }
-    if figs.len() == SCENARIOS.len() {
+    if figs.len() == summaries.len() {
         let refs: Vec<_> = figs.iter().collect();
         if let Err(e) = plot_comparison(&out.join("comparison.png"), &refs) {
             figure_errors.push(format!("comparison.png: {e}"));
@@ -215,7 +266,7 @@ pub fn limits_phrase(model: &cosim_common::physics::model::RobotModel) -> String
 /// limited scenarios, or the first limited joint, or joint 1.
 pub fn reported_joint(
     model: &cosim_common::physics::model::RobotModel,
-    summaries: &[(Scenario, Summary)],
+    summaries: &[(Run, Summary)],
 ) -> usize {
     let n = model.dof();
     let mut best = (0, 0.0);
@@ -241,7 +292,7 @@ pub fn reported_joint(
 /// The comparison table in Markdown, reporting the peak torque and saturation of joint
 /// `joint` (0-based).
 pub fn table(
-    summaries: &[(Scenario, Summary)],
+    summaries: &[(Run, Summary)],
     joint: usize,
     transport: RunTransport,
     wall: f64,

@@ -352,6 +352,41 @@ fn a_controller_command_runs_as_the_controller_process() {
     );
 }
 
+/// `cosim paper --config … --controller-cmd …` runs the user's controller as a fourth
+/// scenario `own` under the configuration's limits, beside the paper's three, in the table and
+/// the comparison figure; its log equals the same controller run on its own.
+#[test]
+fn paper_runs_a_controller_command_as_a_fourth_scenario() {
+    let (dir, id) = scratch("paperown");
+    let cfg = workspace().join("configs/planar-4r.toml");
+    let out = dir.join("paper");
+    let cmd = format!("'{COSIM}' controller --controller resolved-acceleration");
+    let o = cosim(&[
+        "paper",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--controller-cmd",
+        &cmd,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for s in ["nolimit", "clip", "reconstruct", "own"] {
+        assert_eq!(summary(&out.join(s))["status"], "ok", "{s}");
+    }
+    let table = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert_eq!(
+        table.lines().filter(|l| l.starts_with("| own ")).count(),
+        1,
+        "{table}"
+    );
+    assert!(out.join("comparison.png").exists());
+    let solo = dir.join("solo");
+    let o = run_cmd(&cfg, "resolved-acceleration", &solo, "in-process", &id);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_logs_equal(&out.join("own/log.csv"), &solo.join("log.csv"));
+}
+
 /// A controller parameter the controller refuses stops `cosim run` before any process starts:
 /// the error names the file, line and key, and no output directory is created.
 #[test]
