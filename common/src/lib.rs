@@ -5,13 +5,15 @@
 //!   clock, no transport.
 //! - [`formats`]: what is read from files: the TOML run configuration and the URDF importer.
 //! - [`msg`]: the wire format, `#[repr(C)]` messages any language can lay out.
-//! - [`wait`]: how a waiting side spends its time (spin, block, or both), a plain choice.
+//! - [`wait`]: how a waiting side spends its time (spin, block, or both), a plain choice;
+//!   [`named`] parses such choices by name.
 //! - [`transport`]: the links that carry messages between plant and controller; the only
 //!   module that names iceoryx2.
 #![warn(missing_docs)]
 
 pub mod formats;
 pub mod msg;
+pub mod named;
 pub mod physics;
 pub mod transport;
 pub mod wait;

@@ -59,14 +59,10 @@ impl std::str::FromStr for Mode {
     /// Parses a mode's name (case-insensitive, `real-time` accepted); the error lists the
     /// known ones.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let s = s.trim();
-        if s.eq_ignore_ascii_case("real-time") {
+        if s.trim().eq_ignore_ascii_case("real-time") {
             return Ok(Mode::Realtime);
         }
-        Self::ALL
-            .into_iter()
-            .find(|m| m.as_str().eq_ignore_ascii_case(s))
-            .ok_or_else(|| format!("unknown mode {s:?}; known: lockstep, realtime"))
+        cosim_common::named::parse_named(s, "mode", &Self::ALL, Self::as_str)
     }
 }
 

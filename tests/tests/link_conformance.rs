@@ -20,20 +20,8 @@ use cosim_controller::runtime::{
 use cosim_controller::ControllerKind;
 use cosim_plant::output::StepRecord;
 use cosim_plant::{run as plant_run, PlantSpec};
-use cosim_tests::workspace_file;
+use cosim_tests::paper_config as config;
 use iceoryx2::prelude::{ipc, local, Service};
-
-/// The paper's configuration, shortened to `duration` seconds (the edit is checked).
-fn config(duration: f64) -> RunConfig {
-    let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
-    let from = "duration = 2.0      # s, a";
-    assert!(
-        text.contains(from),
-        "configs/paper.toml no longer says {from:?}"
-    );
-    let text = text.replacen(from, &format!("duration = {duration:?}      # s, a"), 1);
-    RunConfig::from_toml_str(&text, std::path::Path::new("paper.toml")).unwrap()
-}
 
 fn runtime(cfg: &RunConfig) -> ControllerRuntime {
     let model = cfg.model().unwrap();

@@ -9,18 +9,7 @@ use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::ControllerKind;
 use cosim_plant::output::StepRecord;
 use cosim_plant::{run, PlantSpec};
-use cosim_tests::workspace_file;
-
-fn cfg(duration: f64) -> RunConfig {
-    let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
-    let from = "duration = 2.0      # s, a";
-    assert!(
-        text.contains(from),
-        "configs/paper.toml no longer says {from:?}"
-    );
-    let text = text.replacen(from, &format!("duration = {duration:?}      # s, a"), 1);
-    RunConfig::from_toml_str(&text, std::path::Path::new("paper.toml")).unwrap()
-}
+use cosim_tests::paper_config as cfg;
 
 fn lockstep(cfg: &RunConfig, kind: ControllerKind) -> Vec<StepRecord> {
     let model = cfg.model().unwrap();

@@ -216,13 +216,7 @@ impl std::str::FromStr for TransportKind {
 
     /// Parses a transport's name (case-insensitive); the error lists the known ones.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.as_str().eq_ignore_ascii_case(s.trim()))
-            .ok_or_else(|| {
-                let known: Vec<&str> = Self::ALL.iter().map(|k| k.as_str()).collect();
-                format!("unknown transport {s:?}; known: {}", known.join(", "))
-            })
+        crate::named::parse_named(s, "transport", &Self::ALL, Self::as_str)
     }
 }
 

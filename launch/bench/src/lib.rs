@@ -48,6 +48,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use cosim_common::formats::config::RunConfig;
+use cosim_common::named::parse_named;
 use cosim_common::wait::WaitStrategy;
 use cosim_controller::ControllerKind;
 
@@ -150,22 +151,6 @@ impl Pinning {
             Pinning::Both => "both",
         }
     }
-}
-
-/// Parses one of `all` by its `name` (case-insensitive); the error lists the known names.
-fn parse_named<T: Copy>(
-    s: &str,
-    what: &str,
-    all: &[T],
-    name: impl Fn(T) -> &'static str,
-) -> Result<T, String> {
-    all.iter()
-        .copied()
-        .find(|&v| name(v).eq_ignore_ascii_case(s.trim()))
-        .ok_or_else(|| {
-            let known: Vec<&str> = all.iter().map(|&v| name(v)).collect();
-            format!("unknown {what} {s:?}; known: {}", known.join(", "))
-        })
 }
 
 impl std::str::FromStr for Section {
