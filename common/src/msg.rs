@@ -7,6 +7,8 @@
 //! carries the messages is not this module's concern: each transport declares for itself that
 //! these types may be sent as they are (see [`crate::transport`]).
 
+use crate::physics::model::ModelPart;
+
 /// The name under which [`Header`] is registered with a transport; a peer in another language
 /// declares its own struct under the same name. The trailing number is the protocol version
 /// that changed the layout last.
@@ -149,7 +151,9 @@ impl Header {
 
 /// A handshake field on which the two sides of a run disagree.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("handshake mismatch on {field}: this {own_role} has {own}, the {peer_role} has {peer}")]
+#[error(
+    "handshake mismatch on {field}: this {own_role} has {own}, the {peer_role} has {peer}{detail}"
+)]
 pub struct HandshakeMismatch {
     /// Which field differs.
     pub field: &'static str,
@@ -161,6 +165,9 @@ pub struct HandshakeMismatch {
     pub peer_role: &'static str,
     /// The peer's value.
     pub peer: String,
+    /// For the model hash: `"; the models differ in …"` naming the parts, when both sides
+    /// sent their part digests; empty otherwise.
+    pub detail: String,
 }
 
 impl Header {
@@ -204,10 +211,48 @@ impl Header {
                     own: show(own),
                     peer_role,
                     peer: show(theirs),
+                    detail: String::new(),
                 });
             }
         }
         Ok(())
+    }
+}
+
+impl Header {
+    /// [`Header::check_peer`] with the part digests both `Hello`s carried: a model-hash
+    /// mismatch names the parts that differ (`…; the models differ in joint 2 torque limit,
+    /// gravity`), or says that the peer sent none.
+    pub fn check_peer_hello(
+        &self,
+        own: &ModelDigests,
+        peer: &Header,
+        peer_parts: &ModelDigests,
+        own_role: &'static str,
+        peer_role: &'static str,
+    ) -> Result<(), HandshakeMismatch> {
+        self.check_peer(peer, own_role, peer_role).map_err(|mut e| {
+            if e.field == "model hash" {
+                e.detail = match own.differing(peer_parts, self.dof as usize) {
+                    Some(parts) if !parts.is_empty() => {
+                        let names: Vec<String> = parts.iter().map(|p| p.to_string()).collect();
+                        format!("; the models differ in {}", names.join(", "))
+                    }
+                    Some(_) => "; its part digests are the same (a collision, or a peer that \
+                                computes them from another model than its hash)"
+                        .into(),
+                    None if peer_parts.as_slice().is_empty() => {
+                        format!("; the {peer_role} sent no part digests to tell where")
+                    }
+                    None => format!(
+                        "; the {peer_role} sent {} part digests, this {own_role} has {}",
+                        peer_parts.as_slice().len(),
+                        own.as_slice().len()
+                    ),
+                };
+            }
+            e
+        })
     }
 }
 
@@ -239,6 +284,22 @@ impl PlantState {
     /// The reason an `Abort` state carries.
     pub fn reason(&self) -> Option<String> {
         unpack_reason(&self.q, &self.qd)
+    }
+
+    /// A plant `Hello` with `header` (kind set to `Hello`) carrying `parts` in `q`, `qd` and
+    /// `tau_applied` (docs/protocol.md, section 4.2).
+    pub fn hello(header: Header, parts: &ModelDigests) -> Self {
+        let mut s = Self::zeroed(Header {
+            kind: MsgKind::Hello as u32,
+            ..header
+        });
+        parts.write(&mut [&mut s.q[..], &mut s.qd[..], &mut s.tau_applied[..]]);
+        s
+    }
+
+    /// The part digests a plant `Hello` carries (none from a plant that sends zeros).
+    pub fn model_digests(&self) -> ModelDigests {
+        ModelDigests::read(&[&self.q[..], &self.qd[..], &self.tau_applied[..]])
     }
 
     /// An all-zero state with the given header.
@@ -285,33 +346,133 @@ pub struct JointCommand {
 pub const MAX_REASON_BYTES: usize = 2 * 8 * MAX_DOF - 1;
 
 /// Writes `reason` into the 32 `f64` slots of two arrays of an `Abort` message, which carry no
-/// state: UTF-8 bytes, NUL-padded, 8 bytes per slot in little-endian order (the slot holds
-/// those bytes as its bit pattern, not as a number). Truncated at a character boundary to
-/// [`MAX_REASON_BYTES`].
+/// state (see [`pack_text`]). Truncated at a character boundary to [`MAX_REASON_BYTES`].
 pub fn pack_reason(reason: &str, a: &mut [f64; MAX_DOF], b: &mut [f64; MAX_DOF]) {
-    let mut end = reason.len().min(MAX_REASON_BYTES);
-    while !reason.is_char_boundary(end) {
-        end -= 1;
-    }
-    let mut bytes = [0u8; 2 * 8 * MAX_DOF];
-    bytes[..end].copy_from_slice(&reason.as_bytes()[..end]);
-    for (i, slot) in a.iter_mut().chain(b.iter_mut()).enumerate() {
-        let mut w = [0u8; 8];
-        w.copy_from_slice(&bytes[8 * i..8 * i + 8]);
-        *slot = f64::from_bits(u64::from_le_bytes(w));
-    }
+    pack_text(reason, &mut [&mut a[..], &mut b[..]]);
 }
 
 /// The reason text [`pack_reason`] wrote, up to the first NUL; `None` when there is none.
 /// Bytes that are not UTF-8 are replaced, so whatever a peer sent reads as text.
 pub fn unpack_reason(a: &[f64; MAX_DOF], b: &[f64; MAX_DOF]) -> Option<String> {
-    let bytes: Vec<u8> = a
+    unpack_text(&[&a[..], &b[..]])
+}
+
+/// Writes `text` into `slots` (taken in order as one run of bytes): UTF-8, NUL-padded, 8
+/// bytes per `f64` slot in little-endian order (the slot holds those bytes as its bit pattern,
+/// not as a number). Truncated at a character boundary so that at least one NUL remains.
+pub fn pack_text(text: &str, slots: &mut [&mut [f64]]) {
+    let cap = 8 * slots.iter().map(|s| s.len()).sum::<usize>();
+    let mut end = text.len().min(cap.saturating_sub(1));
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    let mut bytes = text.as_bytes()[..end].iter().copied();
+    for slot in slots.iter_mut().flat_map(|s| s.iter_mut()) {
+        let mut w = [0u8; 8];
+        for b in w.iter_mut() {
+            *b = bytes.next().unwrap_or(0);
+        }
+        *slot = f64::from_bits(u64::from_le_bytes(w));
+    }
+}
+
+/// The text [`pack_text`] wrote into `slots`, up to the first NUL; `None` when empty.
+pub fn unpack_text(slots: &[&[f64]]) -> Option<String> {
+    let bytes: Vec<u8> = slots
         .iter()
-        .chain(b.iter())
+        .flat_map(|s| s.iter())
         .flat_map(|x| x.to_bits().to_le_bytes())
         .collect();
     let end = bytes.iter().position(|&c| c == 0).unwrap_or(bytes.len());
     (end > 0).then(|| String::from_utf8_lossy(&bytes[..end]).into_owned())
+}
+
+/// Largest number of model parts a `Hello` can carry: four per joint, then tip, gravity, task.
+pub const MAX_MODEL_PARTS: usize = 4 * MAX_DOF + 3;
+
+/// Longest controller name a controller's `Hello` carries, bytes of UTF-8.
+pub const MAX_NAME_BYTES: usize = 8 * 2 * MAX_TASK - 1;
+
+/// The 32-bit digests of a model's identity parts ([`RobotModel::identity_parts`]), as a
+/// `Hello` carries them so that a mismatch can be named (docs/protocol.md, section 4.2): a
+/// u32 count, then that many u32 digests, little-endian, filling the slots' bytes in order.
+/// A peer that sends none leaves the slots zero (count 0).
+///
+/// [`RobotModel::identity_parts`]: crate::physics::model::RobotModel::identity_parts
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ModelDigests {
+    count: usize,
+    words: [u32; MAX_MODEL_PARTS],
+}
+
+impl Default for ModelDigests {
+    fn default() -> Self {
+        Self {
+            count: 0,
+            words: [0; MAX_MODEL_PARTS],
+        }
+    }
+}
+
+impl ModelDigests {
+    /// The digests of `model`'s parts.
+    pub fn of(model: &crate::physics::model::RobotModel) -> Self {
+        let mut d = Self::default();
+        for (i, (_, w)) in model.identity_parts().into_iter().enumerate() {
+            d.words[i] = w;
+            d.count = i + 1;
+        }
+        d
+    }
+
+    /// The digests, in the order of the identity's parts; empty when the peer sent none.
+    pub fn as_slice(&self) -> &[u32] {
+        &self.words[..self.count]
+    }
+
+    /// Writes the block into `slots` (48 slots hold the largest one).
+    pub fn write(&self, slots: &mut [&mut [f64]]) {
+        let mut words = std::iter::once(self.count as u32).chain(self.as_slice().iter().copied());
+        for slot in slots.iter_mut().flat_map(|s| s.iter_mut()) {
+            let lo = words.next().unwrap_or(0);
+            let hi = words.next().unwrap_or(0);
+            *slot = f64::from_bits(u64::from(lo) | (u64::from(hi) << 32));
+        }
+    }
+
+    /// Reads the block [`ModelDigests::write`] wrote; a count larger than the slots or than
+    /// [`MAX_MODEL_PARTS`] reads as none.
+    pub fn read(slots: &[&[f64]]) -> Self {
+        let words: Vec<u32> = slots
+            .iter()
+            .flat_map(|s| s.iter())
+            .flat_map(|x| {
+                let b = x.to_bits();
+                [b as u32, (b >> 32) as u32]
+            })
+            .collect();
+        let count = words.first().copied().unwrap_or(0) as usize;
+        let mut d = Self::default();
+        if count <= MAX_MODEL_PARTS && count < words.len() {
+            d.count = count;
+            d.words[..count].copy_from_slice(&words[1..=count]);
+        }
+        d
+    }
+
+    /// The parts in which a model with these digests and `dof` joints differs from one with
+    /// `other`'s; `None` when either side sent none or their counts differ.
+    pub fn differing(&self, other: &Self, dof: usize) -> Option<Vec<ModelPart>> {
+        if self.count == 0 || self.count != other.count {
+            return None;
+        }
+        Some(
+            (0..self.count)
+                .filter(|&i| self.words[i] != other.words[i])
+                .filter_map(|i| ModelPart::at(i, dof))
+                .collect(),
+        )
+    }
 }
 
 /// `JointCommand::flags` bit: the task constraint could not be met (n − s < m or inconsistent).
@@ -331,6 +492,29 @@ impl JointCommand {
     /// The reason an `Abort` command carries.
     pub fn reason(&self) -> Option<String> {
         unpack_reason(&self.tau, &self.tau_raw)
+    }
+
+    /// A controller `Hello` with `header` (kind set to `Hello`) carrying `parts` in `tau`,
+    /// `tau_raw` and `vnull_d` and the controller's `name` (at most [`MAX_NAME_BYTES`]) in
+    /// `p_d` and `v_d` (docs/protocol.md, section 4.2).
+    pub fn hello(header: Header, parts: &ModelDigests, name: &str) -> Self {
+        let mut c = Self::zeroed(Header {
+            kind: MsgKind::Hello as u32,
+            ..header
+        });
+        parts.write(&mut [&mut c.tau[..], &mut c.tau_raw[..], &mut c.vnull_d[..]]);
+        pack_text(name, &mut [&mut c.p_d[..], &mut c.v_d[..]]);
+        c
+    }
+
+    /// The part digests a controller `Hello` carries (none from a controller that sends zeros).
+    pub fn model_digests(&self) -> ModelDigests {
+        ModelDigests::read(&[&self.tau[..], &self.tau_raw[..], &self.vnull_d[..]])
+    }
+
+    /// The name a controller `Hello` carries; `None` when it sent none.
+    pub fn controller_name(&self) -> Option<String> {
+        unpack_text(&[&self.p_d[..], &self.v_d[..]])
     }
 
     /// An all-zero command with the given header.
@@ -447,6 +631,38 @@ mod tests {
         );
         assert_eq!(r.chars().count(), MAX_REASON_BYTES / 2);
         assert_eq!(JointCommand::zeroed(h).reason(), None);
+    }
+
+    /// The part digests travel as the doc says: a u32 count, then the digests, two per slot
+    /// (low word first); zero slots read as none.
+    #[test]
+    fn a_hello_carries_the_part_digests_and_the_controller_name() {
+        let model = crate::physics::model::RobotModel::paper_3r();
+        let parts = ModelDigests::of(&model);
+        assert_eq!(parts.as_slice().len(), 4 * 3 + 3);
+        let s = PlantState::hello(Header::default(), &parts);
+        assert_eq!(s.header.kind, MsgKind::Hello as u32);
+        assert_eq!(s.model_digests(), parts);
+        let d = parts.as_slice();
+        assert_eq!(s.q[0].to_bits(), u64::from(15u32) | (u64::from(d[0]) << 32));
+        assert_eq!(s.q[1].to_bits(), u64::from(d[1]) | (u64::from(d[2]) << 32));
+        let c = JointCommand::hello(Header::default(), &parts, "joint-pd");
+        assert_eq!(c.model_digests(), parts);
+        assert_eq!(c.controller_name().as_deref(), Some("joint-pd"));
+        assert_eq!(c.p_d[0].to_bits().to_le_bytes(), *b"joint-pd");
+        // A peer that sends zeros sends neither.
+        let z = JointCommand::zeroed(Header::default());
+        assert!(z.model_digests().as_slice().is_empty());
+        assert_eq!(z.controller_name(), None);
+        assert_eq!(z.model_digests().differing(&parts, 3), None);
+        // A name longer than the room is cut at a character boundary.
+        let long = JointCommand::hello(Header::default(), &parts, &"ü".repeat(80));
+        let name = long.controller_name().unwrap();
+        assert!(name.len() <= MAX_NAME_BYTES && name.chars().all(|ch| ch == 'ü'));
+        // A count beyond the slots reads as none rather than as garbage.
+        let mut bad = s;
+        bad.q[0] = f64::from_bits(1000);
+        assert!(bad.model_digests().as_slice().is_empty());
     }
 
     #[test]

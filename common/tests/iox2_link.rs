@@ -50,6 +50,24 @@ fn controller_hello() -> Header {
     }
 }
 
+/// A Hello message of either side with `h` as its header and nothing else.
+trait FromHeader {
+    fn from_header(h: Header) -> Self;
+}
+impl FromHeader for PlantState {
+    fn from_header(h: Header) -> Self {
+        PlantState::zeroed(h)
+    }
+}
+impl FromHeader for JointCommand {
+    fn from_header(h: Header) -> Self {
+        JointCommand::zeroed(h)
+    }
+}
+fn wrap<M: FromHeader>(h: Header) -> M {
+    M::from_header(h)
+}
+
 fn kind(h: &Header) -> Option<MsgKind> {
     MsgKind::from_u32(h.kind)
 }
@@ -65,7 +83,7 @@ fn plant_session<S: Service>(
     let deadline = Instant::now() + GENEROUS;
     let hello = plant_hello();
     let mut link = Iox2PlantLink::<S>::open(run)?;
-    let peer = link.connect(&hello, deadline)?;
+    let peer = link.connect(&wrap(hello), deadline)?.header;
     assert_eq!(kind(&peer), Some(MsgKind::Hello));
     // The controller's Hello, answering this plant's run token.
     assert_eq!(
@@ -114,7 +132,7 @@ fn controller_session<S: Service>(run: &str, offset: f64) -> Result<u64, Transpo
     let deadline = Instant::now() + GENEROUS;
     let hello = controller_hello();
     let mut link = Iox2ControllerLink::<S>::open(run)?;
-    let peer = link.connect(&hello, deadline)?;
+    let peer = link.connect(&wrap(hello), deadline)?.header;
     assert_eq!(kind(&peer), Some(MsgKind::Hello));
     assert_eq!(peer, plant_hello());
 
@@ -214,7 +232,7 @@ fn connect_times_out<S: Service>(tag: &str) {
     let run = unique_run(tag);
     let mut plant = Iox2PlantLink::<S>::open(&run).expect("open plant");
     let t0 = Instant::now();
-    match plant.connect(&plant_hello(), t0 + wait) {
+    match plant.connect(&wrap(plant_hello()), t0 + wait) {
         Err(TransportError::Timeout {
             peer: Role::Controller,
             waited_ms,
@@ -226,7 +244,7 @@ fn connect_times_out<S: Service>(tag: &str) {
     let run = unique_run(tag);
     let mut controller = Iox2ControllerLink::<S>::open(&run).expect("open controller");
     let t0 = Instant::now();
-    match controller.connect(&controller_hello(), t0 + wait) {
+    match controller.connect(&wrap(controller_hello()), t0 + wait) {
         Err(
             e @ TransportError::Timeout {
                 peer: Role::Plant, ..
@@ -255,7 +273,7 @@ fn controller_vanishes<S: Service>(tag: &str) {
         let deadline = Instant::now() + GENEROUS;
         let hello = controller_hello();
         let mut link = Iox2ControllerLink::<S>::open(&r)?;
-        link.connect(&hello, deadline)?;
+        link.connect(&wrap(hello), deadline)?;
         for _ in 0..10 {
             let state = link.recv_state(deadline)?;
             let cmd = JointCommand::zeroed(Header::with(&hello, MsgKind::Step, state.header.step));
@@ -269,7 +287,7 @@ fn controller_vanishes<S: Service>(tag: &str) {
     let deadline = Instant::now() + GENEROUS;
     let hello = plant_hello();
     let mut plant = Iox2PlantLink::<S>::open(&run).expect("open plant");
-    plant.connect(&hello, deadline).expect("connect");
+    plant.connect(&wrap(hello), deadline).expect("connect");
     for k in 0..=10 {
         plant
             .send_state(&PlantState::zeroed(Header::with(&hello, MsgKind::Step, k)))
@@ -325,13 +343,13 @@ fn plant_vanishes<S: Service>(tag: &str) {
     let r = run.clone();
     let plant = thread::spawn(move || -> Result<(), TransportError> {
         let mut link = Iox2PlantLink::<S>::open(&r)?;
-        link.connect(&plant_hello(), Instant::now() + GENEROUS)?;
+        link.connect(&wrap(plant_hello()), Instant::now() + GENEROUS)?;
         Ok(())
     });
     let deadline = Instant::now() + GENEROUS;
     let mut controller = Iox2ControllerLink::<S>::open(&run).expect("open controller");
     controller
-        .connect(&controller_hello(), deadline)
+        .connect(&wrap(controller_hello()), deadline)
         .expect("connect");
     plant.join().expect("plant panicked").expect("plant failed");
     match controller.recv_state(deadline) {
@@ -378,7 +396,7 @@ fn repeated_hello_and_abort<S: Service>(tag: &str) {
         let deadline = Instant::now() + GENEROUS;
         let hello = controller_hello();
         let mut link = Iox2ControllerLink::<S>::open(&r)?;
-        link.connect(&hello, deadline)?;
+        link.connect(&wrap(hello), deadline)?;
         let state = link.recv_state(deadline)?;
         link.send_command(&JointCommand::zeroed(Header::with(
             &hello,
@@ -391,7 +409,7 @@ fn repeated_hello_and_abort<S: Service>(tag: &str) {
     let deadline = Instant::now() + GENEROUS;
     let hello = plant_hello();
     let mut plant = Iox2PlantLink::<S>::open(&run).expect("open plant");
-    plant.connect(&hello, deadline).expect("connect");
+    plant.connect(&wrap(hello), deadline).expect("connect");
     plant
         .send_state(&PlantState::zeroed(hello))
         .expect("send hello again");
@@ -491,7 +509,7 @@ fn sigkill_child_plant() {
     };
     let hello = plant_hello();
     let mut link = Iox2PlantLink::<ipc::Service>::open(&run).expect("child: open");
-    link.connect(&hello, Instant::now() + GENEROUS)
+    link.connect(&wrap(hello), Instant::now() + GENEROUS)
         .expect("child: connect");
     link.send_state(&PlantState::zeroed(Header::with(&hello, MsgKind::Step, 0)))
         .expect("child: send");
@@ -555,7 +573,7 @@ fn ipc_sigkilled_plant_is_detected_and_run_id_reusable() {
         let mut controller =
             Iox2ControllerLink::<ipc::Service>::open(&run).expect("open controller");
         controller
-            .connect(&controller_hello(), deadline)
+            .connect(&wrap(controller_hello()), deadline)
             .expect("connect with the child plant");
         let state = controller.recv_state(deadline).expect("step 0");
         assert_eq!(kind(&state.header), Some(MsgKind::Step));
@@ -587,7 +605,7 @@ fn ipc_run_id_reusable_after_unnoticed_sigkill() {
         let mut controller =
             Iox2ControllerLink::<ipc::Service>::open(&run).expect("open controller");
         controller
-            .connect(&controller_hello(), deadline)
+            .connect(&wrap(controller_hello()), deadline)
             .expect("connect with the child plant");
         child.kill().expect("SIGKILL the child");
         child.wait().expect("reap the child");

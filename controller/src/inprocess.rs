@@ -31,12 +31,13 @@ impl InProcessLink {
 }
 
 impl PlantLink for InProcessLink {
-    fn connect(&mut self, hello: &Header, _deadline: Instant) -> Result<Header, TransportError> {
-        self.runtime.bind(hello);
-        Ok(Header {
-            kind: MsgKind::Hello as u32,
-            ..self.runtime.hello()
-        })
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        _deadline: Instant,
+    ) -> Result<JointCommand, TransportError> {
+        self.runtime.bind(&hello.header);
+        Ok(self.runtime.hello_message())
     }
 
     fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {

@@ -5,8 +5,8 @@ use std::time::{Duration, Instant};
 
 use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{
-    controller_tag, new_token, HandshakeMismatch, Header, JointCommand, MsgKind, PlantState,
-    FLAG_TASK_NOT_HELD, MAX_DOF,
+    controller_tag, new_token, HandshakeMismatch, Header, JointCommand, ModelDigests, MsgKind,
+    PlantState, FLAG_TASK_NOT_HELD, MAX_DOF,
 };
 use cosim_common::physics::model::RobotModel;
 use cosim_common::transport::{ControllerLink, TransportError};
@@ -79,6 +79,8 @@ pub enum Origin {
 pub struct ControllerRuntime {
     controller: Box<dyn Controller>,
     hello: Header,
+    /// The model's part digests, sent in the `Hello` (docs/protocol.md, section 4.2).
+    parts: ModelDigests,
     dt: f64,
     q: DVector<f64>,
     qd: DVector<f64>,
@@ -122,6 +124,7 @@ impl ControllerRuntime {
                 controller_token: token,
                 ..Header::for_run(model, cfg.dt_ns())
             },
+            parts: ModelDigests::of(model),
             tag: controller_tag(token),
             dt: cfg.dt_ns() as f64 * 1e-9,
             q: DVector::zeros(model.dof()),
@@ -135,6 +138,23 @@ impl ControllerRuntime {
     /// The handshake header of this side: its controller token, and the run token once bound.
     pub fn hello(&self) -> Header {
         self.hello
+    }
+
+    /// The `Hello` this side sends: [`ControllerRuntime::hello`], the model's part digests and
+    /// the controller's name.
+    pub fn hello_message(&self) -> JointCommand {
+        JointCommand::hello(self.hello, &self.parts, self.controller.name())
+    }
+
+    /// Checks the plant's `Hello` against this side's; a model mismatch names the parts.
+    pub fn check_plant_hello(&self, plant: &PlantState) -> Result<(), HandshakeMismatch> {
+        self.hello.check_peer_hello(
+            &self.parts,
+            &plant.header,
+            &plant.model_digests(),
+            "controller",
+            "plant",
+        )
     }
 
     /// Joins the run of the plant whose `Hello` is `plant`: every command carries its run token
@@ -262,9 +282,10 @@ pub fn run(
     timeouts: Timeouts,
 ) -> Result<u64, ControllerError> {
     let transport = |step| move |source| ControllerError::Transport { step, source };
-    let peer = link
-        .connect(&runtime.hello(), Instant::now() + timeouts.connect)
+    let plant = link
+        .connect(&runtime.hello_message(), Instant::now() + timeouts.connect)
         .map_err(transport(0))?;
+    let peer = plant.header;
     runtime.bind(&peer);
     let hello = runtime.hello();
     let abort = |link: &mut dyn ControllerLink, step, reason: &dyn std::fmt::Display| {
@@ -274,7 +295,7 @@ pub fn run(
             &format!("controller: {reason}"),
         ));
     };
-    if let Err(e) = hello.check_peer(&peer, "controller", "plant") {
+    if let Err(e) = runtime.check_plant_hello(&plant) {
         abort(link, 0, &e);
         // Stay until the plant has read the Hello reply and answered with its own Abort (or
         // left): samples of a publisher that is gone can no longer be read.
@@ -358,10 +379,10 @@ mod tests {
     impl ControllerLink for Script {
         fn connect(
             &mut self,
-            _hello: &Header,
+            _hello: &JointCommand,
             _deadline: Instant,
-        ) -> Result<Header, TransportError> {
-            Ok(self.hello)
+        ) -> Result<PlantState, TransportError> {
+            Ok(PlantState::zeroed(self.hello))
         }
         fn recv_state(&mut self, _deadline: Instant) -> Result<PlantState, TransportError> {
             self.states.pop_front().ok_or(TransportError::Timeout {

@@ -153,6 +153,14 @@ fn manual_start_in_either_order_matches_the_launcher() {
             stderr(&ob)
         );
         assert_logs_equal(&out.join("log.csv"), &reference.join("log.csv"));
+        // Started by hand, the plant still records which controller ran: the name its Hello
+        // announced, from step 0.
+        let s = summary(&out);
+        assert_eq!(
+            s["controllers"],
+            serde_json::json!([{"name": "clip", "from_step": 0}]),
+            "{s}"
+        );
     }
 }
 
@@ -230,7 +238,8 @@ fn killed_plant_is_reported_by_the_controller() {
 }
 
 /// Plant and controller that disagree on the model (here: the torque limits) refuse each
-/// other at the handshake, naming both hash values, instead of running.
+/// other at the handshake, naming both hash values and the parts that differ, instead of
+/// running.
 #[test]
 fn handshake_mismatch_is_refused_at_start() {
     let (dir, id) = scratch("hs");
@@ -247,6 +256,14 @@ fn handshake_mismatch_is_refused_at_start() {
     let all = stderr(&op) + &stderr(&oc);
     assert!(all.contains("handshake mismatch on model hash"), "{all}");
     assert!(all.matches("0x").count() >= 2, "both values named: {all}");
+    // configs/paper.toml limits joint 1 only.
+    assert!(
+        all.contains("; the models differ in joint 1 torque limit\n")
+            || all
+                .trim_end()
+                .ends_with("; the models differ in joint 1 torque limit"),
+        "{all}"
+    );
 }
 
 /// `--controller-cmd` runs a program of the user's as the controller process, with the flags

@@ -498,10 +498,13 @@ fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
         ..Header::for_run(&model, 1_000_000)
     };
     let plant_hello = link
-        .connect(&hello, Instant::now() + Duration::from_secs(10))
+        .connect(
+            &JointCommand::zeroed(hello),
+            Instant::now() + Duration::from_secs(10),
+        )
         .unwrap();
     // Commands carry the run token of the plant's Hello and this controller's own token.
-    hello.run_token = plant_hello.run_token;
+    hello.run_token = plant_hello.header.run_token;
     let mut answered = 0;
     loop {
         let s = link

@@ -41,9 +41,9 @@ struct Closed;
 impl PlantLink for Closed {
     fn connect(
         &mut self,
-        _: &cosim_common::msg::Header,
+        _: &PlantState,
         _: Instant,
-    ) -> Result<cosim_common::msg::Header, TransportError> {
+    ) -> Result<cosim_common::msg::JointCommand, TransportError> {
         Err(Closed::gone())
     }
     fn send_state(&mut self, _: &PlantState) -> Result<(), TransportError> {
@@ -148,12 +148,12 @@ pub fn run_realtime(
     }
     let mut s = Session::new(spec)?;
     let mut link = open().map_err(|e| PlantError::from_link(0, e))?;
-    s.handshake(link.as_mut(), Instant::now() + spec.connect_timeout)?;
+    s.handshake(link.as_mut(), Instant::now() + spec.connect_timeout, rec)?;
     let dt_ns = spec.cfg.dt_ns();
     let budget = Duration::from_nanos((dt_ns as f64 * rt.command_budget) as u64);
     let margin = Duration::from_secs_f64(rt.spin_margin);
     let on_miss = spec.cfg.plant.on_miss;
-    let hello_state = PlantState::zeroed(s.invitation());
+    let hello_state = s.invitation();
     let mut misses: u32 = 0;
     let mut lost_at: Option<u64> = None;
     let mut stall: Option<(u64, Duration)> = None;
@@ -247,13 +247,17 @@ pub fn run_realtime(
                         && h.controller_token != 0
                         && h.controller_token != s.hello.controller_token;
                     if ours && h.msg_kind() == Some(MsgKind::Hello) {
-                        match s.hello.check_peer(&h, "plant", "controller") {
+                        match s.check_hello(&cmd) {
                             Ok(()) => {
                                 s.bind(h.controller_token);
                                 lost_at = None;
                                 misses = 0;
                                 restart_basis = true;
                                 rec.event(&Event::ControllerBack { step: k + 1 })?;
+                                rec.event(&Event::ControllerBound {
+                                    step: k + 1,
+                                    name: cmd.controller_name().as_deref(),
+                                })?;
                             }
                             Err(e) => rec.event(&Event::Warning(&format!(
                                 "a controller was refused: {e}"

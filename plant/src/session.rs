@@ -6,7 +6,8 @@ use std::time::{Duration, Instant};
 
 use cosim_common::formats::config::{MissPolicy, RunConfig};
 use cosim_common::msg::{
-    controller_tag, new_token, Header, JointCommand, MsgKind, PlantState, MAX_DOF, PROTOCOL_VERSION,
+    controller_tag, new_token, Header, JointCommand, ModelDigests, MsgKind, PlantState, MAX_DOF,
+    PROTOCOL_VERSION,
 };
 use cosim_common::transport::{PlantLink, TransportError};
 
@@ -203,6 +204,8 @@ pub(crate) enum Received {
 pub(crate) struct Session {
     pub plant: Plant,
     pub hello: Header,
+    /// The model's part digests, sent in every `Hello` (docs/protocol.md, section 4.2).
+    pub parts: ModelDigests,
     pub record: StepRecord,
     pub stats: RunStats,
     pub fallback: [f64; MAX_DOF],
@@ -227,6 +230,7 @@ impl Session {
                 run_token: new_token(),
                 ..Header::for_run(model, spec.cfg.dt_ns())
             },
+            parts: ModelDigests::of(model),
             controller: 0,
             record: StepRecord::new(n, model.task_dim(), r),
             stats: RunStats::default(),
@@ -239,12 +243,29 @@ impl Session {
         })
     }
 
-    /// The `Hello` that invites a controller: the run token, no controller bound.
-    pub fn invitation(&self) -> Header {
-        Header {
-            controller_token: 0,
-            ..Header::with(&self.hello, MsgKind::Hello, 0)
-        }
+    /// The `Hello` that invites a controller: the run token, no controller bound, the
+    /// model's part digests.
+    pub fn invitation(&self) -> PlantState {
+        PlantState::hello(
+            Header {
+                controller_token: 0,
+                ..Header::with(&self.hello, MsgKind::Hello, 0)
+            },
+            &self.parts,
+        )
+    }
+
+    /// Checks a controller's `Hello` against the run's; a model mismatch names the parts.
+    pub fn check_hello(&self, peer: &JointCommand) -> Result<(), PlantError> {
+        self.hello
+            .check_peer_hello(
+                &self.parts,
+                &peer.header,
+                &peer.model_digests(),
+                "plant",
+                "controller",
+            )
+            .map_err(PlantError::from)
     }
 
     /// Binds the run to the controller whose token is `c`: only its commands apply from now
@@ -255,16 +276,19 @@ impl Session {
     }
 
     /// Handshake: connects, binds the controller that answered, checks it, and refuses a
-    /// mismatch (after telling the peer).
+    /// mismatch (after telling the peer). Records the controller's name
+    /// ([`Event::ControllerBound`] at step 0).
     pub fn handshake(
         &mut self,
         link: &mut dyn PlantLink,
         deadline: Instant,
+        rec: &mut dyn Recorder,
     ) -> Result<(), PlantError> {
         let invitation = self.invitation();
-        let peer = link
+        let reply = link
             .connect(&invitation, deadline)
             .map_err(|e| PlantError::from_link(self.plant.step(), e))?;
+        let peer = reply.header;
         self.bind(peer.controller_token);
         if peer.msg_kind() == Some(MsgKind::Abort) {
             return Err(PlantError::ControllerAborted {
@@ -280,9 +304,7 @@ impl Session {
                     .into(),
             })
         } else {
-            self.hello
-                .check_peer(&peer, "plant", "controller")
-                .map_err(PlantError::from)
+            self.check_hello(&reply)
         };
         if let Err(e) = checked {
             let _ = link.send_state(&PlantState::abort(
@@ -292,6 +314,10 @@ impl Session {
             self.linger(link, Instant::now() + LINGER);
             return Err(e);
         }
+        rec.event(&Event::ControllerBound {
+            step: 0,
+            name: reply.controller_name().as_deref(),
+        })?;
         Ok(())
     }
 
@@ -456,7 +482,7 @@ pub fn run(
     rec: &mut dyn Recorder,
 ) -> Result<RunStats, PlantError> {
     let mut s = Session::new(spec)?;
-    s.handshake(link, Instant::now() + spec.connect_timeout)?;
+    s.handshake(link, Instant::now() + spec.connect_timeout, rec)?;
     let steps = spec.cfg.steps();
     let on_miss = spec.cfg.plant.on_miss;
     let result = (|| {

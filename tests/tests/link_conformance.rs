@@ -10,7 +10,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use cosim_common::formats::config::RunConfig;
-use cosim_common::msg::{controller_tag, new_token, Header, MsgKind, PlantState};
+use cosim_common::msg::{controller_tag, new_token, Header, ModelDigests, MsgKind, PlantState};
 use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2PlantLink};
 use cosim_common::transport::PlantLink;
 use cosim_controller::inprocess::InProcessLink;
@@ -112,15 +112,23 @@ macro_rules! conformance {
                     run_token: new_token(),
                     ..Header::for_run(&model, cfg.dt_ns())
                 };
-                let reply = pair
+                let parts = ModelDigests::of(&model);
+                let answer = pair
                     .link
-                    .connect(&hello, Instant::now() + Duration::from_secs(10))
+                    .connect(
+                        &PlantState::hello(hello, &parts),
+                        Instant::now() + Duration::from_secs(10),
+                    )
                     .expect("connect");
+                let reply = answer.header;
                 assert_eq!(reply.msg_kind(), Some(MsgKind::Hello));
                 assert_eq!(reply.run_token, hello.run_token);
                 assert_ne!(reply.controller_token, 0);
                 assert_ne!(reply.controller_token, hello.controller_token);
                 assert!(hello.check_peer(&reply, "plant", "controller").is_ok());
+                // It names the controller and carries the model's part digests.
+                assert_eq!(answer.controller_name().as_deref(), Some("reconstruct"));
+                assert_eq!(answer.model_digests(), parts);
                 // End the run as the plant does (addressed to the controller that answered),
                 // so the controller side finishes.
                 let bound = Header {

@@ -7,7 +7,8 @@ use std::path::Path;
 
 use cosim_common::formats::config::RunConfig;
 use cosim_common::formats::model_json::ModelDescription;
-use cosim_common::physics::model::fnv1a;
+use cosim_common::msg::{Header, ModelDigests};
+use cosim_common::physics::model::{fnv1a, RobotModel};
 use cosim_tests::workspace_file;
 use serde_json::Value;
 
@@ -129,12 +130,53 @@ fn the_test_vectors_in_the_protocol_doc_are_the_identities() {
     );
 }
 
+/// The handshake's complaint when a plant of `plant` meets a controller of `controller`.
+fn mismatch(plant: &RobotModel, controller: &RobotModel) -> String {
+    let (p, c) = (
+        Header::for_run(plant, 1_000_000),
+        Header::for_run(controller, 1_000_000),
+    );
+    p.check_peer_hello(
+        &ModelDigests::of(plant),
+        &c,
+        &ModelDigests::of(controller),
+        "plant",
+        "controller",
+    )
+    .unwrap_err()
+    .to_string()
+}
+
+/// The part of the model a path into model.json belongs to, as the mismatch names it.
+fn part_of(path: &[String]) -> String {
+    match path[0].as_str() {
+        "joints" => {
+            let i: usize = path[1].parse::<usize>().unwrap() + 1;
+            match path[2].as_str() {
+                "kind" | "placement" | "axis" => format!("joint {i} kind, placement or axis"),
+                "position_limit" | "velocity_limit" => {
+                    format!("joint {i} position or velocity limit")
+                }
+                "mass" | "com" | "inertia" => format!("body {i} mass, centre of mass or inertia"),
+                "torque_limit" => format!("joint {i} torque limit"),
+                other => panic!("no part for joints.{other}"),
+            }
+        }
+        "tip" => "tip frame".into(),
+        "gravity" => "gravity".into(),
+        "task" => "task space".into(),
+        other => panic!("no part for {other}"),
+    }
+}
+
 /// Every number of the description, changed by a little (or a limit removed), either makes a
-/// model the checks refuse (a rotation that is no longer one) or one with another identity.
+/// model the checks refuse (a rotation that is no longer one) or one with another identity,
+/// and the handshake's mismatch names the one part that changed.
 #[test]
-fn any_accepted_change_of_the_model_changes_its_identity() {
+fn any_accepted_change_of_the_model_changes_its_identity_and_the_mismatch_names_it() {
     let d = description("configs/panda.toml");
-    let base = d.to_model().unwrap().hash();
+    let base_model = d.to_model().unwrap();
+    let base = base_model.hash();
     let json: Value = serde_json::to_value(&d).unwrap();
     fn leaves(v: &Value, path: &mut Vec<String>, out: &mut Vec<Vec<String>>) {
         match v {
@@ -170,6 +212,12 @@ fn any_accepted_change_of_the_model_changes_its_identity() {
         match m.to_model() {
             Ok(model) => {
                 assert_ne!(model.hash(), base, "{}", p.join("."));
+                let e = mismatch(&base_model, &model);
+                assert!(
+                    e.ends_with(&format!("; the models differ in {}", part_of(p))),
+                    "{}: {e}",
+                    p.join(".")
+                );
                 changed += 1;
             }
             Err(_) => refused += 1,
@@ -180,18 +228,34 @@ fn any_accepted_change_of_the_model_changes_its_identity() {
         "{changed} changed, {refused} refused"
     );
     // Limits removed, the task and the kind changed.
+    let named = |m: &ModelDescription, part: &str| {
+        let model = m.to_model().unwrap();
+        assert_ne!(model.hash(), base, "{part}");
+        let e = mismatch(&base_model, &model);
+        assert!(e.ends_with(&format!("differ in {part}")), "{e}");
+    };
     let mut m = d.clone();
     m.joints[1].torque_limit = None;
-    assert_ne!(m.to_model().unwrap().hash(), base);
+    named(&m, "joint 2 torque limit");
     let mut m = d.clone();
     m.joints[0].position_limit = None;
-    assert_ne!(m.to_model().unwrap().hash(), base);
+    named(&m, "joint 1 position or velocity limit");
     let mut m = d.clone();
     m.joints[6].velocity_limit = None;
-    assert_ne!(m.to_model().unwrap().hash(), base);
+    named(&m, "joint 7 position or velocity limit");
+    // Another task has another task dimension, which the handshake names first.
     let mut m = d.clone();
     m.task = "pose".into();
-    assert_ne!(m.to_model().unwrap().hash(), base);
+    let e = mismatch(&base_model, &m.to_model().unwrap());
+    assert!(e.starts_with("handshake mismatch on task dimension"), "{e}");
+    let mut m = d.clone();
+    m.joints[2].kind = "prismatic".into();
+    named(&m, "joint 3 kind, placement or axis");
+    // Two parts at once are both named, in the model's order.
+    let mut m = d.clone();
+    m.gravity[2] = -9.7;
+    m.joints[3].torque_limit = Some([-10.0, 10.0]);
+    named(&m, "joint 4 torque limit, gravity");
     // The names are not part of it.
     let mut m = d.clone();
     m.name = "another".into();

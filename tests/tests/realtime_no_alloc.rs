@@ -15,7 +15,7 @@ use std::cell::Cell;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use cosim_common::formats::config::RunConfig;
-use cosim_common::msg::{Header, JointCommand, PlantState};
+use cosim_common::msg::{JointCommand, PlantState};
 use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2PlantLink};
 use cosim_common::transport::{PlantLink, TransportError};
 use cosim_controller::runtime::{ControllerRuntime, Timeouts};
@@ -66,7 +66,11 @@ impl Attributed {
 }
 
 impl PlantLink for Attributed {
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        deadline: Instant,
+    ) -> Result<JointCommand, TransportError> {
         self.call(|l| l.connect(hello, deadline))
     }
     fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {

@@ -35,6 +35,19 @@ pub struct ModelDescription {
     pub joints: Vec<JointDescription>,
     /// The tip frame in the last body's frame.
     pub tip: Placement,
+    /// The identity's parts with their 32-bit digests, as a `Hello` carries them
+    /// (docs/protocol.md, section 4.2), for a peer to check its own computation against.
+    #[serde(default)]
+    pub parts: Vec<PartDigest>,
+}
+
+/// One part of the identity and its digest.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PartDigest {
+    /// What it covers, as a mismatch names it (`"joint 2 torque limit"`).
+    pub part: String,
+    /// Low 32 bits of FNV-1a 64 over its bytes: `0x` and 8 hex digits.
+    pub digest: String,
 }
 
 /// A rotation and a translation.
@@ -126,6 +139,14 @@ impl ModelDescription {
                 rotation: rows(model.tip_rotation()),
                 translation: xyz(model.tip_translation()),
             },
+            parts: model
+                .identity_parts()
+                .into_iter()
+                .map(|(part, d)| PartDigest {
+                    part: part.to_string(),
+                    digest: format!("{d:#010x}"),
+                })
+                .collect(),
         }
     }
 

@@ -728,6 +728,23 @@ impl RobotModel {
     /// upper); then the tip rotation (9) and translation (3), gravity (3) and the task (u8: 0
     /// planar, 1 position, 2 pose). Integers and f64 (IEEE 754 bits) are little-endian.
     pub fn identity_bytes(&self) -> Vec<u8> {
+        self.identity_rendering().0
+    }
+
+    /// The parts of the identity, in the order of [`RobotModel::identity_bytes`], each with
+    /// its 32-bit digest: the low 32 bits of [`fnv1a`] over the part's bytes in that rendering
+    /// (docs/protocol.md, section 4.2). Two models with the same number of joints differ in
+    /// exactly the parts whose digests differ (up to a 2⁻³² chance per part).
+    pub fn identity_parts(&self) -> Vec<(ModelPart, u32)> {
+        let (bytes, parts) = self.identity_rendering();
+        parts
+            .into_iter()
+            .map(|(part, range)| (part, fnv1a(&bytes[range]) as u32))
+            .collect()
+    }
+
+    /// The identity bytes and where each [`ModelPart`] lies in them.
+    fn identity_rendering(&self) -> (Vec<u8>, Vec<(ModelPart, std::ops::Range<usize>)>) {
         fn f(out: &mut Vec<u8>, xs: &[f64]) {
             for x in xs {
                 out.extend_from_slice(&x.to_le_bytes());
@@ -751,13 +768,20 @@ impl RobotModel {
             }
         }
         let mut out = Vec::with_capacity(64 + self.dof() * 220);
+        let mut parts = Vec::with_capacity(4 * self.dof() + 3);
+        let mut mark = |out: &Vec<u8>, part: ModelPart, start: usize| {
+            parts.push((part, start..out.len()));
+            out.len()
+        };
         out.extend_from_slice(IDENTITY_MAGIC);
         out.extend_from_slice(&(self.dof() as u32).to_le_bytes());
-        for ((j, b), lim) in self
+        let mut start = out.len();
+        for (i, ((j, b), lim)) in self
             .joints
             .iter()
             .zip(&self.bodies)
             .zip(&self.torque_limits)
+            .enumerate()
         {
             out.push(match j.kind {
                 JointKind::Revolute => 0,
@@ -766,27 +790,85 @@ impl RobotModel {
             mat(&mut out, &j.rotation);
             f(&mut out, j.translation.as_slice());
             f(&mut out, j.axis.as_slice());
+            start = mark(&out, ModelPart::JointKinematics(i), start);
             opt(&mut out, j.position_limit.as_ref().map(|l| &l[..]), 2);
             opt(
                 &mut out,
                 j.velocity_limit.as_ref().map(std::slice::from_ref),
                 1,
             );
+            start = mark(&out, ModelPart::JointLimits(i), start);
             f(&mut out, &[b.mass]);
             f(&mut out, b.com.as_slice());
             mat(&mut out, &b.inertia);
+            start = mark(&out, ModelPart::Body(i), start);
             let lim = lim.map(|l| [l.lower, l.upper]);
             opt(&mut out, lim.as_ref().map(|l| &l[..]), 2);
+            start = mark(&out, ModelPart::TorqueLimit(i), start);
         }
         mat(&mut out, &self.tip_rotation);
         f(&mut out, self.tip_translation.as_slice());
+        start = mark(&out, ModelPart::Tip, start);
         f(&mut out, self.gravity.as_slice());
+        start = mark(&out, ModelPart::Gravity, start);
         out.push(match self.task {
             TaskSpace::Planar => 0,
             TaskSpace::Position => 1,
             TaskSpace::Pose => 2,
         });
-        out
+        mark(&out, ModelPart::Task, start);
+        (out, parts)
+    }
+}
+
+/// A part of the model's identity that a handshake can tell apart (docs/protocol.md, section
+/// 4.2); joints and bodies are counted from 0 here and from 1 in the text.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelPart {
+    /// Joint i's kind, placement in its parent and axis.
+    JointKinematics(usize),
+    /// Joint i's position and velocity limits.
+    JointLimits(usize),
+    /// Body i's mass, centre of mass and inertia.
+    Body(usize),
+    /// Joint i's actuator torque limit.
+    TorqueLimit(usize),
+    /// The tip frame in the last body.
+    Tip,
+    /// Gravity.
+    Gravity,
+    /// The task space.
+    Task,
+}
+
+impl ModelPart {
+    /// The part at `index` of the identity parts of a model with `dof` joints.
+    pub fn at(index: usize, dof: usize) -> Option<Self> {
+        let joint = index / 4;
+        Some(match (joint < dof, index % 4, index.checked_sub(4 * dof)) {
+            (true, 0, _) => Self::JointKinematics(joint),
+            (true, 1, _) => Self::JointLimits(joint),
+            (true, 2, _) => Self::Body(joint),
+            (true, _, _) => Self::TorqueLimit(joint),
+            (false, _, Some(0)) => Self::Tip,
+            (false, _, Some(1)) => Self::Gravity,
+            (false, _, Some(2)) => Self::Task,
+            _ => return None,
+        })
+    }
+}
+
+impl std::fmt::Display for ModelPart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::JointKinematics(i) => write!(f, "joint {} kind, placement or axis", i + 1),
+            Self::JointLimits(i) => write!(f, "joint {} position or velocity limit", i + 1),
+            Self::Body(i) => write!(f, "body {} mass, centre of mass or inertia", i + 1),
+            Self::TorqueLimit(i) => write!(f, "joint {} torque limit", i + 1),
+            Self::Tip => f.write_str("tip frame"),
+            Self::Gravity => f.write_str("gravity"),
+            Self::Task => f.write_str("task space"),
+        }
     }
 }
 

@@ -19,7 +19,7 @@ pub mod iox2;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use crate::msg::{Header, JointCommand, PlantState};
+use crate::msg::{JointCommand, PlantState};
 use crate::wait::WaitStrategy;
 
 /// Set by a process's SIGINT/SIGTERM handler. Every blocking wait of a link ends within one
@@ -161,10 +161,13 @@ pub enum TransportError {
 /// The plant's end of a link.
 pub trait PlantLink {
     /// Announces `hello` (kind `Hello`) until a controller answers with its own `Hello` (or
-    /// `Abort`) carrying `hello.run_token`, or until `deadline`; returns the controller's
-    /// header. Retries cover a controller that starts
-    /// later than the plant.
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError>;
+    /// `Abort`) carrying `hello.header.run_token`, or until `deadline`; returns the
+    /// controller's message. Retries cover a controller that starts later than the plant.
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        deadline: Instant,
+    ) -> Result<JointCommand, TransportError>;
     /// Publishes a state (kind `Step`, `End` or `Abort`).
     fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError>;
     /// Returns the next command that arrives, waiting until `deadline`. Does not filter by
@@ -175,8 +178,12 @@ pub trait PlantLink {
 /// The controller's end of a link.
 pub trait ControllerLink {
     /// Waits for the plant's `Hello` until `deadline`, answers it with `hello` (its `run_token`
-    /// replaced by the plant's), and returns the plant's header.
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError>;
+    /// replaced by the plant's), and returns the plant's message.
+    fn connect(
+        &mut self,
+        hello: &JointCommand,
+        deadline: Instant,
+    ) -> Result<PlantState, TransportError>;
     /// Returns the next state that arrives, waiting until `deadline`. Repeated `Hello`s of the
     /// plant answered in `connect` (same run token) are answered again and skipped; anything
     /// else is returned for the caller to judge.
@@ -259,7 +266,11 @@ pub fn open_controller_link(
 }
 
 impl<L: PlantLink + ?Sized> PlantLink for Box<L> {
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        deadline: Instant,
+    ) -> Result<JointCommand, TransportError> {
         (**self).connect(hello, deadline)
     }
     fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {
@@ -271,7 +282,11 @@ impl<L: PlantLink + ?Sized> PlantLink for Box<L> {
 }
 
 impl<L: ControllerLink + ?Sized> ControllerLink for Box<L> {
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+    fn connect(
+        &mut self,
+        hello: &JointCommand,
+        deadline: Instant,
+    ) -> Result<PlantState, TransportError> {
         (**self).connect(hello, deadline)
     }
     fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError> {

@@ -225,7 +225,7 @@ const ECHO_TIMEOUT: Duration = Duration::from_secs(20);
 /// Plant-like side: `trips` round trips state → command, each timed.
 fn echo_plant(link: &mut dyn PlantLink, trips: u64) -> Result<Vec<f64>, TransportError> {
     let hello = echo_hello();
-    link.connect(&hello, Instant::now() + ECHO_TIMEOUT)?;
+    link.connect(&PlantState::zeroed(hello), Instant::now() + ECHO_TIMEOUT)?;
     let mut samples = Vec::with_capacity(usize::try_from(trips).unwrap_or(0));
     for k in 0..trips {
         let state = PlantState::zeroed(Header::with(&hello, MsgKind::Step, k));
@@ -261,7 +261,7 @@ fn echo_controller(link: &mut dyn ControllerLink) -> Result<u64, TransportError>
         controller_token: 1,
         ..echo_hello()
     };
-    link.connect(&hello, Instant::now() + ECHO_TIMEOUT)?;
+    link.connect(&JointCommand::zeroed(hello), Instant::now() + ECHO_TIMEOUT)?;
     let mut answered = 0;
     loop {
         let s = link.recv_state(Instant::now() + ECHO_TIMEOUT)?;
@@ -293,8 +293,12 @@ struct EchoLink {
 }
 
 impl PlantLink for EchoLink {
-    fn connect(&mut self, hello: &Header, _deadline: Instant) -> Result<Header, TransportError> {
-        Ok(*hello)
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        _deadline: Instant,
+    ) -> Result<JointCommand, TransportError> {
+        Ok(JointCommand::zeroed(hello.header))
     }
     fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {
         self.pending = Some(JointCommand::zeroed(state.header));
@@ -327,7 +331,11 @@ impl<'a> TimedPlantLink<'a> {
 }
 
 impl PlantLink for TimedPlantLink<'_> {
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        deadline: Instant,
+    ) -> Result<JointCommand, TransportError> {
         self.inner.connect(hello, deadline)
     }
     fn send_state(&mut self, state: &PlantState) -> Result<(), TransportError> {
@@ -362,7 +370,11 @@ impl<'a> TimedControllerLink<'a> {
 }
 
 impl ControllerLink for TimedControllerLink<'_> {
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+    fn connect(
+        &mut self,
+        hello: &JointCommand,
+        deadline: Instant,
+    ) -> Result<PlantState, TransportError> {
         self.inner.connect(hello, deadline)
     }
     fn recv_state(&mut self, deadline: Instant) -> Result<PlantState, TransportError> {

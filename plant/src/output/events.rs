@@ -56,6 +56,12 @@ impl EventsLog {
             Event::ControllerLost { step, detail } => {
                 format!("step {step}: controller lost ({detail})")
             }
+            // Every run binds a controller at step 0; summary.json names it.
+            Event::ControllerBound { step: 0, .. } => return None,
+            Event::ControllerBound { step, name } => format!(
+                "step {step}: controller {} drives the run from here",
+                name.map_or("(no name sent)".to_string(), |n| format!("\"{n}\""))
+            ),
             Event::ControllerBack { step } => {
                 format!("step {step}: controller connected; its commands apply again")
             }

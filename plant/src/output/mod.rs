@@ -185,6 +185,14 @@ pub enum Event<'a> {
         /// How it was noticed.
         detail: &'a str,
     },
+    /// The run is bound to a controller (at the handshake, when one rejoins in real time, at a
+    /// hand-over): its commands drive the run from `step` on.
+    ControllerBound {
+        /// The first step it drives.
+        step: u64,
+        /// The name its `Hello` announced; `None` when it sent none.
+        name: Option<&'a str>,
+    },
     /// A controller (re)connected; its commands are applied from this step on.
     ControllerBack {
         /// The first step whose command applies again.

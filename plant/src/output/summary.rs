@@ -36,6 +36,15 @@ impl BuildInfo {
     }
 }
 
+/// One controller that drove a run, from `from_step` until the next one's (or the end).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ControllerSpan {
+    /// The name its `Hello` announced.
+    pub name: Option<String>,
+    /// The first step it drove.
+    pub from_step: u64,
+}
+
 /// Per-run figures written to `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -51,6 +60,11 @@ pub struct Summary {
     /// does not read it).
     #[serde(default)]
     pub controller_params: serde_json::Value,
+    /// The controllers that drove the run, in order: each one's name (as its `Hello`
+    /// announced it; `null` when it sent none) and the first step it drove. One entry unless
+    /// a real-time run's controller was replaced or the run was handed over.
+    #[serde(default)]
+    pub controllers: Vec<ControllerSpan>,
     /// `"ok"` or `"failed"`.
     pub status: String,
     /// The error of a failed run.
@@ -233,6 +247,7 @@ pub struct SummaryRecorder {
     run: String,
     label: String,
     controller_params: serde_json::Value,
+    controllers: Vec<ControllerSpan>,
     model: RobotModel,
     dt: f64,
     steps: u64,
@@ -263,6 +278,7 @@ impl SummaryRecorder {
             run: run.into(),
             label: label.into(),
             controller_params: serde_json::Value::Null,
+            controllers: Vec::new(),
             model: model.clone(),
             dt,
             steps: 0,
@@ -320,6 +336,7 @@ impl SummaryRecorder {
             label: self.label.clone(),
             cosim: BuildInfo::current(),
             controller_params: self.controller_params.clone(),
+            controllers: self.controllers.clone(),
             status: if error.is_none() { "ok" } else { "failed" }.into(),
             error,
             steps: self.steps,
@@ -412,6 +429,10 @@ impl Recorder for SummaryRecorder {
             Event::Fallback { .. } => self.fallback += 1,
             Event::ControllerLost { step, .. } => self.realtime().lost_at.push(*step),
             Event::ControllerBack { step } => self.realtime().back_at.push(*step),
+            Event::ControllerBound { step, name } => self.controllers.push(ControllerSpan {
+                name: name.map(str::to_string),
+                from_step: *step,
+            }),
             Event::Foreign { .. } => self.foreign += 1,
             Event::CaughtUp { from, to, .. } => self.realtime().stalls.push([*from, *to]),
             Event::Warning(_) => {}

@@ -268,12 +268,20 @@ impl<S: Service> std::fmt::Debug for Iox2PlantLink<S> {
 
 impl<S: Service> PlantLink for Iox2PlantLink<S> {
     /// Publishes `hello` (kind forced to `Hello`) every `hello_period` until a command of kind
-    /// `Hello` (or `Abort`) that carries `hello.run_token` and a non-zero controller token
-    /// arrives, and returns its header; other commands (stale replies, foreign processes,
-    /// copies of the Hello) are skipped.
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+    /// `Hello` (or `Abort`) that carries `hello.header.run_token` and a non-zero controller
+    /// token arrives, and returns it; other commands (stale replies, foreign processes, copies
+    /// of the Hello) are skipped.
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        deadline: Instant,
+    ) -> Result<JointCommand, TransportError> {
         let start = Instant::now();
-        let announce = PlantState::zeroed(hello_header(hello));
+        let announce = PlantState {
+            header: hello_header(&hello.header),
+            ..*hello
+        };
+        let hello = &announce.header;
         loop {
             self.ep.send(&announce)?;
             let next = (Instant::now() + self.ep.opts.hello_period).min(deadline);
@@ -287,7 +295,7 @@ impl<S: Service> PlantLink for Iox2PlantLink<S> {
                             || is_kind(&cmd.header, MsgKind::Abort)) =>
                 {
                     self.ep.check_peer();
-                    return Ok(cmd.header);
+                    return Ok(cmd);
                 }
                 Some(_) => {}
                 None if Instant::now() >= deadline => return Err(self.ep.timeout(start)),
@@ -345,28 +353,35 @@ impl<S: Service> std::fmt::Debug for Iox2ControllerLink<S> {
 }
 
 impl<S: Service> ControllerLink for Iox2ControllerLink<S> {
-    /// Waits for a state of kind `Hello`, answers it with a command whose header is `hello`
-    /// (kind forced to `Hello`, `run_token` set to the plant's) and returns the plant's header.
-    /// A state of kind `Abort` is returned as is (not answered); other states are skipped.
-    fn connect(&mut self, hello: &Header, deadline: Instant) -> Result<Header, TransportError> {
+    /// Waits for a state of kind `Hello`, answers it with `hello` (kind forced to `Hello`,
+    /// `run_token` set to the plant's) and returns the plant's `Hello`. A state of kind
+    /// `Abort` is returned as is (not answered); other states are skipped.
+    fn connect(
+        &mut self,
+        hello: &JointCommand,
+        deadline: Instant,
+    ) -> Result<PlantState, TransportError> {
         let start = Instant::now();
         loop {
             let state = self.ep.recv(deadline, Some(start))?;
             if is_kind(&state.header, MsgKind::Hello) {
-                let reply = JointCommand::zeroed(Header {
-                    run_token: state.header.run_token,
-                    ..hello_header(hello)
-                });
+                let reply = JointCommand {
+                    header: Header {
+                        run_token: state.header.run_token,
+                        ..hello_header(&hello.header)
+                    },
+                    ..*hello
+                };
                 // Look the plant's node up before replying: until it has the reply, the plant
                 // is still in its `connect`, so it is certainly listed now. (After the reply it
                 // might already be gone, and a node never seen cannot be missed.)
                 self.ep.check_peer();
                 self.ep.send(&reply)?;
                 self.hello_reply = Some(reply);
-                return Ok(state.header);
+                return Ok(state);
             }
             if is_kind(&state.header, MsgKind::Abort) {
-                return Ok(state.header);
+                return Ok(state);
             }
         }
     }

@@ -81,7 +81,7 @@ fn lockstep_with(plant_wait: WaitStrategy, controller_wait: WaitStrategy, steps:
             let opts = Iox2Options::with_wait(controller_wait);
             let mut link = Iox2ControllerLink::<local::Service>::open_with(&run, &opts)?;
             let hello = unit_controller_hello();
-            link.connect(&hello, deadline)?;
+            link.connect(&JointCommand::zeroed(hello), deadline)?;
             let mut answered = 0;
             loop {
                 let state = link.recv_state(deadline)?;
@@ -105,7 +105,7 @@ fn lockstep_with(plant_wait: WaitStrategy, controller_wait: WaitStrategy, steps:
     let opts = Iox2Options::with_wait(plant_wait);
     let mut link = Iox2PlantLink::<local::Service>::open_with(&run, &opts).unwrap();
     let hello = unit_hello();
-    link.connect(&hello, deadline).unwrap();
+    link.connect(&PlantState::zeroed(hello), deadline).unwrap();
     for k in 0..steps {
         let mut state = PlantState::zeroed(Header::with(&hello, MsgKind::Step, k));
         state.q[0] = k as f64;
@@ -164,14 +164,17 @@ fn spinning_receiver_detects_a_gone_peer_and_times_out() {
         let run = run.clone();
         std::thread::spawn(move || {
             let mut link = Iox2ControllerLink::<local::Service>::open(&run).unwrap();
-            link.connect(&unit_controller_hello(), deadline).unwrap();
+            link.connect(&JointCommand::zeroed(unit_controller_hello()), deadline)
+                .unwrap();
             // Leave only once the plant has seen this node alive (a node never seen cannot
             // be missed).
             plant_connected.recv().unwrap();
         })
     };
     let mut plant = Iox2PlantLink::<local::Service>::open_with(&run, &opts).unwrap();
-    plant.connect(&unit_hello(), deadline).unwrap();
+    plant
+        .connect(&PlantState::zeroed(unit_hello()), deadline)
+        .unwrap();
     connected.send(()).unwrap();
     controller.join().unwrap();
     let t0 = Instant::now();
