@@ -152,9 +152,14 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     }
 }
 
-fn child(exe: &Path, args: &[String]) -> anyhow::Result<Child> {
+/// The environment variable that tells a child which `cosim` started it, so that a controller
+/// in another language can ask it for the model (`$COSIM_BIN model --config FILE`).
+pub const COSIM_BIN_ENV: &str = "COSIM_BIN";
+
+fn child(exe: &Path, args: &[String], cosim: &Path) -> anyhow::Result<Child> {
     Command::new(exe)
         .args(args)
+        .env(COSIM_BIN_ENV, cosim)
         .stdin(Stdio::null())
         .spawn()
         .with_context(|| format!("cannot start {} {}", exe.display(), args.join(" ")))
@@ -230,8 +235,8 @@ fn run_processes(
         args.extend(["--wait".into(), spec.wait.as_str().into()]);
         args.extend(["--transport".into(), transport.as_str().into()]);
     }
-    let mut plant = child(&exe, &plant_args)?;
-    let controller = match child(&ctrl_exe, &ctrl_args) {
+    let mut plant = child(&exe, &plant_args, &exe)?;
+    let controller = match child(&ctrl_exe, &ctrl_args, &exe) {
         Ok(c) => c,
         Err(e) => {
             // No plant may be left waiting for a controller that never started.
