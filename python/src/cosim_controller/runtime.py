@@ -1,0 +1,235 @@
+"""The controller side of a run (docs/protocol.md, sections 4 to 6): handshake with tokens and
+model check, then one command per state until the plant ends the run.
+"""
+
+import math
+import secrets
+import time
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional, Sequence, Union
+
+from . import wire
+from .link import ControllerLink, Interrupted, LinkError
+from .model import Model
+
+#: Longest wait for the plant's answer to an Abort (so that it can still read ours).
+LINGER_S = 2.0
+
+
+@dataclass
+class State:
+    """The state of step k as the plant sent it (first ``dof`` entries)."""
+
+    step: int
+    t: float
+    q: List[float]
+    qd: List[float]
+    tau_applied: List[float]
+
+
+@dataclass
+class Command:
+    """What a law returns when it has more to say than the torque. Only ``tau`` drives the
+    plant; the rest is recorded in its log (``tau_raw`` defaults to ``tau``)."""
+
+    tau: Sequence[float]
+    tau_raw: Optional[Sequence[float]] = None
+    p_d: Sequence[float] = field(default_factory=list)
+    v_d: Sequence[float] = field(default_factory=list)
+    vnull_d: Sequence[float] = field(default_factory=list)
+    saturated: int = 0
+    task_not_held: bool = False
+    task_residual: float = 0.0
+
+
+#: A law: ``compute(step, t, q, qd)`` returns the torque (one float per joint) or a Command.
+Law = Callable[[int, float, List[float], List[float]], Union[Sequence[float], Command]]
+
+
+class ControllerError(RuntimeError):
+    """The run failed on the controller's side; the message says why and at which step."""
+
+
+def step_time(step: int, dt_ns: int) -> float:
+    """t_k as the built-in controllers compute it: ``k * (dt_ns * 1e-9)`` (protocol.md §5)."""
+    return step * (dt_ns * 1e-9)
+
+
+def new_token() -> int:
+    while True:
+        t = secrets.randbits(64)
+        if t:
+            return t
+
+
+class Runtime:
+    """Turns states into commands for ``law`` on ``model``; knows the tokens and the Hello."""
+
+    def __init__(self, model: Model, law: Law, name: str, dt_ns: int):
+        if model.dof > wire.MAX_DOF or model.task_dim > wire.MAX_TASK:
+            raise ControllerError(f"model has {model.dof} joints / task {model.task_dim}: too large")
+        self.model, self.law, self.name, self.dt_ns = model, law, name, dt_ns
+        self.token = new_token()
+        self.tag = wire.tag(self.token)
+        self.header = wire.Header(
+            protocol=wire.PROTOCOL_VERSION,
+            kind=wire.HELLO,
+            step=0,
+            dof=model.dof,
+            task_dim=model.task_dim,
+            dt_ns=dt_ns,
+            model_hash=model.identity,
+            run_token=0,
+            controller_token=self.token,
+        )
+        self.answered = 0
+        self.foreign = 0
+
+    def hello(self) -> wire.JointCommand:
+        return wire.command_hello(self.header, self.model.part_digests, self.name)
+
+    def check(self, plant: wire.PlantState) -> Optional[str]:
+        """The handshake mismatch with the plant's Hello, as text; None when they agree."""
+        h = plant.header
+        for field_name, own, peer in (
+            ("protocol version", self.header.protocol, h.protocol),
+            ("dof", self.header.dof, h.dof),
+            ("task dimension", self.header.task_dim, h.task_dim),
+            ("dt_ns", self.header.dt_ns, h.dt_ns),
+        ):
+            if own != peer:
+                return f"handshake mismatch on {field_name}: this controller has {own}, the plant has {peer}"
+        if h.model_hash != self.header.model_hash:
+            text = (
+                f"handshake mismatch on model hash: this controller has {self.header.model_hash:#018x}, "
+                f"the plant has {h.model_hash:#018x}"
+            )
+            parts = self.model.differing_parts(wire.state_digests(plant))
+            if parts:
+                text += "; the models differ in " + ", ".join(parts)
+            elif parts is None:
+                text += "; the plant sent no part digests to tell where"
+            return text
+        return None
+
+    def respond(self, s: wire.PlantState) -> wire.JointCommand:
+        k, n = s.header.step, self.model.dof
+        if s.header.dof != n:
+            raise ControllerError(f"step {k}: state with dof {s.header.dof} but the model has {n}")
+        q, qd = list(s.q[:n]), list(s.qd[:n])
+        for i in range(n):
+            if not (math.isfinite(q[i]) and math.isfinite(qd[i])):
+                raise ControllerError(f"step {k}: non-finite joint {i + 1} state q = {q[i]}, qd = {qd[i]}")
+        out = self.law(k, step_time(k, self.dt_ns), q, qd)
+        if not isinstance(out, Command):
+            out = Command(tau=out)
+        tau = [float(x) for x in out.tau]
+        if len(tau) != n:
+            raise ControllerError(f"step {k}: the law returned {len(tau)} torques for {n} joints")
+        bad = [i for i, x in enumerate(tau) if not math.isfinite(x)]
+        if bad:
+            raise ControllerError(f"step {k}: non-finite torque {tau[bad[0]]} on joint {bad[0] + 1}")
+        c = wire.JointCommand()
+        c.header = self.header
+        c.header.kind = wire.STEP
+        c.header.step = k
+        raw = tau if out.tau_raw is None else [float(x) for x in out.tau_raw]
+        for i in range(n):
+            c.tau[i] = tau[i]
+            c.tau_raw[i] = raw[i]
+        for dst, src, cap in ((c.p_d, out.p_d, wire.MAX_TASK), (c.v_d, out.v_d, wire.MAX_TASK),
+                              (c.vnull_d, out.vnull_d, wire.MAX_DOF)):
+            for i, x in enumerate(list(src)[:cap]):
+                dst[i] = float(x)
+        c.saturated = int(out.saturated)
+        c.flags = wire.FLAG_TASK_NOT_HELD if out.task_not_held else 0
+        c.task_residual = float(out.task_residual)
+        self.answered += 1
+        return c
+
+    def message(self, kind: int, step: int) -> wire.JointCommand:
+        c = wire.JointCommand()
+        c.header = self.header
+        c.header.kind = kind
+        c.header.step = step
+        return c
+
+
+def run(runtime: Runtime, link: ControllerLink, connect_timeout: float, step_timeout: float) -> int:
+    """Runs the controller side until the plant sends End; returns the steps answered.
+
+    Raises ControllerError (or LinkError) with the reason; before it does, it tells the plant
+    with an Abort whenever the plant can still act on it."""
+    deadline = time.monotonic() + connect_timeout
+    while True:
+        plant = link.recv(deadline)
+        if plant.header.kind == wire.HELLO:
+            break
+        if plant.header.kind == wire.ABORT:
+            raise ControllerError(f"the plant aborted the run before the handshake: {wire.abort_reason(plant)}")
+    runtime.header.run_token = plant.header.run_token
+    reply = runtime.hello()
+    link.send(reply)
+    mismatch = runtime.check(plant)
+    if mismatch:
+        link.send(wire.command_abort(runtime.header, 0, f"controller: {mismatch}"))
+        _linger(link, runtime.header.run_token)
+        raise ControllerError(mismatch)
+    run_token = runtime.header.run_token
+    while True:
+        try:
+            s = link.recv(time.monotonic() + step_timeout)
+        except Interrupted:
+            k = runtime.answered
+            link.send(wire.command_abort(runtime.header, k, "controller: stopped by a signal (SIGINT or SIGTERM)"))
+            raise
+        h = s.header
+        if h.run_token != run_token:
+            runtime.foreign += 1
+            continue
+        if h.kind == wire.HELLO:
+            # The plant re-sent its Hello before it saw the reply, or invites again in real
+            # time: answer with the same reply.
+            link.send(reply)
+            continue
+        if h.controller_token != runtime.tag:
+            raise ControllerError(
+                f"step {h.step}: the plant of this run is driven by another controller now"
+            )
+        if h.kind == wire.STEP:
+            # In real time states can queue up behind a slow law: answer the newest one.
+            newer = link.try_recv()
+            while newer is not None:
+                if newer.header.run_token == run_token and newer.header.kind != wire.HELLO:
+                    s, h = newer, newer.header
+                    if h.kind != wire.STEP:
+                        break
+                newer = link.try_recv()
+            if h.kind == wire.STEP:
+                try:
+                    cmd = runtime.respond(s)
+                except Exception as e:
+                    link.send(wire.command_abort(runtime.header, h.step, f"controller: {e}"))
+                    raise ControllerError(str(e)) from e
+                link.send(cmd)
+                continue
+        if h.kind == wire.END:
+            link.send(runtime.message(wire.END, h.step))
+            return runtime.answered
+        if h.kind == wire.ABORT:
+            raise ControllerError(
+                f"the plant aborted the run at step {h.step}: {wire.abort_reason(s) or 'no reason given'}"
+            )
+        raise ControllerError(f"step {h.step}: state of unknown kind {h.kind}")
+
+
+def _linger(link: ControllerLink, run_token: int) -> None:
+    """Waits up to LINGER_S for the plant's Abort (or for it to leave)."""
+    deadline = time.monotonic() + LINGER_S
+    try:
+        while True:
+            s = link.recv(deadline)
+            if s.header.run_token == run_token and s.header.kind == wire.ABORT:
+                return
+    except LinkError:
+        return
