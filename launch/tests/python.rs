@@ -14,17 +14,6 @@ use std::time::Duration;
 
 use common::*;
 
-/// `target/<profile>/NAME`, beside the `cosim` binary under test.
-fn sibling(name: &str) -> PathBuf {
-    let p = Path::new(COSIM).with_file_name(name);
-    assert!(
-        p.exists(),
-        "{} is not built: run the tests for the whole workspace (cargo test --workspace)",
-        p.display()
-    );
-    p
-}
-
 fn checked(what: &str, o: std::io::Result<Output>) -> Output {
     let o = o.unwrap_or_else(|e| panic!("{what}: {e}"));
     assert!(
@@ -94,24 +83,35 @@ fn iceoryx2_of_cargo_lock() -> String {
 
 const EXAMPLE: &str = "python/examples/joint_pd.py";
 
-/// configs/planar-4r.toml (URDF path made absolute) with a goal away from the start, so the
-/// arm moves, and `extra` appended.
-fn planar_4r(dir: &Path, extra: &str) -> PathBuf {
-    let text = String::from_utf8(read(&workspace().join("configs/planar-4r.toml"))).unwrap();
-    let urdf = workspace().join("models/planar_4r.urdf");
+/// A shipped configuration (URDF path made absolute) with `[controller.joint-pd]` `q_goal`
+/// and `extra` appended.
+fn shipped(dir: &Path, config: &str, urdf: &str, q_goal: &str, extra: &str) -> PathBuf {
+    let text = String::from_utf8(read(&workspace().join("configs").join(config))).unwrap();
+    let path = workspace().join("models").join(urdf);
     let text = text.replacen(
-        "urdf = \"../models/planar_4r.urdf\"",
-        &format!("urdf = {:?}", urdf.to_str().unwrap()),
+        &format!("urdf = \"../models/{urdf}\""),
+        &format!("urdf = {:?}", path.to_str().unwrap()),
         1,
     );
-    assert!(text.contains(&format!("{:?}", urdf.to_str().unwrap())));
+    assert!(text.contains(&format!("{:?}", path.to_str().unwrap())));
     let p = dir.join("config.toml");
     std::fs::write(
         &p,
-        format!("{text}\n[controller.joint-pd]\nq_goal = [0.9, -0.4, 0.6, 0.2]\n{extra}"),
+        format!("{text}\n[controller.joint-pd]\nq_goal = {q_goal}\n{extra}"),
     )
     .unwrap();
     p
+}
+
+/// configs/planar-4r.toml with a goal away from the start, so the arm moves.
+fn planar_4r(dir: &Path, extra: &str) -> PathBuf {
+    shipped(
+        dir,
+        "planar-4r.toml",
+        "planar_4r.urdf",
+        "[0.9, -0.4, 0.6, 0.2]",
+        extra,
+    )
 }
 
 fn spawn_cmd(program: &Path, args: &[&str]) -> Child {
@@ -125,8 +125,11 @@ fn spawn_cmd(program: &Path, args: &[&str]) -> Child {
         .unwrap_or_else(|e| panic!("{}: {e}", program.display()))
 }
 
+/// The plant process (`cosim plant`, the launcher's own, so that nothing beyond the binary
+/// under test needs to be built).
 fn plant(run: &str, cfg: &Path, out: &Path, extra: &[&str]) -> Child {
     let mut args = vec![
+        "plant",
         "--run",
         run,
         "--config",
@@ -135,7 +138,22 @@ fn plant(run: &str, cfg: &Path, out: &Path, extra: &[&str]) -> Child {
         out.to_str().unwrap(),
     ];
     args.extend_from_slice(extra);
-    spawn_cmd(&sibling("cosim-plant"), &args)
+    spawn_cmd(Path::new(COSIM), &args)
+}
+
+/// The Rust example's run of `cfg`, in this process (the same log as over two processes: the
+/// e2e tests hold the launcher to that).
+fn rust_reference(cfg: &Path, out: &Path, run: &str) {
+    use cosim_controller::inprocess::InProcessLink;
+    use cosim_controller::runtime::ControllerRuntime;
+    use cosim_example_joint_pd::JointPd;
+    let config = cosim_common::formats::config::RunConfig::from_file(cfg).unwrap();
+    let model = config.model().unwrap();
+    let law = JointPd::from_config(&config, &model).unwrap();
+    let runtime = ControllerRuntime::with_controller(&config, &model, Box::new(law));
+    let mut link = InProcessLink::new(runtime, run);
+    cosim_plant_cli::run_with_outputs(run, config, run, out, false, &mut link)
+        .expect("the Rust example's run");
 }
 
 /// The Python example as the controller of `run`; the model from `cosim model` through
@@ -218,8 +236,8 @@ fn the_python_unit_tests_pass_in_the_venv() {
         .unwrap();
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
-    assert!(!err.contains("skipped"), "{err}");
-    assert!(err.contains("Ran 11 tests"), "{err}");
+    assert!(!err.contains("skipped="), "{err}");
+    assert!(err.trim_end().ends_with("OK"), "{err}");
 }
 
 /// The Python example, started before or after the plant, gives the log of the Rust example
@@ -234,13 +252,7 @@ fn the_python_example_matches_the_rust_one_in_either_start_order() {
     std::fs::write(&model, &o.stdout).unwrap();
 
     let reference = dir.join("rust");
-    let rid = format!("{id}-rs");
-    let p = plant(&rid, &cfg, &reference, &[]);
-    let c = spawn_cmd(
-        &sibling("joint-pd"),
-        &["--run", &rid, "--config", cfg.to_str().unwrap()],
-    );
-    both_succeed(p, c);
+    rust_reference(&cfg, &reference, &format!("{id}-rs"));
     let q1 = column(&reference.join("log.csv"), "q1");
     assert!((q1[q1.len() - 1] - q1[0]).abs() > 0.5, "the arm moves");
 
@@ -272,6 +284,34 @@ fn the_python_example_matches_the_rust_one_in_either_start_order() {
             serde_json::json!([{"name": "joint-pd", "from_step": 0}])
         );
     }
+}
+
+/// The same on the 7-DOF arm, whose joints turn about oblique axes in rotated frames: the
+/// package's spatial kinematics and gravity against the Rust ones, through the whole run.
+#[test]
+fn the_python_example_matches_the_rust_one_on_the_7_dof_arm() {
+    let (dir, id) = scratch("py-panda");
+    let cfg = shipped(
+        &dir,
+        "panda.toml",
+        "panda_like.urdf",
+        "[0.2, -0.5, 0.3, -2.0, 0.1, 1.8, 0.6]",
+        "",
+    );
+    let (rs, py) = (dir.join("rust"), dir.join("py"));
+    rust_reference(&cfg, &rs, &format!("{id}-rs"));
+    let p = plant(&format!("{id}-py"), &cfg, &py, &[]);
+    let c = python_controller(&format!("{id}-py"), &cfg, None, &[]);
+    both_succeed(p, c);
+    let moved = (1..=7)
+        .map(|j| {
+            let q = column(&rs.join("log.csv"), &format!("q{j}"));
+            (q[q.len() - 1] - q[0]).abs()
+        })
+        .fold(0.0, f64::max);
+    assert!(moved > 0.1, "the arm moves: {moved} rad at most");
+    let d = max_q_difference(&py.join("log.csv"), &rs.join("log.csv"), 7);
+    assert!(d <= 1e-9, "Python and Rust part by {d:e} rad");
 }
 
 /// `cosim run --controller-cmd` with the Python example on configs/planar-4r.toml: the

@@ -4,7 +4,8 @@ parameters (``[controller.joint-pd]``), so that both give the same log.
     tau = g(q) + Kp (q_goal - q) - Kd qd
 
 Default gains: Kp = omega^2 M_ii, Kd = 2 omega M_ii with M = M(q_goal), omega = 20 rad/s.
-q_goal defaults to the configuration the run starts in (the first state's q). The desired
+q_goal defaults to the first state the controller receives: the run's initial configuration,
+as in the Rust example, unless it takes over mid-run (give q_goal then). The desired
 task point logged is the tip position at q_goal. g(q) and M_ii come from model.json through
 the package's kinematics; nothing is copied from the plant.
 
@@ -17,12 +18,16 @@ import sys
 from cosim_controller import Command, serve
 
 
-def per_joint(n):
+def number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def per_joint(n, nonnegative=True):
     def check(v):
         if not isinstance(v, list) or len(v) != n:
             return f"needs {n} entries (one per joint)"
-        if not all(isinstance(x, (int, float)) and math.isfinite(x) and x >= 0 for x in v):
-            return "every entry must be finite and >= 0"
+        if not all(number(x) and (x >= 0 or not nonnegative) for x in v):
+            return "every entry must be finite" + (" and >= 0" if nonnegative else "")
         return None
 
     return check
@@ -30,10 +35,10 @@ def per_joint(n):
 
 def build(model, params):
     n = model.dof
-    omega = params.get("omega", 20.0, lambda v: None if isinstance(v, (int, float)) and math.isfinite(v) and v > 0 else "must be finite and > 0")
+    omega = params.get("omega", 20.0, lambda v: None if number(v) and v > 0 else "must be finite and > 0")
     kp = params.get("kp", None, per_joint(n))
     kd = params.get("kd", None, per_joint(n))
-    q_goal = params.get("q_goal", None, lambda v: None if isinstance(v, list) and len(v) == n and all(math.isfinite(x) for x in v) else f"needs {n} finite entries")
+    q_goal = params.get("q_goal", None, per_joint(n, nonnegative=False))
     gains = {}
 
     def setup(goal):

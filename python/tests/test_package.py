@@ -52,6 +52,7 @@ class Identity(unittest.TestCase):
     def test_a_changed_field_changes_the_identity_and_is_named(self):
         d = json.loads(cosim_model("configs/planar-4r.toml"))
         base = Model(d)
+        del d["identity"]
         d["joints"][2]["mass"] += 1e-9
         other = Model(d)
         self.assertNotEqual(other.identity, base.identity)
@@ -59,11 +60,32 @@ class Identity(unittest.TestCase):
                          ["body 3 mass, centre of mass or inertia"])
         self.assertIsNone(base.differing_parts([]))
 
+    def test_removing_the_torque_limits_gives_the_identity_cosim_computes(self):
+        with_limits = Model.from_json(cosim_model("configs/planar-4r.toml"))
+        cosim = os.environ["COSIM_BIN"]
+        without = subprocess.run(
+            [cosim, "model", "--config", str(ROOT / "configs/planar-4r.toml"), "--no-torque-limits"],
+            check=True, capture_output=True, text=True).stdout
+        self.assertEqual(with_limits.without_torque_limits().identity, Model.from_json(without).identity)
+        self.assertNotEqual(with_limits.identity, Model.from_json(without).identity)
+
+    def test_a_description_whose_numbers_do_not_give_its_identity_is_refused(self):
+        d = json.loads(cosim_model("configs/planar-4r.toml"))
+        d["gravity"][2] = -9.8
+        with self.assertRaisesRegex(ModelError, "identity computed from its numbers"):
+            Model(d)
+
     def test_a_description_of_another_schema_is_refused_by_name(self):
         with self.assertRaisesRegex(ModelError, "schema"):
             Model({"schema": "urdf"})
         with self.assertRaisesRegex(ModelError, "not a cosim-model-1"):
             Model({"schema": "cosim-model-1"})
+        with self.assertRaisesRegex(ModelError, "not JSON"):
+            Model.from_json("{", source="m.json")
+        with self.assertRaisesRegex(ModelError, "not a JSON object"):
+            Model.from_json("[1, 2]")
+        with self.assertRaisesRegex(ModelError, "cannot be read"):
+            Model.from_file("/nonexistent/model.json")
 
 
 class Wire(unittest.TestCase):
@@ -76,17 +98,25 @@ class Wire(unittest.TestCase):
     def test_tag_is_the_sha1_prefix(self):
         # SHA-1 of eight zero bytes: 05fe405753166f12...
         self.assertEqual(wire.tag(0), int.from_bytes(bytes.fromhex("05fe405753166f12"), "little"))
-        c = 0x0123456789ABCDEF
-        self.assertEqual(wire.tag(c).to_bytes(8, "little"),
-                         hashlib.sha1(c.to_bytes(8, "little")).digest()[:8])
+        # SHA-1 of 01 00 00 00 00 00 00 00: 3da89ee273be13437e7ecf760f3fbd4dc0e8d1fe
+        self.assertEqual(wire.tag(1), int.from_bytes(bytes.fromhex("3da89ee273be1343"), "little"))
 
     def test_a_hello_carries_digests_and_name_where_the_doc_says(self):
         h = wire.Header(protocol=3, dof=3)
         c = wire.command_hello(h, [0xAABBCCDD, 0x11223344, 5], "py-law")
         self.assertEqual(c.header.kind, wire.HELLO)
-        first = ctypes.c_uint64.from_buffer_copy(bytes(c.tau)[:8]).value
-        self.assertEqual(first, 3 | (0xAABBCCDD << 32))
-        self.assertEqual(bytes(c.p_d)[:7], b"py-law\0")
+        raw = bytes(c)
+        # tau at 64: count 3, then the digests; the name at p_d, offset 320.
+        self.assertEqual(raw[64:80], bytes.fromhex("03000000ddccbbaa4433221105000000"))
+        self.assertEqual(raw[320:327], b"py-law\0")
+        # 4 * 16 + 3 digests fill tau (32 words), tau_raw (32) and run on into vnull_d at 416.
+        many = list(range(1, 68))
+        big = bytes(wire.command_hello(h, many, "x"))
+        words = [int.from_bytes(big[o:o + 4], "little") for o in range(64, 320, 4)]
+        self.assertEqual(words, [67] + many[:63])
+        self.assertEqual([int.from_bytes(big[o:o + 4], "little") for o in range(416, 432, 4)],
+                         many[63:67])
+        self.assertEqual(big[432:436], bytes(4))
         self.assertEqual(wire.unpack_digests([c.tau, c.tau_raw, c.vnull_d]), [0xAABBCCDD, 0x11223344, 5])
         self.assertEqual(wire.unpack_text([c.p_d, c.v_d]), "py-law")
         long = wire.command_hello(h, [], "é" * 80)
@@ -148,6 +178,99 @@ class Kinematics(unittest.TestCase):
                 self.assertAlmostEqual(diag[i], e, delta=1e-5 * (1 + abs(e)))
 
 
+class FakeLink:
+    """A scripted plant: hands out states in batches and keeps what the controller sends."""
+
+    def __init__(self, batches):
+        self.batches = [list(b) for b in batches]
+        self.sent = []
+
+    def recv(self, deadline):
+        if not self.batches:
+            raise AssertionError("the controller waited past the script")
+        return self.batches[0].pop(0) if self.batches[0] else self._next()
+
+    def _next(self):
+        self.batches.pop(0)
+        return self.recv(0)
+
+    def try_recv(self):
+        return self.batches[0].pop(0) if self.batches and self.batches[0] else None
+
+    def send(self, cmd):
+        c = wire.JointCommand()
+        ctypes.memmove(ctypes.addressof(c), ctypes.addressof(cmd), ctypes.sizeof(c))
+        self.sent.append(c)
+
+    def check_plant_now(self):
+        pass
+
+
+class Loop(unittest.TestCase):
+    """run() against a scripted plant: repeated Hellos, foreign states, queued states, End."""
+
+    P = 0x5EED
+
+    def setUp(self):
+        self.model = Model.from_json(cosim_model("configs/paper.toml"))
+        from cosim_controller import Runtime
+
+        self.rt = Runtime(self.model, lambda k, t, q, qd: [q[0] + k, 0.0, 0.0], "test-law", 1_000_000)
+
+    def state(self, kind, step, run_token=None, tag=None, q0=0.0):
+        s = wire.PlantState()
+        h = s.header
+        h.protocol, h.kind, h.step, h.dof, h.task_dim = 3, kind, step, 3, 2
+        h.dt_ns, h.model_hash = 1_000_000, self.model.identity
+        h.run_token = self.P if run_token is None else run_token
+        h.controller_token = wire.tag(self.rt.token) if tag is None else tag
+        s.q[0] = q0
+        if kind == wire.HELLO:
+            wire.pack_digests(self.model.part_digests, [s.q, s.qd, s.tau_applied])
+        return s
+
+    def test_hellos_are_answered_foreign_states_skipped_and_the_newest_step_answered(self):
+        from cosim_controller import run
+
+        link = FakeLink([
+            [self.state(wire.HELLO, 0, tag=0)],
+            [self.state(wire.HELLO, 0, tag=0), self.state(wire.STEP, 0, run_token=7)],
+            [self.state(wire.STEP, 0, q0=0.5)],
+            # Two queued states: only the newer is answered.
+            [self.state(wire.STEP, 1, q0=1.0), self.state(wire.STEP, 2, q0=2.0)],
+            [self.state(wire.END, 3)],
+        ])
+        self.assertEqual(run(self.rt, link, 1.0, 1.0), 2)
+        kinds = [(c.header.kind, c.header.step) for c in link.sent]
+        self.assertEqual(kinds, [(wire.HELLO, 0), (wire.HELLO, 0), (wire.STEP, 0), (wire.STEP, 2), (wire.END, 3)])
+        for c in link.sent:
+            self.assertEqual((c.header.run_token, c.header.controller_token), (self.P, self.rt.token))
+        self.assertEqual(link.sent[2].tau[0], 0.5)
+        self.assertEqual(link.sent[3].tau[0], 4.0)
+        self.assertEqual(self.rt.foreign, 1)
+        self.assertEqual(wire.unpack_text([link.sent[0].p_d, link.sent[0].v_d]), "test-law")
+
+    def test_a_state_for_another_controller_ends_the_run(self):
+        from cosim_controller import ControllerError, run
+
+        link = FakeLink([[self.state(wire.HELLO, 0, tag=0)], [self.state(wire.STEP, 0, tag=12345)]])
+        with self.assertRaisesRegex(ControllerError, "another controller"):
+            run(self.rt, link, 1.0, 1.0)
+
+    def test_a_model_mismatch_is_named_and_told_to_the_plant(self):
+        from cosim_controller import ControllerError, run
+
+        hello = self.state(wire.HELLO, 0, tag=0)
+        hello.header.model_hash ^= 1
+        digests = list(self.model.part_digests)
+        digests[3] ^= 1  # joint 1 torque limit
+        wire.pack_digests(digests, [hello.q, hello.qd, hello.tau_applied])
+        link = FakeLink([[hello], [self.state(wire.ABORT, 0)]])
+        with self.assertRaisesRegex(ControllerError, "the models differ in joint 1 torque limit"):
+            run(self.rt, link, 1.0, 1.0)
+        self.assertEqual(link.sent[-1].header.kind, wire.ABORT)
+
+
 class Parameters(unittest.TestCase):
     def test_an_unknown_or_bad_parameter_is_refused_by_name(self):
         p = Params({"omega": 5.0, "kx": 1}, "c.toml: controller.joint-pd")
@@ -160,9 +283,10 @@ class Parameters(unittest.TestCase):
 
     def test_step_time_is_the_documented_rounding(self):
         from cosim_controller import step_time
-        # Step 11 at 1 ms is one of the steps where the two roundings differ (protocol.md, §5).
-        self.assertEqual(step_time(11, 1_000_000), 11 * (1_000_000 * 1e-9))
-        self.assertNotEqual(step_time(11, 1_000_000), (11 * 1_000_000) * 1e-9)
+        # Step 11 at 1 ms is one of the steps where the two roundings differ (protocol.md, §5):
+        # 11 * (1e6 * 1e-9) is 0.011, (11 * 1e6) * 1e-9 (the log's t) is 0.011000000000000001.
+        self.assertEqual(step_time(11, 1_000_000), 0.011)
+        self.assertEqual(step_time(1000, 1_000_000), 1.0)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ request.
 """
 
 import ctypes
+import os
 import re
 import time
 
@@ -41,6 +42,12 @@ class Interrupted(LinkError):
     pass
 
 
+def _log_level():
+    """iceoryx2's log level: ``Error``, or ``COSIM_IOX2_LOG`` (docs/protocol.md, section 1)."""
+    name = os.environ.get("COSIM_IOX2_LOG", "error").strip().capitalize()
+    return getattr(iox2.LogLevel, name, iox2.LogLevel.Error)
+
+
 class ControllerLink:
     """Receives ``PlantState`` and publishes ``JointCommand`` for run ``run_id``.
 
@@ -56,7 +63,7 @@ class ControllerLink:
         self.run = run_id
         self.wait = wait
         self.stop = stop
-        iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+        iox2.set_log_level(_log_level())
         # iceoryx2's built-in defaults, as the Rust side uses them (never an iceoryx2.toml).
         self.config = iox2.config.default()
         self.plant_node = f"cosim/{run_id}/plant"
@@ -101,6 +108,11 @@ class ControllerLink:
             .open_or_create()
         )
 
+    def check_plant_now(self) -> None:
+        """Looks the plant's node up at once (call it when a message of the plant arrived:
+        the plant is certainly listed then, so that its leaving later is noticed)."""
+        self._check_plant()
+
     def send(self, cmd: JointCommand) -> None:
         """Publishes ``cmd`` and notifies the plant."""
         try:
@@ -111,7 +123,10 @@ class ControllerLink:
 
     def try_recv(self):
         """The next state, or None."""
-        sample = self.sub.receive()
+        try:
+            sample = self.sub.receive()
+        except Exception as e:
+            raise LinkError(f"run {self.run}: receive on cosim/{self.run}/state failed: {e!r}") from None
         if sample is None:
             return None
         s = PlantState()
@@ -140,22 +155,32 @@ class ControllerLink:
                 )
             if now < spin_until or deadline - now < MIN_BLOCK_S:
                 if now - checked >= SLICE_S:
-                    self._check_plant()
+                    self._check_plant_or_last_message()
                     checked = now
                 continue
             try:
-                got = self.listener.timed_wait(
+                self.listener.timed_wait(
                     iox2.Duration.from_secs_f64(min(SLICE_S, deadline - now))
                 )
-            except iox2.ListenerWaitError:
-                # A signal interrupted the wait (InterruptSignal): look at the stop request.
-                continue
-            if not got and not self.sub.has_samples():
-                self._check_plant()
+            except iox2.ListenerWaitError as e:
+                # A signal cut the wait short (InterruptSignal): look at the stop request.
+                if "InterruptSignal" not in repr(e):
+                    raise LinkError(f"run {self.run}: waiting on cosim/{self.run}/state/event failed: {e!r}") from None
+            # Liveness by elapsed time, so that frequent wake-ups cannot starve it.
+            if time.monotonic() - checked >= SLICE_S and not self.sub.has_samples():
+                self._check_plant_or_last_message()
                 checked = time.monotonic()
 
+    def _check_plant_or_last_message(self) -> None:
+        try:
+            self._check_plant()
+        except PeerGone:
+            if not self.sub.has_samples():
+                raise
+
     def _check_plant(self) -> None:
-        """Fails with PeerGone when the plant's node is dead, or gone after it was seen."""
+        """Fails with PeerGone when the plant's node is dead, or gone after it was seen (a
+        message it sent just before is still delivered first, by ``recv``'s next look)."""
         try:
             nodes = iox2.Node.list(iox2.ServiceType.Ipc, self.config)
         except Exception:

@@ -60,11 +60,15 @@ class Model:
     handshake compares them."""
 
     def __init__(self, d: dict, source: str = "model.json"):
+        if not isinstance(d, dict):
+            raise ModelError(f"{source}: not a cosim-model-1 description (not a JSON object)")
         try:
             if d.get("schema") != "cosim-model-1":
                 raise ModelError(f"schema {d.get('schema')!r}, expected 'cosim-model-1'")
             self.name = d.get("name", "")
             self.task = d["task"]
+            if self.task not in ("planar", "position", "pose"):
+                raise ModelError(f"task {self.task!r}: one of 'planar', 'position', 'pose'")
             self.task_dim = int(d["task_dim"])
             self.dt_ns = d.get("dt_ns")
             self.gravity = _v(d["gravity"])
@@ -72,6 +76,8 @@ class Model:
             self.tip_translation = _v(d["tip"]["translation"])
             self.joints: List[Joint] = []
             for i, j in enumerate(d["joints"]):
+                if not isinstance(j, dict):
+                    raise ModelError(f"joints[{i}] is not an object")
                 if j["kind"] not in ("revolute", "prismatic"):
                     raise ModelError(f"joints[{i}].kind {j['kind']!r}")
                 pl, tl = j.get("position_limit"), j.get("torque_limit")
@@ -93,11 +99,23 @@ class Model:
                 )
         except ModelError as e:
             raise ModelError(f"{source}: {e}") from None
-        except (KeyError, TypeError, IndexError, ValueError) as e:
+        except (KeyError, TypeError, IndexError, ValueError, AttributeError) as e:
             raise ModelError(f"{source}: not a cosim-model-1 description ({e!r})") from None
         self.dof = len(self.joints)
         if d.get("dof") not in (None, self.dof):
             raise ModelError(f"{source}: dof {d['dof']} but {self.dof} joints")
+        if self.dt_ns is not None and not (isinstance(self.dt_ns, int) and self.dt_ns > 0):
+            raise ModelError(f"{source}: dt_ns {self.dt_ns!r} must be a positive integer")
+        self._derive()
+        stated = d.get("identity")
+        if stated is not None and stated != f"{self.identity:#018x}":
+            raise ModelError(
+                f"{source}: the identity computed from its numbers, {self.identity:#018x}, is "
+                f"not the {stated} it states (a description edited by hand, or of another "
+                f"schema version)"
+            )
+
+    def _derive(self) -> None:
         self._parts = self._identity_parts()
         self.identity = fnv1a64(IDENTITY_MAGIC + struct.pack("<I", self.dof) + b"".join(
             b for _, b in self._parts))
@@ -106,16 +124,30 @@ class Model:
 
     @classmethod
     def from_file(cls, path: str) -> "Model":
-        with open(path, encoding="utf-8") as f:
-            try:
-                d = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ModelError(f"{path}: not JSON ({e})") from None
-        return cls(d, source=str(path))
+        try:
+            with open(path, encoding="utf-8") as f:
+                text = f.read()
+        except (OSError, UnicodeDecodeError) as e:
+            raise ModelError(f"{path}: cannot be read ({e})") from None
+        return cls.from_json(text, source=str(path))
 
     @classmethod
     def from_json(cls, text: str, source: str = "model.json") -> "Model":
-        return cls(json.loads(text), source=source)
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ModelError(f"{source}: not JSON ({e})") from None
+        return cls(d, source=source)
+
+    def without_torque_limits(self) -> "Model":
+        """The same robot with every actuator torque limit removed (``--no-torque-limits``)."""
+        import copy
+        import dataclasses
+
+        m = copy.copy(self)
+        m.joints = [dataclasses.replace(j, torque_limit=None) for j in self.joints]
+        m._derive()
+        return m
 
     # -- identity (docs/protocol.md, sections 3.1 and 4.2) --------------------------------
 

@@ -147,6 +147,16 @@ class Runtime:
         self.answered += 1
         return c
 
+    def origin(self, h: wire.Header) -> str:
+        """``"own"``: the bound plant, addressing this controller (a Hello of the bound plant
+        invites any controller); ``"foreign"``: another run token; ``"other"``: the run's plant,
+        bound to another controller."""
+        if h.run_token != self.header.run_token:
+            return "foreign"
+        if h.kind == wire.HELLO or h.controller_token == self.tag:
+            return "own"
+        return "other"
+
     def message(self, kind: int, step: int) -> wire.JointCommand:
         c = wire.JointCommand()
         c.header = self.header
@@ -166,61 +176,67 @@ def run(runtime: Runtime, link: ControllerLink, connect_timeout: float, step_tim
         if plant.header.kind == wire.HELLO:
             break
         if plant.header.kind == wire.ABORT:
-            raise ControllerError(f"the plant aborted the run before the handshake: {wire.abort_reason(plant)}")
+            raise ControllerError(
+                "the plant aborted the run before the handshake: "
+                + (wire.abort_reason(plant) or "no reason given")
+            )
     runtime.header.run_token = plant.header.run_token
     reply = runtime.hello()
+    # The plant is certainly alive now (it waits for this reply): from here on its node
+    # leaving is noticed.
+    link.check_plant_now()
     link.send(reply)
     mismatch = runtime.check(plant)
     if mismatch:
         link.send(wire.command_abort(runtime.header, 0, f"controller: {mismatch}"))
         _linger(link, runtime.header.run_token)
         raise ControllerError(mismatch)
-    run_token = runtime.header.run_token
     while True:
         try:
-            s = link.recv(time.monotonic() + step_timeout)
+            first = link.recv(time.monotonic() + step_timeout)
         except Interrupted:
             k = runtime.answered
             link.send(wire.command_abort(runtime.header, k, "controller: stopped by a signal (SIGINT or SIGTERM)"))
             raise
-        h = s.header
-        if h.run_token != run_token:
-            runtime.foreign += 1
-            continue
-        if h.kind == wire.HELLO:
-            # The plant re-sent its Hello before it saw the reply, or invites again in real
-            # time: answer with the same reply.
-            link.send(reply)
-            continue
-        if h.controller_token != runtime.tag:
-            raise ControllerError(
-                f"step {h.step}: the plant of this run is driven by another controller now"
-            )
-        if h.kind == wire.STEP:
-            # In real time states can queue up behind a slow law: answer the newest one.
-            newer = link.try_recv()
-            while newer is not None:
-                if newer.header.run_token == run_token and newer.header.kind != wire.HELLO:
-                    s, h = newer, newer.header
-                    if h.kind != wire.STEP:
-                        break
-                newer = link.try_recv()
+        # Everything that has arrived, in order: in real time states can queue up behind a
+        # slow law, and only the newest Step is answered (in lockstep there is one at a time).
+        batch = [first]
+        more = link.try_recv()
+        while more is not None:
+            batch.append(more)
+            more = link.try_recv()
+        ours = [s for s in batch if runtime.origin(s.header) != "foreign"]
+        runtime.foreign += len(batch) - len(ours)
+        last_step = max((i for i, s in enumerate(ours) if s.header.kind == wire.STEP), default=None)
+        for i, s in enumerate(ours):
+            h = s.header
+            if h.kind == wire.HELLO:
+                # The plant re-sent its Hello before it saw the reply, or invites again in
+                # real time: answer with the same reply.
+                link.send(reply)
+                continue
+            if runtime.origin(h) == "other":
+                raise ControllerError(
+                    f"step {h.step}: the plant of this run is driven by another controller now"
+                )
             if h.kind == wire.STEP:
+                if i != last_step:
+                    continue
                 try:
                     cmd = runtime.respond(s)
                 except Exception as e:
                     link.send(wire.command_abort(runtime.header, h.step, f"controller: {e}"))
                     raise ControllerError(str(e)) from e
                 link.send(cmd)
-                continue
-        if h.kind == wire.END:
-            link.send(runtime.message(wire.END, h.step))
-            return runtime.answered
-        if h.kind == wire.ABORT:
-            raise ControllerError(
-                f"the plant aborted the run at step {h.step}: {wire.abort_reason(s) or 'no reason given'}"
-            )
-        raise ControllerError(f"step {h.step}: state of unknown kind {h.kind}")
+            elif h.kind == wire.END:
+                link.send(runtime.message(wire.END, h.step))
+                return runtime.answered
+            elif h.kind == wire.ABORT:
+                raise ControllerError(
+                    f"the plant aborted the run at step {h.step}: {wire.abort_reason(s) or 'no reason given'}"
+                )
+            else:
+                raise ControllerError(f"step {h.step}: state of unknown kind {h.kind}")
 
 
 def _linger(link: ControllerLink, run_token: int) -> None:
@@ -229,7 +245,7 @@ def _linger(link: ControllerLink, run_token: int) -> None:
     try:
         while True:
             s = link.recv(deadline)
-            if s.header.run_token == run_token and s.header.kind == wire.ABORT:
+            if s.header.run_token == run_token and s.header.kind in (wire.ABORT, wire.END):
                 return
     except LinkError:
         return

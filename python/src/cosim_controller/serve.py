@@ -68,7 +68,8 @@ def load_model(config: str, no_torque_limits: bool, model_json: Optional[str]) -
     """The run's model: ``model_json`` when given, else what ``cosim model --config`` prints
     (``$COSIM_BIN``, which the launcher sets, or ``cosim`` on PATH)."""
     if model_json:
-        return Model.from_file(model_json)
+        m = Model.from_file(model_json)
+        return m.without_torque_limits() if no_torque_limits else m
     cosim = os.environ.get("COSIM_BIN") or shutil.which("cosim")
     if not cosim:
         raise ModelError(
@@ -76,7 +77,10 @@ def load_model(config: str, no_torque_limits: bool, model_json: Optional[str]) -
             "that the model can be read with `cosim model --config FILE`"
         )
     cmd = [cosim, "model", "--config", config] + (["--no-torque-limits"] if no_torque_limits else [])
-    out = subprocess.run(cmd, capture_output=True, text=True)
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True)
+    except OSError as e:
+        raise ModelError(f"cannot run `{' '.join(cmd)}`: {e}") from None
     if out.returncode != 0:
         raise ModelError(f"`{' '.join(cmd)}` failed: {out.stderr.strip()}")
     return Model.from_json(out.stdout, source=f"`{' '.join(cmd)}`")
@@ -108,21 +112,25 @@ def serve(name: str, build: Callable[[Model, Params], Law], argv=None) -> int:
         model = load_model(args.config, args.no_torque_limits, args.model)
         if model.dt_ns is None:
             raise ModelError("the model description carries no dt_ns (make it with `cosim model --config`)")
-        section = cfg.get("controller", {}).get(name, {})
+        controller = cfg.get("controller", {})
+        section = controller.get(name, {}) if isinstance(controller, dict) else None
         if not isinstance(section, dict):
             raise ParamError(f"{args.config}: controller.{name} must be a table")
         params = Params(section, f"{args.config}: controller.{name}")
         law = build(model, params)
         params.finish()
         transport = cfg.get("transport", {})
-        runtime = Runtime(model, law, name, int(model.dt_ns))
+        if not isinstance(transport, dict):
+            raise ParamError(f"{args.config}: transport must be a table")
+        timeouts = {}
+        for key, default in (("connect_timeout", 30.0), ("step_timeout", 10.0)):
+            v = transport.get(key, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (1e-3 <= v <= 86400):
+                raise ParamError(f"{args.config}: transport.{key}: {v!r} must be in [0.001, 86400] s")
+            timeouts[key] = float(v)
+        runtime = Runtime(model, law, name, model.dt_ns)
         link = ControllerLink(args.run, args.wait, stop=lambda: bool(stopped))
-        n = run(
-            runtime,
-            link,
-            connect_timeout=float(transport.get("connect_timeout", 30.0)),
-            step_timeout=float(transport.get("step_timeout", 10.0)),
-        )
+        n = run(runtime, link, timeouts["connect_timeout"], timeouts["step_timeout"])
         print(f"{name}: answered {n} steps", file=sys.stderr)
         return 0
     except (ParamError, ModelError, ControllerError, LinkError) as e:
