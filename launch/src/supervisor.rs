@@ -131,6 +131,13 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     if spec.mode == Mode::Realtime && spec.transport == RunTransport::InProcess {
         bail!("real-time mode needs plant and controller in two processes: drop --transport in-process (or use --mode lockstep)");
     }
+    if !cfg.handover.is_empty() && spec.transport == RunTransport::InProcess {
+        bail!(
+            "{}: [[handover]] passes the run to other controller processes: drop --transport \
+             in-process",
+            spec.config.display()
+        );
+    }
     match spec.transport {
         RunTransport::InProcess => {
             let ControllerChoice::Builtin(kind) = spec.controller else {
@@ -150,6 +157,27 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
         }
         RunTransport::Processes(kind) => run_processes(spec, kind, &cfg),
     }
+}
+
+/// The controllers `[[handover]]` names, in order.
+pub fn handover_controllers(cfg: &RunConfig) -> anyhow::Result<Vec<ControllerChoice>> {
+    cfg.handover
+        .iter()
+        .enumerate()
+        .map(|(i, h)| {
+            let at = || format!("{}: handover[{i}]", cfg.source.display());
+            Ok(match (&h.controller, &h.command) {
+                (Some(name), _) => ControllerChoice::Builtin(
+                    cosim_controller::cli::parse_kind(name).with_context(at)?,
+                ),
+                (None, Some(cmd)) => ControllerChoice::Command(match shlex::split(cmd) {
+                    Some(argv) if !argv.is_empty() => argv,
+                    _ => bail!("{}.command {cmd:?}: empty or unbalanced quotes", at()),
+                }),
+                (None, None) => bail!("{}: needs `controller` or `command`", at()),
+            })
+        })
+        .collect()
 }
 
 /// The environment variable that tells a child which `cosim` started it, so that a controller
@@ -180,6 +208,13 @@ fn run_processes(
         kind.build(cfg, &model)
             .with_context(|| format!("controller {}", kind.name()))?;
     }
+    let successors = handover_controllers(cfg)?;
+    for choice in &successors {
+        if let ControllerChoice::Builtin(kind) = choice {
+            kind.build(cfg, &model)
+                .with_context(|| format!("controller {}", kind.name()))?;
+        }
+    }
     // Refuse outputs that cannot be written before any process starts (the plant claims the
     // directory itself, again before its link opens).
     cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;
@@ -196,33 +231,8 @@ fn run_processes(
         "--label".into(),
         spec.label.clone(),
     ];
-    // The built-in controllers run as `cosim controller --controller NAME`, a command as
-    // given; both get the flags of every controller process.
-    let (ctrl_exe, mut ctrl_args) = match &spec.controller {
-        ControllerChoice::Builtin(kind) => (
-            exe.clone(),
-            vec![
-                "controller".to_string(),
-                "--controller".into(),
-                kind.name().into(),
-            ],
-        ),
-        ControllerChoice::Command(argv) => {
-            let Some((program, args)) = argv.split_first() else {
-                bail!("the controller command is empty");
-            };
-            (PathBuf::from(program), args.to_vec())
-        }
-    };
-    ctrl_args.extend([
-        "--run".into(),
-        spec.run_id.clone(),
-        "--config".into(),
-        config,
-    ]);
     if spec.no_torque_limits {
         plant_args.push("--no-torque-limits".into());
-        ctrl_args.push("--no-torque-limits".into());
     }
     if spec.mode == Mode::Realtime {
         plant_args.extend(["--mode".into(), "realtime".into()]);
@@ -231,10 +241,47 @@ fn run_processes(
         plant_args.push("--force".into());
     }
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
-    for args in [&mut plant_args, &mut ctrl_args] {
+    plant_args.extend(["--wait".into(), spec.wait.as_str().into()]);
+    plant_args.extend(["--transport".into(), transport.as_str().into()]);
+    let controller_command = |choice: &ControllerChoice| -> anyhow::Result<(PathBuf, Vec<String>)> {
+        // The built-in controllers run as `cosim controller --controller NAME`, a command as
+        // given; both get the flags of every controller process.
+        let (program, mut args) = match choice {
+            ControllerChoice::Builtin(kind) => (
+                exe.clone(),
+                vec![
+                    "controller".to_string(),
+                    "--controller".into(),
+                    kind.name().into(),
+                ],
+            ),
+            ControllerChoice::Command(argv) => {
+                let Some((program, args)) = argv.split_first() else {
+                    bail!("the controller command is empty");
+                };
+                (PathBuf::from(program), args.to_vec())
+            }
+        };
+        args.extend([
+            "--run".into(),
+            spec.run_id.clone(),
+            "--config".into(),
+            config.clone(),
+        ]);
+        if spec.no_torque_limits {
+            args.push("--no-torque-limits".into());
+        }
         args.extend(["--wait".into(), spec.wait.as_str().into()]);
         args.extend(["--transport".into(), transport.as_str().into()]);
-    }
+        Ok((program, args))
+    };
+    let (ctrl_exe, ctrl_args) = controller_command(&spec.controller)?;
+    // The controllers that take over, in order; each starts when the one before has left
+    // (the run's command service admits one publisher).
+    let mut next: std::collections::VecDeque<(PathBuf, Vec<String>)> = successors
+        .iter()
+        .map(&controller_command)
+        .collect::<anyhow::Result<_>>()?;
     let mut plant = child(&exe, &plant_args, &exe)?;
     let controller = match child(&ctrl_exe, &ctrl_args, &exe) {
         Ok(c) => c,
@@ -260,6 +307,14 @@ fn run_processes(
                         first_failure = Some(Instant::now());
                     }
                 }
+            }
+        }
+        // A controller handed over from ends successfully while the plant goes on: start the
+        // one that takes over.
+        if status[0].is_none() && status[1].is_some_and(|s| s.success()) {
+            if let Some((program, args)) = next.pop_front() {
+                children[1].1 = child(&program, &args, &exe)?;
+                status[1] = None;
             }
         }
         if status.iter().all(Option::is_some) {

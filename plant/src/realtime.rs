@@ -153,7 +153,10 @@ pub fn run_realtime(
     let budget = Duration::from_nanos((dt_ns as f64 * rt.command_budget) as u64);
     let margin = Duration::from_secs_f64(rt.spin_margin);
     let on_miss = spec.cfg.plant.on_miss;
-    let hello_state = s.invitation();
+    let mut hello_state = s.invitation(0);
+    let handovers = spec.cfg.handover_steps();
+    // From a hand-over until the next controller's Hello: the gap is not a loss.
+    let mut handing_over = false;
     let mut misses: u32 = 0;
     let mut lost_at: Option<u64> = None;
     let mut stall: Option<(u64, Duration)> = None;
@@ -178,6 +181,19 @@ pub fn run_realtime(
                     to: k,
                     max_late_s: max_late.as_secs_f64(),
                 })?;
+            }
+            if handovers.contains(&k) {
+                // The run ended for the controller driving it; the next one is invited like a
+                // controller after a loss, and the steps until it answers use plant.on_miss.
+                let _ = link.send_state(&PlantState::zeroed(cosim_common::msg::Header::with(
+                    &s.hello,
+                    MsgKind::End,
+                    k,
+                )));
+                rec.event(&Event::HandOver { step: k })?;
+                lost_at = Some(k);
+                handing_over = true;
+                hello_state = s.invitation(k);
             }
             let until = deadline + budget;
             let state = s.plant.observe(&s.hello);
@@ -251,6 +267,7 @@ pub fn run_realtime(
                             Ok(()) => {
                                 s.bind(h.controller_token);
                                 lost_at = None;
+                                handing_over = false;
                                 misses = 0;
                                 restart_basis = true;
                                 rec.event(&Event::ControllerBack { step: k + 1 })?;
@@ -282,6 +299,7 @@ pub fn run_realtime(
                 misses = misses.saturating_add(1);
                 if lost_at.is_none() && (peer_gone || misses >= rt.lost_after) {
                     lost_at = Some(k);
+                    hello_state = s.invitation(k);
                     let detail = if peer_gone {
                         reason.to_string()
                     } else {
@@ -302,7 +320,7 @@ pub fn run_realtime(
                         link = open().map_err(|e| PlantError::from_link(k, e))?;
                     }
                 }
-                let policy = if lost_at.is_some() {
+                let policy = if lost_at.is_some() && !handing_over {
                     rt.on_lost
                 } else {
                     on_miss
@@ -326,6 +344,9 @@ pub fn run_realtime(
     // A lost controller acknowledges nothing: tell whoever listens, but do not wait.
     let failure = match (&result, lost_at) {
         (Err(e), _) => Some(format!("plant: {e}")),
+        (Ok(()), Some(step)) if handing_over => Some(format!(
+            "plant: the run was handed over at step {step} and no controller took over"
+        )),
         (Ok(()), Some(step)) => Some(format!(
             "plant: the controller was lost at step {step} and had not come back"
         )),
@@ -342,7 +363,11 @@ pub fn run_realtime(
     match (result, lost_at) {
         (Ok(()), Some(step)) => Err(PlantError::ControllerLost {
             step,
-            detail: "still lost when the run ended".into(),
+            detail: if handing_over {
+                "no controller took over after the hand-over".into()
+            } else {
+                "still lost when the run ended".into()
+            },
         }),
         (r, _) => r.map(|()| s.stats),
     }

@@ -243,13 +243,13 @@ impl Session {
         })
     }
 
-    /// The `Hello` that invites a controller: the run token, no controller bound, the
-    /// model's part digests.
-    pub fn invitation(&self) -> PlantState {
+    /// The `Hello` that invites a controller to drive the run from `step` on: the run token,
+    /// no controller bound, the model's part digests.
+    pub fn invitation(&self, step: u64) -> PlantState {
         PlantState::hello(
             Header {
                 controller_token: 0,
-                ..Header::with(&self.hello, MsgKind::Hello, 0)
+                ..Header::with(&self.hello, MsgKind::Hello, step)
             },
             &self.parts,
         )
@@ -284,10 +284,58 @@ impl Session {
         deadline: Instant,
         rec: &mut dyn Recorder,
     ) -> Result<(), PlantError> {
-        let invitation = self.invitation();
-        let reply = link
-            .connect(&invitation, deadline)
-            .map_err(|e| PlantError::from_link(self.plant.step(), e))?;
+        self.take_controller(link, 0, deadline, rec)
+    }
+
+    /// Hands the run over at step `k` (`[[handover]]`): tells the controller driving it that
+    /// the run ended for it (`End` at step `k`), waits for its acknowledgement, then connects
+    /// the next controller, which drives from step `k` on.
+    pub fn hand_over(
+        &mut self,
+        link: &mut dyn PlantLink,
+        k: u64,
+        deadline: Instant,
+        rec: &mut dyn Recorder,
+    ) -> Result<(), PlantError> {
+        link.send_state(&PlantState::zeroed(Header::with(
+            &self.hello,
+            MsgKind::End,
+            k,
+        )))
+        .map_err(|e| PlantError::from_link(k, e))?;
+        self.linger(link, Instant::now() + LINGER);
+        self.take_controller(link, k, deadline, rec)?;
+        // The next controller builds its null basis from state k, as the log's does now.
+        self.plant.restart_null_basis();
+        Ok(())
+    }
+
+    /// Invites a controller to drive from step `k`, binds the first that answers (never the
+    /// one bound before), checks its Hello and refuses a mismatch (after telling it).
+    fn take_controller(
+        &mut self,
+        link: &mut dyn PlantLink,
+        k: u64,
+        deadline: Instant,
+        rec: &mut dyn Recorder,
+    ) -> Result<(), PlantError> {
+        let invitation = self.invitation(k);
+        let previous = self.controller;
+        let reply = loop {
+            let reply = link
+                .connect(&invitation, deadline)
+                .map_err(|e| PlantError::from_link(k, e))?;
+            // A late Hello reply of the controller handed over from is not the next one.
+            if previous == 0 || reply.header.controller_token != previous {
+                break reply;
+            }
+            if Instant::now() >= deadline {
+                return Err(PlantError::BadCommand {
+                    step: k,
+                    reason: "no other controller answered the hand-over's Hello".into(),
+                });
+            }
+        };
         let peer = reply.header;
         self.bind(peer.controller_token);
         if peer.msg_kind() == Some(MsgKind::Abort) {
@@ -298,7 +346,7 @@ impl Session {
         }
         let checked = if peer.controller_token == 0 {
             Err(PlantError::BadCommand {
-                step: 0,
+                step: k,
                 reason: "the controller's Hello carries controller token 0 (see \
                          docs/protocol.md, \"Run token\")"
                     .into(),
@@ -308,14 +356,14 @@ impl Session {
         };
         if let Err(e) = checked {
             let _ = link.send_state(&PlantState::abort(
-                Header::with(&self.hello, MsgKind::Abort, 0),
+                Header::with(&self.hello, MsgKind::Abort, k),
                 &e.to_string(),
             ));
             self.linger(link, Instant::now() + LINGER);
             return Err(e);
         }
         rec.event(&Event::ControllerBound {
-            step: 0,
+            step: k,
             name: reply.controller_name().as_deref(),
         })?;
         Ok(())
@@ -485,9 +533,13 @@ pub fn run(
     s.handshake(link, Instant::now() + spec.connect_timeout, rec)?;
     let steps = spec.cfg.steps();
     let on_miss = spec.cfg.plant.on_miss;
+    let handovers = spec.cfg.handover_steps();
     let result = (|| {
         for k in 0..steps {
             s.check_stop()?;
+            if handovers.contains(&k) {
+                s.hand_over(link, k, Instant::now() + spec.connect_timeout, rec)?;
+            }
             let state = s.plant.observe(&s.hello);
             link.send_state(&state)
                 .map_err(|e| PlantError::from_link(k, e))?;

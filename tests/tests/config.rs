@@ -233,3 +233,33 @@ fn general_max_manipulability_search_matches_the_closed_form_and_is_a_maximum() 
         }
     }
 }
+
+/// `[[handover]]` gives the steps at which the run passes on; one that is not at a step, not
+/// inside the run, not after the previous one, or names neither or both kinds of controller
+/// is refused naming the table.
+#[test]
+fn handovers_are_steps_inside_the_run_in_order() {
+    let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
+    let parse = |extra: &str| {
+        RunConfig::from_toml_str(&format!("{text}\n{extra}"), Path::new("test.toml"))
+            .map_err(|e| e.to_string())
+    };
+    let cfg = parse(
+        "[[handover]]\nat = 0.5\ncontroller = \"clip\"\n\
+         [[handover]]\nat = 1.5\ncommand = \"joint-pd --x\"\n",
+    )
+    .unwrap();
+    assert_eq!(cfg.handover_steps(), vec![500, 1500]);
+    assert!(paper().handover_steps().is_empty());
+    for (extra, expect) in [
+        ("[[handover]]\nat = 0.5\ncontroller = \"clip\"\n[[handover]]\nat = 0.5\ncontroller = \"clip\"\n", "handover[1].at"),
+        ("[[handover]]\nat = 0.0\ncontroller = \"clip\"\n", "handover[0].at"),
+        ("[[handover]]\nat = 2.0\ncontroller = \"clip\"\n", "before the end"),
+        ("[[handover]]\nat = 0.0015\ncontroller = \"clip\"\n", "whole number of periods"),
+        ("[[handover]]\nat = 1.0\ncontroller = \"clip\"\ncommand = \"x\"\n", "exactly one of"),
+        ("[[handover]]\nat = 1.0\nkontroller = \"clip\"\n", "unknown field"),
+    ] {
+        let e = parse(extra).unwrap_err();
+        assert!(e.contains("test.toml") && e.contains(expect), "{extra}: {e}");
+    }
+}

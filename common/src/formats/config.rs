@@ -85,6 +85,9 @@ pub struct RunConfig {
     /// What is written.
     #[serde(default)]
     pub output: OutputConfig,
+    /// `[[handover]]`: the run passes from one controller to the next at these times.
+    #[serde(default)]
+    pub handover: Vec<Handover>,
     /// Where the configuration was read from (not part of the file).
     #[serde(skip)]
     pub source: PathBuf,
@@ -416,6 +419,22 @@ impl MissPolicy {
     }
 }
 
+/// `[[handover]]`: at `at` s the plant tells the controller driving the run that the run
+/// ended for it (`End`), and binds the next controller that answers its `Hello`; that one
+/// drives from step `at / dt` on (docs/controllers.md, "Hand-over"). The plant reads only
+/// `at`; `controller` or `command` tells `cosim run` what to start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Handover {
+    /// Time of the hand-over, s: a whole number of periods, after 0 and before the end, later
+    /// than the previous hand-over's.
+    pub at: f64,
+    /// The built-in controller that takes over (for `cosim run`).
+    pub controller: Option<String>,
+    /// Or a command that takes over (for `cosim run`; split as a shell splits words).
+    pub command: Option<String>,
+}
+
 /// `[plant]`: safety rules of the plant.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -668,6 +687,36 @@ impl RunConfig {
                 );
             }
         }
+        let mut previous = 0;
+        for (i, h) in self.handover.iter().enumerate() {
+            let key = format!("handover[{i}]");
+            let k = (h.at / s.dt).round();
+            if !(h.at.is_finite() && (k * s.dt - h.at).abs() <= 1e-9 * h.at.abs().max(1.0)) {
+                return Err(self.invalid(
+                    format!("{key}.at"),
+                    format!(
+                        "{} s is not a whole number of periods dt = {} s",
+                        h.at, s.dt
+                    ),
+                ));
+            }
+            if !(k as u64 > previous && k < steps) {
+                return Err(self.invalid(
+                    format!("{key}.at"),
+                    format!(
+                        "{} s must be after 0 s and the previous hand-over, and before the end                          ({} s)",
+                        h.at, s.duration
+                    ),
+                ));
+            }
+            previous = k as u64;
+            if h.controller.is_some() == h.command.is_some() {
+                return Err(self.invalid(
+                    &key,
+                    "needs exactly one of `controller` (a built-in name) or `command`",
+                ));
+            }
+        }
         if self.output.log_every == 0 {
             return Err(self.invalid("output.log_every", "must be ≥ 1"));
         }
@@ -832,6 +881,14 @@ impl RunConfig {
     /// Number of control steps.
     pub fn steps(&self) -> u64 {
         (self.sim.duration / self.sim.dt).round() as u64
+    }
+
+    /// The steps at which the run passes to the next controller (`[[handover]]`), increasing.
+    pub fn handover_steps(&self) -> Vec<u64> {
+        self.handover
+            .iter()
+            .map(|h| (h.at / self.sim.dt).round() as u64)
+            .collect()
     }
 
     /// The initial joint angles (computing the maximum-manipulability start if asked).

@@ -205,3 +205,89 @@ fn a_stopped_joint_pd_tells_the_plant_which_keeps_its_outputs() {
     let log = read_log(&out.join("log.csv")).unwrap();
     assert!(log.rows.len() > 100, "{} rows kept", log.rows.len());
 }
+
+/// `[[handover]]` from one joint-pd process to a second at step 1000 is invisible in the
+/// dynamics of a stateless law: the log equals the run without a hand-over, so no step was
+/// lost, repeated or answered by the wrong process. The first process ends at the
+/// hand-over ("answered 1000 steps"), the second is started by hand after it, and the summary
+/// and events.log say who drove when.
+#[test]
+fn a_handover_to_a_second_joint_pd_process_leaves_the_log_unchanged() {
+    let goal = "\n[controller.joint-pd]\nq_goal = [0.9, -0.4, 0.6, 0.2]\n";
+    let (dir_a, id_a) = scratch("ho-plain");
+    let plain = config(&dir_a, &[], goal);
+    let (a, b) = (dir_a.join("out"), dir_a.join("handed"));
+    let ctrl = controller(&id_a, &plain);
+    main_with(&plant_args(&id_a, &plain, &a)).expect("the plain run completes");
+    assert!(finish(ctrl, Duration::from_secs(30)).status.success());
+
+    let (dir_b, id_b) = scratch("ho-handed");
+    let handed = config(
+        &dir_b,
+        &[],
+        &format!("{goal}\n[[handover]]\nat = 1.0\ncommand = \"joint-pd\"\n"),
+    );
+    let plant = {
+        let (id, cfg, out) = (id_b.clone(), handed.clone(), b.clone());
+        std::thread::spawn(move || main_with(&plant_args(&id, &cfg, &out)))
+    };
+    let first = finish(controller(&id_b, &handed), Duration::from_secs(30));
+    let err = String::from_utf8_lossy(&first.stderr);
+    assert!(
+        first.status.success() && err.contains("answered 1000 steps"),
+        "{err}"
+    );
+    let second = finish(controller(&id_b, &handed), Duration::from_secs(30));
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        second.status.success() && err.contains("answered 1000 steps"),
+        "{err}"
+    );
+    let summary = plant
+        .join()
+        .unwrap()
+        .expect("the handed-over run completes");
+    // Every column as text, but the null velocity: the plant logs it in a null basis that
+    // starts afresh with the new controller (as the controller's own does), so it is the same
+    // vector in another orthonormal basis of the same null space: the same length.
+    let (x, y) = (
+        std::fs::read_to_string(a.join("log.csv")).unwrap(),
+        std::fs::read_to_string(b.join("log.csv")).unwrap(),
+    );
+    let (x, y): (Vec<&str>, Vec<&str>) = (x.lines().collect(), y.lines().collect());
+    assert_eq!(x.len(), y.len());
+    let header: Vec<&str> = x[0].split(',').collect();
+    let vnull: Vec<usize> = (0..header.len())
+        .filter(|&i| header[i].starts_with("vnull") && !header[i].starts_with("vnull_d"))
+        .collect();
+    assert_eq!(vnull.len(), 2);
+    for (row, (p, q)) in x.iter().zip(&y).enumerate().skip(1) {
+        let (p, q): (Vec<&str>, Vec<&str>) = (p.split(',').collect(), q.split(',').collect());
+        for i in (0..header.len()).filter(|i| !vnull.contains(i)) {
+            assert_eq!(p[i], q[i], "row {row}, column {}", header[i]);
+        }
+        let norm = |r: &[&str]| {
+            vnull
+                .iter()
+                .map(|&i| r[i].parse::<f64>().unwrap().powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        let (np, nq) = (norm(&p), norm(&q));
+        assert!(
+            (np - nq).abs() <= 1e-12 * (1e-9 + np),
+            "row {row}: |vnull| {np} against {nq}"
+        );
+    }
+    let drivers: Vec<(Option<&str>, u64)> = summary
+        .controllers
+        .iter()
+        .map(|c| (c.name.as_deref(), c.from_step))
+        .collect();
+    assert_eq!(drivers, [(Some("joint-pd"), 0), (Some("joint-pd"), 1000)]);
+    let events = std::fs::read_to_string(b.join("events.log")).unwrap();
+    assert!(
+        events.contains("step 1000: controller \"joint-pd\" drives the run from here"),
+        "{events}"
+    );
+}

@@ -62,6 +62,10 @@ impl EventsLog {
                 "step {step}: controller {} drives the run from here",
                 name.map_or("(no name sent)".to_string(), |n| format!("\"{n}\""))
             ),
+            Event::HandOver { step } => format!(
+                "step {step}: hand-over: the run ended for the controller driving it; inviting \
+                 the next"
+            ),
             Event::ControllerBack { step } => {
                 format!("step {step}: controller connected; its commands apply again")
             }

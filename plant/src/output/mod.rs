@@ -193,6 +193,11 @@ pub enum Event<'a> {
         /// The name its `Hello` announced; `None` when it sent none.
         name: Option<&'a str>,
     },
+    /// The run ended for the controller driving it (`[[handover]]`); the next one is invited.
+    HandOver {
+        /// The first step the next controller drives.
+        step: u64,
+    },
     /// A controller (re)connected; its commands are applied from this step on.
     ControllerBack {
         /// The first step whose command applies again.

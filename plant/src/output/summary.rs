@@ -429,6 +429,7 @@ impl Recorder for SummaryRecorder {
             Event::Fallback { .. } => self.fallback += 1,
             Event::ControllerLost { step, .. } => self.realtime().lost_at.push(*step),
             Event::ControllerBack { step } => self.realtime().back_at.push(*step),
+            Event::HandOver { .. } => {}
             Event::ControllerBound { step, name } => self.controllers.push(ControllerSpan {
                 name: name.map(str::to_string),
                 from_step: *step,

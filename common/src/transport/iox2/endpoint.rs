@@ -324,6 +324,13 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         }
     }
 
+    /// Forgets the peer seen so far: the next controller (or plant) under the node name is
+    /// a new peer, and the old one leaving is no longer an error.
+    pub(super) fn forget_peer(&mut self) {
+        self.peer_id = None;
+        self.peer_gone = None;
+    }
+
     /// Looks the peer's node up in the node list. Records its id the first time it is seen
     /// alive; marks the peer gone if that node is dead or no longer listed, or if a node with
     /// the peer's name is dead and no live one exists. Dead peer nodes get their stale

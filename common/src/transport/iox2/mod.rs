@@ -270,7 +270,9 @@ impl<S: Service> PlantLink for Iox2PlantLink<S> {
     /// Publishes `hello` (kind forced to `Hello`) every `hello_period` until a command of kind
     /// `Hello` (or `Abort`) that carries `hello.header.run_token` and a non-zero controller
     /// token arrives, and returns it; other commands (stale replies, foreign processes, copies
-    /// of the Hello) are skipped.
+    /// of the Hello) are skipped. A controller seen before is forgotten, and one that leaves
+    /// while this waits is not an error: connect waits for a controller, whichever comes
+    /// (the hand-over from one controller to the next reconnects this way).
     fn connect(
         &mut self,
         hello: &PlantState,
@@ -282,10 +284,18 @@ impl<S: Service> PlantLink for Iox2PlantLink<S> {
             ..*hello
         };
         let hello = &announce.header;
+        self.ep.forget_peer();
         loop {
             self.ep.send(&announce)?;
             let next = (Instant::now() + self.ep.opts.hello_period).min(deadline);
-            match self.ep.wait_for(next)? {
+            let got = match self.ep.wait_for(next) {
+                Err(TransportError::PeerGone { .. }) => {
+                    self.ep.forget_peer();
+                    None
+                }
+                other => other?,
+            };
+            match got {
                 // A controller's token is never 0: a command with token 0 is a copy of this
                 // Hello's header, not a reply.
                 Some(cmd)
