@@ -39,6 +39,9 @@ pub enum Cmd {
     /// Benchmarks of whole lockstep runs: in-process vs two processes, waiting strategies,
     /// scaling with the number of joints.
     Bench(BenchArgs),
+    /// Checks of a controller: `determinism` runs a configuration several times and compares
+    /// the logs.
+    Check(CheckArgs),
     /// Print the robot model of a configuration as JSON (model.json: joints, bodies, limits,
     /// gravity, task, dt and the identity both sides compare; docs/protocol.md, section 3.1).
     Model(ModelArgs),
@@ -48,6 +51,87 @@ pub enum Cmd {
     /// The controller process (same as `cosim-controller`).
     #[command(hide = true)]
     Controller(cosim_controller::cli::ControllerArgs),
+}
+
+/// `--controller NAME` or `--controller-cmd COMMAND`, for every command that runs one.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ControllerSelection {
+    /// Controller (see `cosim controller --list`).
+    #[arg(long, value_name = "NAME", default_value = "reconstruct", help = cosim_controller::cli::controller_help())]
+    pub controller: String,
+    /// A controller program of your own instead of a built-in one: its command line, split
+    /// as a shell splits words; the launcher appends `--run ID --config FILE` (and
+    /// `--no-torque-limits`, `--wait`, `--transport`). See docs/controllers.md.
+    #[arg(long, value_name = "COMMAND", conflicts_with = "controller")]
+    pub controller_cmd: Option<String>,
+}
+
+impl ControllerSelection {
+    /// The controller chosen: the built-in name checked, or the command split.
+    pub fn choice(&self) -> anyhow::Result<ControllerChoice> {
+        Ok(match &self.controller_cmd {
+            None => ControllerChoice::Builtin(cosim_controller::cli::parse_kind(&self.controller)?),
+            Some(cmd) => ControllerChoice::Command(split_command(cmd)?),
+        })
+    }
+}
+
+/// Arguments of `cosim check`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CheckArgs {
+    /// What to check.
+    #[command(subcommand)]
+    pub what: CheckCmd,
+}
+
+/// The checks.
+#[derive(Debug, Clone, Subcommand)]
+pub enum CheckCmd {
+    /// Run one configuration with one controller N times over two processes (and once in one
+    /// process for a built-in controller) and compare the logs: "identical" with their SHA-1,
+    /// or the first step and column that differ with both values. Exit status 0 when
+    /// identical, 1 otherwise.
+    Determinism(DeterminismArgs),
+}
+
+/// Arguments of `cosim check determinism`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DeterminismArgs {
+    /// Run configuration (TOML).
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// The controller.
+    #[command(flatten)]
+    pub controller: ControllerSelection,
+    /// Runs over two processes.
+    #[arg(long, value_name = "N", default_value_t = 3)]
+    pub runs: u32,
+    /// Remove every actuator torque limit.
+    #[arg(long)]
+    pub no_torque_limits: bool,
+    /// Directory of the runs' outputs [default: out/check-ID].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Replace the outputs of an earlier check in the output directory.
+    #[arg(long)]
+    pub force: bool,
+}
+
+impl DeterminismArgs {
+    /// The options of [`crate::check::check_determinism`].
+    pub fn options(&self) -> anyhow::Result<crate::check::DeterminismOptions> {
+        Ok(crate::check::DeterminismOptions {
+            config: self.config.clone(),
+            controller: self.controller.choice()?,
+            runs: self.runs,
+            no_torque_limits: self.no_torque_limits,
+            out: self
+                .out
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("out").join(fresh_run_id("check"))),
+            force: self.force,
+        })
+    }
 }
 
 /// Arguments of `cosim model`.
@@ -100,14 +184,9 @@ pub struct RunArgs {
     /// Run configuration (TOML); see configs/paper.toml for every field.
     #[arg(long, value_name = "FILE")]
     pub config: PathBuf,
-    /// Controller (see `cosim controller --list`).
-    #[arg(long, value_name = "NAME", default_value = "reconstruct", help = cosim_controller::cli::controller_help())]
-    pub controller: String,
-    /// A controller program of your own instead of a built-in one: its command line, split
-    /// as a shell splits words; the launcher appends `--run ID --config FILE` (and
-    /// `--no-torque-limits`, `--wait`, `--transport`). See docs/controllers.md.
-    #[arg(long, value_name = "COMMAND", conflicts_with = "controller")]
-    pub controller_cmd: Option<String>,
+    /// The controller.
+    #[command(flatten)]
+    pub controller: ControllerSelection,
     /// Output directory [default: out/RUN_ID].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -153,10 +232,7 @@ impl RunArgs {
     /// The run these arguments describe: the controller name checked, the run id generated
     /// (or the given one checked) and the output directory defaulted.
     pub fn resolve(&self) -> anyhow::Result<RunSpec> {
-        let controller = match &self.controller_cmd {
-            None => ControllerChoice::Builtin(cosim_controller::cli::parse_kind(&self.controller)?),
-            Some(cmd) => ControllerChoice::Command(split_command(cmd)?),
-        };
+        let controller = self.controller.choice()?;
         let label = format!("{} ({})", controller.describe(), self.config.display());
         let run_id = self.run_id.clone().unwrap_or_else(|| fresh_run_id("run"));
         validate_run_id(&run_id)?;

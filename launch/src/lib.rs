@@ -11,6 +11,7 @@
 //! (the paper's three scenarios) and `cosim_bench`; it is the only module that knows clap.
 #![warn(missing_docs)]
 
+pub mod check;
 pub mod cli;
 pub mod paper;
 pub mod supervisor;

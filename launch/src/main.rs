@@ -9,7 +9,7 @@ use cosim_launch::supervisor;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if matches!(cli.cmd, Cmd::Run(_) | Cmd::Paper(_)) {
+    if matches!(cli.cmd, Cmd::Run(_) | Cmd::Paper(_) | Cmd::Check(_)) {
         // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
         cosim_plant_cli::install_stop_handler();
     }
@@ -23,6 +23,7 @@ fn main() -> ExitCode {
         Cmd::Paper(a) => ("cosim paper", paper(a)),
         Cmd::Bench(a) => ("cosim bench", bench(a)),
         Cmd::Model(a) => ("cosim model", model(a)),
+        Cmd::Check(a) => ("cosim check", check(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -45,6 +46,21 @@ fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
         spec.out.display()
     );
     Ok(())
+}
+
+fn check(a: &cosim_launch::cli::CheckArgs) -> anyhow::Result<()> {
+    match &a.what {
+        cosim_launch::cli::CheckCmd::Determinism(d) => {
+            let report = cosim_launch::check::check_determinism(&d.options()?)?;
+            print!("{report}");
+            match report.outcome {
+                cosim_launch::check::Determinism::Identical { .. } => Ok(()),
+                cosim_launch::check::Determinism::Differs(_) => {
+                    anyhow::bail!("the runs are not identical (see above)")
+                }
+            }
+        }
+    }
 }
 
 fn model(a: &cosim_launch::cli::ModelArgs) -> anyhow::Result<()> {
