@@ -42,6 +42,10 @@ pub enum Cmd {
     /// Checks of a controller: `determinism` runs a configuration several times and compares
     /// the logs.
     Check(CheckArgs),
+    /// Feed a recorded run to another controller and report where it departs: open loop (the
+    /// recorded states, no plant; commands compared) or closed loop (the configuration run
+    /// again; joint angles compared).
+    Replay(ReplayArgs),
     /// Print the robot model of a configuration as JSON (model.json: joints, bodies, limits,
     /// gravity, task, dt and the identity both sides compare; docs/protocol.md, section 3.1).
     Model(ModelArgs),
@@ -129,6 +133,55 @@ impl DeterminismArgs {
                 .out
                 .clone()
                 .unwrap_or_else(|| PathBuf::from("out").join(fresh_run_id("check"))),
+            force: self.force,
+        })
+    }
+}
+
+/// Arguments of `cosim replay`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReplayArgs {
+    /// The recorded run's output directory (with its log.csv and model.json).
+    #[arg(long, value_name = "DIR")]
+    pub recording: PathBuf,
+    /// The configuration the recording ran (the substitute reads its parameters there).
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// The substitute controller.
+    #[command(flatten)]
+    pub controller: ControllerSelection,
+    /// Re-run the configuration with the substitute (closed loop) and compare the joint
+    /// angles, instead of feeding it the recorded states (open loop) and comparing commands.
+    #[arg(long)]
+    pub closed_loop: bool,
+    /// Largest difference that counts as none; 0 compares bit for bit.
+    #[arg(long, value_name = "X", default_value_t = 0.0)]
+    pub tolerance: f64,
+    /// The recording was made with --no-torque-limits.
+    #[arg(long)]
+    pub no_torque_limits: bool,
+    /// Where replay.csv, replay.png (and, closed loop, the new run) go [default: RECORDING/replay].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Replace an earlier replay's outputs there.
+    #[arg(long)]
+    pub force: bool,
+}
+
+impl ReplayArgs {
+    /// The options of [`crate::replay::run_replay`].
+    pub fn options(&self) -> anyhow::Result<crate::replay::ReplayOptions> {
+        Ok(crate::replay::ReplayOptions {
+            recording: self.recording.clone(),
+            config: self.config.clone(),
+            controller: self.controller.choice()?,
+            no_torque_limits: self.no_torque_limits,
+            closed_loop: self.closed_loop,
+            tolerance: self.tolerance,
+            out: self
+                .out
+                .clone()
+                .unwrap_or_else(|| self.recording.join("replay")),
             force: self.force,
         })
     }

@@ -14,4 +14,5 @@
 pub mod check;
 pub mod cli;
 pub mod paper;
+pub mod replay;
 pub mod supervisor;

@@ -9,7 +9,10 @@ use cosim_launch::supervisor;
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if matches!(cli.cmd, Cmd::Run(_) | Cmd::Paper(_) | Cmd::Check(_)) {
+    if matches!(
+        cli.cmd,
+        Cmd::Run(_) | Cmd::Paper(_) | Cmd::Check(_) | Cmd::Replay(_)
+    ) {
         // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
         cosim_plant_cli::install_stop_handler();
     }
@@ -24,6 +27,7 @@ fn main() -> ExitCode {
         Cmd::Bench(a) => ("cosim bench", bench(a)),
         Cmd::Model(a) => ("cosim model", model(a)),
         Cmd::Check(a) => ("cosim check", check(a)),
+        Cmd::Replay(a) => ("cosim replay", replay(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -61,6 +65,12 @@ fn check(a: &cosim_launch::cli::CheckArgs) -> anyhow::Result<()> {
             }
         }
     }
+}
+
+fn replay(a: &cosim_launch::cli::ReplayArgs) -> anyhow::Result<()> {
+    let report = cosim_launch::replay::run_replay(&a.options()?)?;
+    print!("{report}");
+    Ok(())
 }
 
 fn model(a: &cosim_launch::cli::ModelArgs) -> anyhow::Result<()> {

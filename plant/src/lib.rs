@@ -11,6 +11,7 @@
 pub mod out_dir;
 pub mod output;
 pub mod realtime;
+pub mod replay;
 pub mod session;
 
 use cosim_common::formats::config::{MissPolicy, RunConfig};

@@ -380,16 +380,16 @@ fn panels<'a>(fig: &'a FigureData, labels: &AxisLabels) -> [Panel<'a>; 3] {
     let task = tracking_panel(
         "(b) desired and actual output velocity",
         labels.task,
-        &fig.v_d,
-        &fig.v,
+        (&fig.v_d, &fig.v),
+        ("desired", "actual"),
         axis_name,
         "no task velocity data",
     );
     let null = tracking_panel(
         "(c) desired and actual null velocity",
         labels.null,
-        &fig.vnull_d,
-        &fig.vnull,
+        (&fig.vnull_d, &fig.vnull),
+        ("desired", "actual"),
         |i| format!("null {}", i + 1),
         "no null space (r = 0)",
     );
@@ -401,8 +401,8 @@ fn panels<'a>(fig: &'a FigureData, labels: &AxisLabels) -> [Panel<'a>; 3] {
 fn tracking_panel<'a>(
     caption: &'static str,
     y_desc: &'static str,
-    desired: &'a [Vec<f64>],
-    actual: &'a [Vec<f64>],
+    (desired, actual): (&'a [Vec<f64>], &'a [Vec<f64>]),
+    (desired_name, actual_name): (&str, &str),
     name: impl Fn(usize) -> String,
     note: &'static str,
 ) -> Panel<'a> {
@@ -434,7 +434,7 @@ fn tracking_panel<'a>(
                 dash: Some(DASH),
             });
             panel.legend.push(LegendEntry {
-                label: format!("{} desired", name(i)),
+                label: format!("{} {desired_name}", name(i)),
                 color: dark,
                 width: 2,
                 dash: Some(DASH),
@@ -442,7 +442,7 @@ fn tracking_panel<'a>(
         }
         if actual.get(i).is_some() {
             panel.legend.push(LegendEntry {
-                label: format!("{} actual", name(i)),
+                label: format!("{} {actual_name}", name(i)),
                 color: light,
                 width: 3,
                 dash: None,
@@ -456,13 +456,13 @@ fn tracking_panel<'a>(
         });
     }
     panel.compact_legend.push(LegendEntry {
-        label: "desired".to_string(),
+        label: desired_name.to_string(),
         color: NEUTRAL,
         width: 2,
         dash: Some(DASH),
     });
     panel.compact_legend.push(LegendEntry {
-        label: "actual".to_string(),
+        label: actual_name.to_string(),
         color: lighter(NEUTRAL, 0.35),
         width: 3,
         dash: None,
@@ -614,19 +614,38 @@ fn plot_comparison_sized(
             Some(range) => x_ranges.push(range.map_err(|e| draw_error(e.to_string()))?),
         }
     }
+    let labels = font()?;
+    let columns: Vec<Vec<Panel>> = figs.iter().map(|fig| panels(fig, labels).into()).collect();
+    let titles: Vec<&str> = figs.iter().map(|f| f.title.as_str()).collect();
+    let ts: Vec<&[f64]> = figs.iter().map(|f| f.t.as_slice()).collect();
+    draw_columns(path, size, &titles, &ts, &x_ranges, &columns)
+}
+
+/// Draws one column per run, each a title above its panels (every column the same number of
+/// rows), with shared y ranges per row, to the PNG at `path`.
+fn draw_columns(
+    path: &Path,
+    size: (u32, u32),
+    titles: &[&str],
+    ts: &[&[f64]],
+    x_ranges: &[Range<f64>],
+    columns: &[Vec<Panel>],
+) -> Result<(), FigureError> {
+    let draw_error = |reason: String| FigureError::Draw {
+        path: path.display().to_string(),
+        reason,
+    };
     let is_png = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("png"));
     if !is_png {
         return Err(draw_error("the file name must end in .png".to_string()));
     }
-    let labels = font()?;
-
-    let columns: Vec<[Panel; 3]> = figs.iter().map(|fig| panels(fig, labels)).collect();
+    let rows = columns.first().map_or(0, Vec::len);
     let mut y_ranges = Vec::new();
-    for row in 0..3 {
-        let b = columns.iter().zip(figs).fold(None, |acc, (panels, fig)| {
-            union(acc, panel_bounds(&panels[row], &fig.t))
+    for row in 0..rows {
+        let b = columns.iter().zip(ts).fold(None, |acc, (panels, t)| {
+            union(acc, panel_bounds(&panels[row], t))
         });
         let range = padded_range(b).map_err(|e| draw_error(format!("panel {row}: {e}")))?;
         y_ranges.push(range);
@@ -641,15 +660,15 @@ fn plot_comparison_sized(
             let margin = px(8);
             let cells = root
                 .margin(margin, margin, margin, margin)
-                .split_evenly((1, figs.len()));
+                .split_evenly((1, columns.len()));
             // Panel areas per column, below the column's title.
             let mut areas = Vec::new();
-            for (cell, fig) in cells.iter().zip(figs) {
-                areas.push(draw_title(cell, &fig.title)?.split_evenly((3, 1)));
+            for (cell, title) in cells.iter().zip(titles) {
+                areas.push(draw_title(cell, title)?.split_evenly((rows, 1)));
             }
             // One legend width for all panels, so that the plots line up.
             let mut legends = Vec::new();
-            for (column, panels) in areas.iter().zip(&columns) {
+            for (column, panels) in areas.iter().zip(columns) {
                 let mut row = Vec::new();
                 for (area, panel) in column.iter().zip(panels) {
                     row.push(fit_legend(area, panel)?);
@@ -657,14 +676,14 @@ fn plot_comparison_sized(
                 legends.push(row);
             }
             let legend_width = legends.iter().flatten().map(|l| l.width).max();
-            for (i, fig) in figs.iter().enumerate() {
-                for row in 0..3 {
+            for (i, t) in ts.iter().enumerate() {
+                for row in 0..rows {
                     draw_panel(
                         &areas[i][row],
                         &columns[i][row],
                         &legends[i][row],
                         legend_width.unwrap_or(0),
-                        &fig.t,
+                        t,
                         &x_ranges[i],
                         &y_ranges[row],
                     )?;
@@ -680,6 +699,89 @@ fn plot_comparison_sized(
     };
     draw().map_err(|e| draw_error(e.to_string()))
 }
+
+/// What a replay compares: one quantity per joint, recorded and replayed, at the same steps.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ReplayFigure {
+    /// Title drawn above the panels.
+    pub title: String,
+    /// Time of every step, s.
+    pub t: Vec<f64>,
+    /// `true`: the commanded torques (N·m) of an open-loop replay; `false`: the joint angles
+    /// (rad) of a closed-loop one.
+    pub torque: bool,
+    /// Per joint, the recorded values.
+    pub recorded: Vec<Vec<f64>>,
+    /// Per joint, the replayed values.
+    pub replayed: Vec<Vec<f64>>,
+}
+
+/// Two stacked panels: (a) recorded (dashed) and replayed (solid) values per joint, (b) their
+/// difference, replayed − recorded. PNG at `path`, about 900×800 px.
+pub fn plot_replay(path: &Path, fig: &ReplayFigure) -> Result<(), FigureError> {
+    let draw_error = |reason: String| FigureError::Draw {
+        path: path.display().to_string(),
+        reason,
+    };
+    let x = match time_range(&fig.t) {
+        None => return Err(FigureError::Empty),
+        Some(range) => range.map_err(|e| draw_error(e.to_string()))?,
+    };
+    let labels = font()?;
+    let (y_desc, diff_desc) = match (fig.torque, labels.tau.starts_with('τ')) {
+        (true, true) => (labels.tau, "Δτ [N·m]"),
+        (true, false) => (labels.tau, "difference [N m]"),
+        (false, _) => ("q [rad]", "difference [rad]"),
+    };
+    let both = tracking_panel(
+        "(a) recorded (dashed) and replayed",
+        y_desc,
+        (&fig.recorded, &fig.replayed),
+        ("recorded", "replayed"),
+        |i| format!("joint {}", i + 1),
+        "no data",
+    );
+    let diffs: Vec<Vec<f64>> = fig
+        .recorded
+        .iter()
+        .zip(&fig.replayed)
+        .map(|(a, b)| a.iter().zip(b).map(|(a, b)| b - a).collect())
+        .collect();
+    let mut diff = Panel {
+        caption: "(b) replayed − recorded",
+        y_desc: diff_desc,
+        traces: Vec::new(),
+        hlines: vec![(0.0, NEUTRAL)],
+        legend: Vec::new(),
+        compact_legend: Vec::new(),
+        note: "no data",
+    };
+    for (j, ys) in diffs.iter().enumerate() {
+        diff.traces.push(Trace {
+            ys,
+            color: color(j),
+            width: 2,
+            dash: None,
+        });
+        diff.legend.push(LegendEntry {
+            label: format!("joint {}", j + 1),
+            color: color(j),
+            width: 2,
+            dash: None,
+        });
+    }
+    draw_columns(
+        path,
+        REPLAY_SIZE,
+        &[fig.title.as_str()],
+        &[fig.t.as_slice()],
+        &[x],
+        &[vec![both, diff]],
+    )
+}
+
+/// Image size of [`plot_replay`], px.
+const REPLAY_SIZE: (u32, u32) = (900, 800);
 
 /// Averages each `factor`×`factor` block of the RGB image `big` into one pixel of an image of
 /// `size` (the big image is `factor` times as wide and high).

@@ -1,0 +1,167 @@
+//! `cosim replay`: a recorded `reconstruct` run fed back open loop into `reconstruct` (bit for
+//! bit, in this process and as a command over iceoryx2) and into `clip` (it departs at the
+//! first saturated step), and closed loop into `clip` (where the trajectories part).
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+
+fn stdout(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Column `name` of a CSV file, every row, as numbers.
+fn column(p: &Path, name: &str) -> Vec<f64> {
+    let t = cosim_plant::output::read_log(p).unwrap();
+    let i = t
+        .column(name)
+        .unwrap_or_else(|| panic!("no {name} in {}", p.display()));
+    t.rows.iter().map(|r| r[i]).collect()
+}
+
+fn replay(args: &[&str]) -> std::process::Output {
+    let mut all = vec!["replay"];
+    all.extend_from_slice(args);
+    cosim(&all)
+}
+
+#[test]
+fn a_recorded_run_replays_bit_for_bit_into_its_controller_and_departs_where_another_differs() {
+    let (dir, id) = scratch("replay");
+    let cfg = paper_toml();
+    let cfgs = cfg.to_str().unwrap();
+    let rec = dir.join("rec");
+    let o = run_cmd(&cfg, "reconstruct", &rec, "ipc", &id);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let recs = rec.to_str().unwrap();
+
+    // Open loop into the controller that made it: no difference at all.
+    let same = dir.join("same");
+    let o = replay(&[
+        "--recording",
+        recs,
+        "--config",
+        cfgs,
+        "--controller",
+        "reconstruct",
+        "--out",
+        same.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o)
+            .contains("open-loop replay, 2000 steps: no commanded torque differs bit for bit"),
+        "{}",
+        stdout(&o)
+    );
+    for j in 1..=3 {
+        let d = column(&same.join("replay.csv"), &format!("difference{j}"));
+        assert!(d.iter().all(|&x| x == 0.0), "joint {j}");
+        assert_eq!(
+            column(&same.join("replay.csv"), &format!("recorded{j}")),
+            column(&rec.join("log.csv"), &format!("tau_cmd{j}"))
+        );
+    }
+
+    // The same, the controller a command over iceoryx2.
+    let cmd_out = dir.join("cmd");
+    let command = format!("'{COSIM}' controller --controller reconstruct");
+    let o = replay(&[
+        "--recording",
+        recs,
+        "--config",
+        cfgs,
+        "--controller-cmd",
+        &command,
+        "--out",
+        cmd_out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("no commanded torque differs bit for bit"),
+        "{}",
+        stdout(&o)
+    );
+
+    // Into clip: its command is eq. 5 as computed, reconstruct's differs once the
+    // reconstruction acts, at the first step the recording marks saturated.
+    let first_saturated = column(&rec.join("log.csv"), "saturated")
+        .iter()
+        .position(|&s| s != 0.0)
+        .expect("the paper's run saturates");
+    let clip = dir.join("clip");
+    let o = replay(&[
+        "--recording",
+        recs,
+        "--config",
+        cfgs,
+        "--controller",
+        "clip",
+        "--out",
+        clip.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let want = format!("first differs bit for bit at step {first_saturated}, joint ");
+    assert!(stdout(&o).contains(&want), "{}\nwanted: {want}", stdout(&o));
+    if fonts_present() {
+        assert!(clip.join("replay.png").exists(), "{}", stdout(&o));
+    }
+
+    // Closed loop into clip: the trajectories part where a diff of the two logs finds it.
+    let closed = dir.join("closed");
+    let o = replay(&[
+        "--recording",
+        recs,
+        "--config",
+        cfgs,
+        "--controller",
+        "clip",
+        "--closed-loop",
+        "--tolerance",
+        "1e-9",
+        "--out",
+        closed.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let new_log = closed.join("run/log.csv");
+    let parted = (0..2000)
+        .find(|&k| {
+            (1..=3).any(|j| {
+                let (a, b) = (
+                    column(&rec.join("log.csv"), &format!("q{j}"))[k],
+                    column(&new_log, &format!("q{j}"))[k],
+                );
+                (a - b).abs() > 1e-9
+            })
+        })
+        .expect("clip and reconstruct part");
+    assert!(parted > first_saturated, "{parted} vs {first_saturated}");
+    let want = format!("joint angle first differs beyond 1e-9 at step {parted}, joint ");
+    assert!(stdout(&o).contains(&want), "{}\nwanted: {want}", stdout(&o));
+
+    // A configuration of another model is refused by name.
+    let o = replay(&[
+        "--recording",
+        recs,
+        "--config",
+        cfgs,
+        "--controller",
+        "clip",
+        "--no-torque-limits",
+        "--out",
+        dir.join("bad").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("was recorded with model"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+fn fonts_present() -> bool {
+    std::env::var_os("COSIM_FONT").is_some()
+        || Path::new("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf").exists()
+}
