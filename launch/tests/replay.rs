@@ -21,34 +21,33 @@ fn column(p: &Path, name: &str) -> Vec<f64> {
     t.rows.iter().map(|r| r[i]).collect()
 }
 
-fn replay(args: &[&str]) -> std::process::Output {
-    let mut all = vec!["replay"];
-    all.extend_from_slice(args);
+/// `cosim replay` of the recording `rec` (of configs/paper.toml) into `controller` (the
+/// controller flags and any others), writing to `out`.
+fn replay(rec: &Path, controller: &[&str], out: &Path) -> std::process::Output {
+    let cfg = paper_toml();
+    let mut all = vec![
+        "replay",
+        "--recording",
+        rec.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    all.extend_from_slice(controller);
     cosim(&all)
 }
 
 #[test]
 fn a_recorded_run_replays_bit_for_bit_into_its_controller_and_departs_where_another_differs() {
     let (dir, id) = scratch("replay");
-    let cfg = paper_toml();
-    let cfgs = cfg.to_str().unwrap();
     let rec = dir.join("rec");
-    let o = run_cmd(&cfg, "reconstruct", &rec, "ipc", &id);
+    let o = run_cmd(&paper_toml(), "reconstruct", &rec, "ipc", &id);
     assert!(o.status.success(), "{}", stderr(&o));
-    let recs = rec.to_str().unwrap();
 
     // Open loop into the controller that made it: no difference at all.
     let same = dir.join("same");
-    let o = replay(&[
-        "--recording",
-        recs,
-        "--config",
-        cfgs,
-        "--controller",
-        "reconstruct",
-        "--out",
-        same.to_str().unwrap(),
-    ]);
+    let o = replay(&rec, &["--controller", "reconstruct"], &same);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
         stdout(&o)
@@ -68,16 +67,7 @@ fn a_recorded_run_replays_bit_for_bit_into_its_controller_and_departs_where_anot
     // The same, the controller a command over iceoryx2.
     let cmd_out = dir.join("cmd");
     let command = format!("'{COSIM}' controller --controller reconstruct");
-    let o = replay(&[
-        "--recording",
-        recs,
-        "--config",
-        cfgs,
-        "--controller-cmd",
-        &command,
-        "--out",
-        cmd_out.to_str().unwrap(),
-    ]);
+    let o = replay(&rec, &["--controller-cmd", &command], &cmd_out);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
         stdout(&o).contains("no commanded torque differs bit for bit"),
@@ -92,16 +82,7 @@ fn a_recorded_run_replays_bit_for_bit_into_its_controller_and_departs_where_anot
         .position(|&s| s != 0.0)
         .expect("the paper's run saturates");
     let clip = dir.join("clip");
-    let o = replay(&[
-        "--recording",
-        recs,
-        "--config",
-        cfgs,
-        "--controller",
-        "clip",
-        "--out",
-        clip.to_str().unwrap(),
-    ]);
+    let o = replay(&rec, &["--controller", "clip"], &clip);
     assert!(o.status.success(), "{}", stderr(&o));
     let want = format!("first differs bit for bit at step {first_saturated}, joint ");
     assert!(stdout(&o).contains(&want), "{}\nwanted: {want}", stdout(&o));
@@ -111,19 +92,17 @@ fn a_recorded_run_replays_bit_for_bit_into_its_controller_and_departs_where_anot
 
     // Closed loop into clip: the trajectories part where a diff of the two logs finds it.
     let closed = dir.join("closed");
-    let o = replay(&[
-        "--recording",
-        recs,
-        "--config",
-        cfgs,
-        "--controller",
-        "clip",
-        "--closed-loop",
-        "--tolerance",
-        "1e-9",
-        "--out",
-        closed.to_str().unwrap(),
-    ]);
+    let o = replay(
+        &rec,
+        &[
+            "--controller",
+            "clip",
+            "--closed-loop",
+            "--tolerance",
+            "1e-9",
+        ],
+        &closed,
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let new_log = closed.join("run/log.csv");
     let parted = (0..2000)
@@ -142,17 +121,11 @@ fn a_recorded_run_replays_bit_for_bit_into_its_controller_and_departs_where_anot
     assert!(stdout(&o).contains(&want), "{}\nwanted: {want}", stdout(&o));
 
     // A configuration of another model is refused by name.
-    let o = replay(&[
-        "--recording",
-        recs,
-        "--config",
-        cfgs,
-        "--controller",
-        "clip",
-        "--no-torque-limits",
-        "--out",
-        dir.join("bad").to_str().unwrap(),
-    ]);
+    let o = replay(
+        &rec,
+        &["--controller", "clip", "--no-torque-limits"],
+        &dir.join("bad"),
+    );
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("was recorded with model"),

@@ -330,29 +330,7 @@ fn axis_name(i: usize) -> String {
 /// The three panels of one run.
 fn panels<'a>(fig: &'a FigureData, labels: &AxisLabels) -> [Panel<'a>; 3] {
     // (a) torque per joint and its limits.
-    let mut torque = Panel {
-        caption: "(a) control torque",
-        y_desc: labels.tau,
-        traces: Vec::new(),
-        hlines: Vec::new(),
-        legend: Vec::new(),
-        compact_legend: Vec::new(),
-        note: "no torque data",
-    };
-    for (j, tau) in fig.tau.iter().enumerate() {
-        torque.traces.push(Trace {
-            ys: tau,
-            color: color(j),
-            width: 2,
-            dash: None,
-        });
-        torque.legend.push(LegendEntry {
-            label: format!("joint {}", j + 1),
-            color: color(j),
-            width: 2,
-            dash: None,
-        });
-    }
+    let mut torque = joint_panel("(a) control torque", labels.tau, &fig.tau, "no torque data");
     // Limit lines in the joint's colour; a value shared by several joints once, in grey.
     let limits = fig
         .tau_limits
@@ -394,6 +372,39 @@ fn panels<'a>(fig: &'a FigureData, labels: &AxisLabels) -> [Panel<'a>; 3] {
         "no null space (r = 0)",
     );
     [torque, task, null]
+}
+
+/// A panel of one solid line per joint, in the joint's colour.
+fn joint_panel<'a>(
+    caption: &'static str,
+    y_desc: &'static str,
+    series: &'a [Vec<f64>],
+    note: &'static str,
+) -> Panel<'a> {
+    let mut panel = Panel {
+        caption,
+        y_desc,
+        traces: Vec::new(),
+        hlines: Vec::new(),
+        legend: Vec::new(),
+        compact_legend: Vec::new(),
+        note,
+    };
+    for (j, ys) in series.iter().enumerate() {
+        panel.traces.push(Trace {
+            ys,
+            color: color(j),
+            width: 2,
+            dash: None,
+        });
+        panel.legend.push(LegendEntry {
+            label: format!("joint {}", j + 1),
+            color: color(j),
+            width: 2,
+            dash: None,
+        });
+    }
+    panel
 }
 
 /// A desired-versus-actual panel: per component a light solid actual line under a dashed
@@ -747,29 +758,8 @@ pub fn plot_replay(path: &Path, fig: &ReplayFigure) -> Result<(), FigureError> {
         .zip(&fig.replayed)
         .map(|(a, b)| a.iter().zip(b).map(|(a, b)| b - a).collect())
         .collect();
-    let mut diff = Panel {
-        caption: "(b) replayed − recorded",
-        y_desc: diff_desc,
-        traces: Vec::new(),
-        hlines: vec![(0.0, NEUTRAL)],
-        legend: Vec::new(),
-        compact_legend: Vec::new(),
-        note: "no data",
-    };
-    for (j, ys) in diffs.iter().enumerate() {
-        diff.traces.push(Trace {
-            ys,
-            color: color(j),
-            width: 2,
-            dash: None,
-        });
-        diff.legend.push(LegendEntry {
-            label: format!("joint {}", j + 1),
-            color: color(j),
-            width: 2,
-            dash: None,
-        });
-    }
+    let mut diff = joint_panel("(b) replayed − recorded", diff_desc, &diffs, "no data");
+    diff.hlines.push((0.0, NEUTRAL));
     draw_columns(
         path,
         REPLAY_SIZE,
