@@ -131,6 +131,13 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     if spec.mode == Mode::Realtime && spec.transport == RunTransport::InProcess {
         bail!("real-time mode needs plant and controller in two processes: drop --transport in-process (or use --mode lockstep)");
     }
+    if spec.mode == Mode::Realtime && cfg.effects.is_active() {
+        bail!(
+            "{}: [effects] delays and loses commands in lockstep only (in real time the bus \
+             itself does): use --mode lockstep or remove the section",
+            spec.config.display()
+        );
+    }
     if !cfg.handover.is_empty() && spec.transport == RunTransport::InProcess {
         bail!(
             "{}: [[handover]] passes the run to other controller processes: drop --transport \

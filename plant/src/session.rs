@@ -4,12 +4,16 @@
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use cosim_common::formats::config::{MissPolicy, RunConfig};
+use std::collections::VecDeque;
+
+use cosim_common::formats::config::{EffectsConfig, MissPolicy, RunConfig};
 use cosim_common::msg::{
     controller_tag, new_token, Header, JointCommand, ModelDigests, MsgKind, PlantState, MAX_DOF,
     PROTOCOL_VERSION,
 };
 use cosim_common::transport::{PlantLink, TransportError};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use crate::output::{Event, Recorder, StepRecord};
 use crate::{Plant, PlantError};
@@ -516,6 +520,53 @@ impl Session {
     }
 }
 
+/// `[effects]` in lockstep: the commands on their way, due at a later step, and the seeded
+/// draws that lose some and delay others (see [`EffectsConfig`]). The queue holds at most
+/// `delay_steps + 2` commands and is allocated once.
+struct Effects {
+    cfg: EffectsConfig,
+    rng: ChaCha8Rng,
+    pending: VecDeque<(u64, JointCommand)>,
+}
+
+impl Effects {
+    fn new(cfg: &RunConfig) -> Self {
+        let fx = cfg.effects;
+        Self {
+            cfg: fx,
+            rng: ChaCha8Rng::seed_from_u64(fx.seed),
+            pending: VecDeque::with_capacity(fx.delay_steps as usize + 2),
+        }
+    }
+
+    /// Takes the command answering state `k` (one draw: lost, late or on time) and returns
+    /// the command due at step `k`, the newest if several are, or `None`.
+    fn pass(
+        &mut self,
+        k: u64,
+        cmd: JointCommand,
+        rec: &mut dyn Recorder,
+    ) -> Result<Option<JointCommand>, PlantError> {
+        let u: f64 = self.rng.random();
+        if u < self.cfg.loss {
+            rec.event(&Event::CommandLost { step: k })?;
+        } else {
+            let late = u < self.cfg.loss + self.cfg.late;
+            if late {
+                rec.event(&Event::CommandLate { step: k })?;
+            }
+            // Due steps never decrease along the queue: k + d (+ 1), then k + 1 + d, …
+            self.pending
+                .push_back((k + u64::from(self.cfg.delay_steps) + u64::from(late), cmd));
+        }
+        let mut due = None;
+        while self.pending.front().is_some_and(|(d, _)| *d <= k) {
+            due = self.pending.pop_front().map(|(_, c)| c);
+        }
+        Ok(due)
+    }
+}
+
 /// Longest wait for the controller to acknowledge `End` or `Abort`.
 const LINGER: Duration = Duration::from_secs(2);
 
@@ -534,6 +585,11 @@ pub fn run(
     let steps = spec.cfg.steps();
     let on_miss = spec.cfg.plant.on_miss;
     let handovers = spec.cfg.handover_steps();
+    let mut effects = spec
+        .cfg
+        .effects
+        .is_active()
+        .then(|| Effects::new(&spec.cfg));
     let result = (|| {
         for k in 0..steps {
             s.check_stop()?;
@@ -544,7 +600,18 @@ pub fn run(
             link.send_state(&state)
                 .map_err(|e| PlantError::from_link(k, e))?;
             match s.receive(link, k, Instant::now() + spec.step_timeout, rec)? {
-                Received::Command(cmd) => s.apply(&state, &cmd, rec)?,
+                Received::Command(cmd) => match effects.as_mut() {
+                    None => s.apply(&state, &cmd, rec)?,
+                    Some(fx) => match fx.pass(k, cmd, rec)? {
+                        Some(due) => s.apply(&state, &due, rec)?,
+                        None => s.apply_fallback(
+                            &state,
+                            on_miss,
+                            "no command due ([effects]: delay or loss)",
+                            rec,
+                        )?,
+                    },
+                },
                 Received::Rejected(detail) => s.apply_fallback(&state, on_miss, &detail, rec)?,
                 Received::Aborted(step, reason) => {
                     return Err(PlantError::ControllerAborted { step, reason })

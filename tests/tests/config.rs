@@ -263,3 +263,32 @@ fn handovers_are_steps_inside_the_run_in_order() {
         assert!(e.contains("test.toml") && e.contains(expect), "{extra}: {e}");
     }
 }
+
+/// `[effects]` takes probabilities in [0, 1] that add up to at most 1 and a bounded delay,
+/// and refuses anything else naming the key.
+#[test]
+fn effects_take_probabilities_and_a_bounded_delay() {
+    let text = std::fs::read_to_string(workspace_file("configs/paper.toml")).unwrap();
+    let parse = |fx: &str| {
+        RunConfig::from_toml_str(
+            &format!("{text}\n[effects]\n{fx}\n"),
+            Path::new("test.toml"),
+        )
+        .map_err(|e| e.to_string())
+    };
+    let cfg = parse("delay_steps = 2\nloss = 0.1\nlate = 0.2\nseed = 9").unwrap();
+    assert!(cfg.effects.is_active());
+    assert_eq!((cfg.effects.delay_steps, cfg.effects.seed), (2, 9));
+    assert!(!paper().effects.is_active());
+    assert!(!parse("seed = 3").unwrap().effects.is_active());
+    for (fx, expect) in [
+        ("loss = 1.5", "effects.loss"),
+        ("late = -0.1", "effects.late"),
+        ("loss = 0.6\nlate = 0.6", "at most 1"),
+        ("delay_steps = 5000", "effects.delay_steps"),
+        ("jitter = 0.1", "unknown field"),
+    ] {
+        let e = parse(fx).unwrap_err();
+        assert!(e.contains("test.toml") && e.contains(expect), "{fx}: {e}");
+    }
+}

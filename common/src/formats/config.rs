@@ -88,6 +88,9 @@ pub struct RunConfig {
     /// `[[handover]]`: the run passes from one controller to the next at these times.
     #[serde(default)]
     pub handover: Vec<Handover>,
+    /// `[effects]`: command delay and seeded loss, applied by the plant in lockstep.
+    #[serde(default)]
+    pub effects: EffectsConfig,
     /// Where the configuration was read from (not part of the file).
     #[serde(skip)]
     pub source: PathBuf,
@@ -435,6 +438,33 @@ pub struct Handover {
     pub command: Option<String>,
 }
 
+/// `[effects]`: what a real bus does to the commands, reproduced deterministically by the
+/// plant in lockstep (docs/determinism.md, "Communication effects"). Each command the plant
+/// receives draws one number u in [0, 1) from a ChaCha8 generator seeded with `seed`: u <
+/// `loss` loses it, u < `loss + late` makes it one step late; it is then applied
+/// `delay_steps` (+1 when late) steps after the state it answers. A step with no command due
+/// is integrated with `plant.on_miss`; of two due at once the newer is applied.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EffectsConfig {
+    /// Steps between a state and the application of its command (default 0).
+    pub delay_steps: u32,
+    /// Probability that a command is lost (default 0).
+    pub loss: f64,
+    /// Probability that a command is one step late (default 0).
+    pub late: f64,
+    /// Seed of the draws (default 0).
+    pub seed: u64,
+}
+
+impl EffectsConfig {
+    /// Whether any effect is asked for (without one, the plant applies each command at once,
+    /// as it always did).
+    pub fn is_active(&self) -> bool {
+        self.delay_steps > 0 || self.loss > 0.0 || self.late > 0.0
+    }
+}
+
 /// `[plant]`: safety rules of the plant.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -716,6 +746,24 @@ impl RunConfig {
                     "needs exactly one of `controller` (a built-in name) or `command`",
                 ));
             }
+        }
+        let fx = &self.effects;
+        if fx.delay_steps > 1000 {
+            return Err(self.invalid(
+                "effects.delay_steps",
+                format!("{} must be at most 1000", fx.delay_steps),
+            ));
+        }
+        for (key, p) in [("effects.loss", fx.loss), ("effects.late", fx.late)] {
+            if !(p.is_finite() && (0.0..=1.0).contains(&p)) {
+                return Err(self.invalid(key, format!("{p} must be a probability in [0, 1]")));
+            }
+        }
+        if fx.loss + fx.late > 1.0 {
+            return Err(self.invalid(
+                "effects",
+                format!("loss + late = {} must be at most 1", fx.loss + fx.late),
+            ));
         }
         if self.output.log_every == 0 {
             return Err(self.invalid("output.log_every", "must be ≥ 1"));

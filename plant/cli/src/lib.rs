@@ -228,6 +228,13 @@ pub fn install_stop_handler() {
 pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
     install_stop_handler();
     let cfg = load_config(&args.config, args.no_torque_limits)?;
+    if args.mode == Mode::Realtime && cfg.effects.is_active() {
+        anyhow::bail!(
+            "{}: [effects] delays and loses commands in lockstep only (in real time the bus \
+             itself does): use --mode lockstep or remove the section",
+            args.config.display()
+        );
+    }
     let label = args.label.clone().unwrap_or_else(|| args.run.clone());
     let mut spec = PlantSpec::new(&args.run, cfg);
     spec.parent = args.exit_with_parent;

@@ -62,6 +62,12 @@ impl EventsLog {
                 "step {step}: controller {} drives the run from here",
                 name.map_or("(no name sent)".to_string(), |n| format!("\"{n}\""))
             ),
+            Event::CommandLost { step } => {
+                format!("step {step}: effects: the command answering this step is lost")
+            }
+            Event::CommandLate { step } => {
+                format!("step {step}: effects: the command answering this step is one step late")
+            }
             Event::HandOver { step } => format!(
                 "step {step}: hand-over: the run ended for the controller driving it; inviting \
                  the next"

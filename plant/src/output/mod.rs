@@ -193,6 +193,16 @@ pub enum Event<'a> {
         /// The name its `Hello` announced; `None` when it sent none.
         name: Option<&'a str>,
     },
+    /// `[effects]` lost the command answering state `step` (it is never applied).
+    CommandLost {
+        /// The step at which it arrived.
+        step: u64,
+    },
+    /// `[effects]` made the command answering state `step` one step late.
+    CommandLate {
+        /// The step it answers.
+        step: u64,
+    },
     /// The run ended for the controller driving it (`[[handover]]`); the next one is invited.
     HandOver {
         /// The first step the next controller drives.

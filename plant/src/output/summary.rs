@@ -36,6 +36,15 @@ impl BuildInfo {
     }
 }
 
+/// What `[effects]` did to the commands of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct EffectsCounts {
+    /// Commands lost.
+    pub lost: u64,
+    /// Commands made one step late.
+    pub late: u64,
+}
+
 /// One controller that drove a run, from `from_step` until the next one's (or the end).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ControllerSpan {
@@ -65,6 +74,9 @@ pub struct Summary {
     /// a real-time run's controller was replaced or the run was handed over.
     #[serde(default)]
     pub controllers: Vec<ControllerSpan>,
+    /// Commands `[effects]` lost or made late (both 0 without it).
+    #[serde(default)]
+    pub effects: EffectsCounts,
     /// `"ok"` or `"failed"`.
     pub status: String,
     /// The error of a failed run.
@@ -248,6 +260,7 @@ pub struct SummaryRecorder {
     label: String,
     controller_params: serde_json::Value,
     controllers: Vec<ControllerSpan>,
+    effects: EffectsCounts,
     model: RobotModel,
     dt: f64,
     steps: u64,
@@ -279,6 +292,7 @@ impl SummaryRecorder {
             label: label.into(),
             controller_params: serde_json::Value::Null,
             controllers: Vec::new(),
+            effects: EffectsCounts::default(),
             model: model.clone(),
             dt,
             steps: 0,
@@ -337,6 +351,7 @@ impl SummaryRecorder {
             cosim: BuildInfo::current(),
             controller_params: self.controller_params.clone(),
             controllers: self.controllers.clone(),
+            effects: self.effects,
             status: if error.is_none() { "ok" } else { "failed" }.into(),
             error,
             steps: self.steps,
@@ -430,6 +445,8 @@ impl Recorder for SummaryRecorder {
             Event::ControllerLost { step, .. } => self.realtime().lost_at.push(*step),
             Event::ControllerBack { step } => self.realtime().back_at.push(*step),
             Event::HandOver { .. } => {}
+            Event::CommandLost { .. } => self.effects.lost += 1,
+            Event::CommandLate { .. } => self.effects.late += 1,
             Event::ControllerBound { step, name } => self.controllers.push(ControllerSpan {
                 name: name.map(str::to_string),
                 from_step: *step,
