@@ -224,11 +224,7 @@ pub struct PaperArgs {
 
 /// A `--controller-cmd` split as a shell splits words (quotes, backslashes), not empty.
 fn split_command(cmd: &str) -> anyhow::Result<Vec<String>> {
-    match shlex::split(cmd) {
-        Some(argv) if !argv.is_empty() => Ok(argv),
-        Some(_) => bail!("--controller-cmd is empty"),
-        None => bail!("--controller-cmd {cmd:?}: unbalanced quotes or a trailing backslash"),
-    }
+    crate::supervisor::split_command("--controller-cmd", cmd)
 }
 
 /// Arguments of `cosim run`.

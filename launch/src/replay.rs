@@ -5,13 +5,13 @@
 
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use cosim_common::formats::config::RunConfig;
 use cosim_common::formats::model_json::ModelDescription;
 use cosim_common::transport::{open_plant_link, LinkOptions, TransportKind};
+use cosim_common::wait::WaitStrategy;
 use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::ControllerRuntime;
 use cosim_plant::output::read_log;
@@ -19,7 +19,7 @@ use cosim_plant::replay::{recorded_steps, replay, RecordedStep};
 use cosim_plant::PlantSpec;
 
 use crate::supervisor::{
-    fresh_run_id, ControllerChoice, Mode, RunSpec, RunTransport, COSIM_BIN_ENV,
+    child, controller_process, fresh_run_id, ControllerChoice, Mode, RunSpec, RunTransport,
 };
 
 /// One value per joint, per step.
@@ -223,38 +223,31 @@ fn open_loop(
             let mut link = InProcessLink::new(runtime, run_id.clone());
             replay(&spec, &mut link, steps)?
         }
-        ControllerChoice::Command(argv) => {
-            let Some((program, args)) = argv.split_first() else {
-                bail!("the controller command is empty");
-            };
+        ControllerChoice::Command(_) => {
+            let wait = WaitStrategy::default();
             let mut link =
-                open_plant_link(TransportKind::Iceoryx2, &run_id, &LinkOptions::default())?;
-            let mut child_args: Vec<String> = args.to_vec();
-            child_args.extend([
-                "--run".into(),
-                run_id.clone(),
-                "--config".into(),
-                opts.config.display().to_string(),
-            ]);
-            if opts.no_torque_limits {
-                child_args.push("--no-torque-limits".into());
-            }
-            let mut child = Command::new(program)
-                .args(&child_args)
-                .env(COSIM_BIN_ENV, std::env::current_exe()?)
-                .stdin(Stdio::null())
-                .spawn()
-                .with_context(|| format!("cannot start {}", argv.join(" ")))?;
+                open_plant_link(TransportKind::Iceoryx2, &run_id, &LinkOptions { wait })?;
+            let cosim = std::env::current_exe().context("cannot locate the cosim executable")?;
+            let (program, args) = controller_process(
+                &opts.controller,
+                &cosim,
+                &run_id,
+                &opts.config,
+                opts.no_torque_limits,
+                wait,
+                TransportKind::Iceoryx2,
+            )?;
+            let mut process = child(&program, &args, &cosim)?;
             let result = replay(&spec, link.as_mut(), steps);
             drop(link);
             // It ends with the replay's End; one that does not is stopped.
             let deadline = Instant::now() + Duration::from_secs(5);
-            while child.try_wait()?.is_none() && Instant::now() < deadline {
+            while process.try_wait()?.is_none() && Instant::now() < deadline {
                 std::thread::sleep(Duration::from_millis(5));
             }
-            if child.try_wait()?.is_none() {
-                let _ = child.kill();
-                let _ = child.wait();
+            if process.try_wait()?.is_none() {
+                let _ = process.kill();
+                let _ = process.wait();
             }
             result?
         }

@@ -166,6 +166,59 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     }
 }
 
+/// A controller command (`what` names where it was given, for the error) split as a shell
+/// splits words (quotes, backslashes), not empty.
+pub fn split_command(what: &str, cmd: &str) -> anyhow::Result<Vec<String>> {
+    match shlex::split(cmd) {
+        Some(argv) if !argv.is_empty() => Ok(argv),
+        Some(_) => bail!("{what} is empty"),
+        None => bail!("{what} {cmd:?}: unbalanced quotes or a trailing backslash"),
+    }
+}
+
+/// The program and arguments of the controller process `choice` for run `run_id`: a
+/// built-in one as `cosim controller --controller NAME` (`cosim` being the executable at
+/// `cosim`), a command as given; both with the flags of every controller process appended
+/// (`--run`, `--config`, `--no-torque-limits` when asked, `--wait`, `--transport`).
+pub fn controller_process(
+    choice: &ControllerChoice,
+    cosim: &Path,
+    run_id: &str,
+    config: &Path,
+    no_torque_limits: bool,
+    wait: WaitStrategy,
+    transport: TransportKind,
+) -> anyhow::Result<(PathBuf, Vec<String>)> {
+    let (program, mut args) = match choice {
+        ControllerChoice::Builtin(kind) => (
+            cosim.to_path_buf(),
+            vec![
+                "controller".to_string(),
+                "--controller".into(),
+                kind.name().into(),
+            ],
+        ),
+        ControllerChoice::Command(argv) => {
+            let Some((program, args)) = argv.split_first() else {
+                bail!("the controller command is empty");
+            };
+            (PathBuf::from(program), args.to_vec())
+        }
+    };
+    args.extend([
+        "--run".into(),
+        run_id.into(),
+        "--config".into(),
+        config.display().to_string(),
+    ]);
+    if no_torque_limits {
+        args.push("--no-torque-limits".into());
+    }
+    args.extend(["--wait".into(), wait.as_str().into()]);
+    args.extend(["--transport".into(), transport.as_str().into()]);
+    Ok((program, args))
+}
+
 /// The controllers `[[handover]]` names, in order.
 pub fn handover_controllers(cfg: &RunConfig) -> anyhow::Result<Vec<ControllerChoice>> {
     cfg.handover
@@ -177,10 +230,9 @@ pub fn handover_controllers(cfg: &RunConfig) -> anyhow::Result<Vec<ControllerCho
                 (Some(name), _) => ControllerChoice::Builtin(
                     cosim_controller::cli::parse_kind(name).with_context(at)?,
                 ),
-                (None, Some(cmd)) => ControllerChoice::Command(match shlex::split(cmd) {
-                    Some(argv) if !argv.is_empty() => argv,
-                    _ => bail!("{}.command {cmd:?}: empty or unbalanced quotes", at()),
-                }),
+                (None, Some(cmd)) => {
+                    ControllerChoice::Command(split_command(&format!("{}.command", at()), cmd)?)
+                }
                 (None, None) => bail!("{}: needs `controller` or `command`", at()),
             })
         })
@@ -191,7 +243,8 @@ pub fn handover_controllers(cfg: &RunConfig) -> anyhow::Result<Vec<ControllerCho
 /// in another language can ask it for the model (`$COSIM_BIN model --config FILE`).
 pub const COSIM_BIN_ENV: &str = "COSIM_BIN";
 
-fn child(exe: &Path, args: &[String], cosim: &Path) -> anyhow::Result<Child> {
+/// Starts `exe args`, stdin closed, with `COSIM_BIN` set to `cosim`.
+pub(crate) fn child(exe: &Path, args: &[String], cosim: &Path) -> anyhow::Result<Child> {
     Command::new(exe)
         .args(args)
         .env(COSIM_BIN_ENV, cosim)
@@ -250,37 +303,16 @@ fn run_processes(
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
     plant_args.extend(["--wait".into(), spec.wait.as_str().into()]);
     plant_args.extend(["--transport".into(), transport.as_str().into()]);
-    let controller_command = |choice: &ControllerChoice| -> anyhow::Result<(PathBuf, Vec<String>)> {
-        // The built-in controllers run as `cosim controller --controller NAME`, a command as
-        // given; both get the flags of every controller process.
-        let (program, mut args) = match choice {
-            ControllerChoice::Builtin(kind) => (
-                exe.clone(),
-                vec![
-                    "controller".to_string(),
-                    "--controller".into(),
-                    kind.name().into(),
-                ],
-            ),
-            ControllerChoice::Command(argv) => {
-                let Some((program, args)) = argv.split_first() else {
-                    bail!("the controller command is empty");
-                };
-                (PathBuf::from(program), args.to_vec())
-            }
-        };
-        args.extend([
-            "--run".into(),
-            spec.run_id.clone(),
-            "--config".into(),
-            config.clone(),
-        ]);
-        if spec.no_torque_limits {
-            args.push("--no-torque-limits".into());
-        }
-        args.extend(["--wait".into(), spec.wait.as_str().into()]);
-        args.extend(["--transport".into(), transport.as_str().into()]);
-        Ok((program, args))
+    let controller_command = |choice: &ControllerChoice| {
+        controller_process(
+            choice,
+            &exe,
+            &spec.run_id,
+            &spec.config,
+            spec.no_torque_limits,
+            spec.wait,
+            transport,
+        )
     };
     let (ctrl_exe, ctrl_args) = controller_command(&spec.controller)?;
     // The controllers that take over, in order; each starts when the one before has left

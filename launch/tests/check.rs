@@ -18,10 +18,6 @@ fn noisy_clip() -> PathBuf {
     p
 }
 
-fn stdout(o: &std::process::Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
 /// SHA-1 of a file by the system's `sha1sum`, a second implementation.
 fn sha1sum(p: &Path) -> Option<String> {
     let o = Command::new("sha1sum").arg(p).output().ok()?;

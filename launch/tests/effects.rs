@@ -19,14 +19,6 @@ fn with_effects(dir: &Path, name: &str, effects: &str) -> PathBuf {
     p
 }
 
-fn column(p: &Path, name: &str) -> Vec<f64> {
-    let t = cosim_plant::output::read_log(p).unwrap();
-    let i = t
-        .column(name)
-        .unwrap_or_else(|| panic!("no {name} in {}", p.display()));
-    t.rows.iter().map(|r| r[i]).collect()
-}
-
 /// With a one-step delay the plant applies at step k the command that answered state k − 1:
 /// the commands the controller gives for the recorded states (an open-loop replay), shifted
 /// by one step by hand, are the logged ones to the bit; step 0 has none and uses on_miss.
@@ -101,9 +93,9 @@ fn a_seed_reproduces_its_losses_and_another_seed_changes_them() {
         dir.join("check").to_str().unwrap(),
     ]);
     assert!(
-        String::from_utf8_lossy(&o.stdout).starts_with("identical: 3 runs"),
+        stdout(&o).starts_with("identical: 3 runs"),
         "{}{}",
-        String::from_utf8_lossy(&o.stdout),
+        stdout(&o),
         stderr(&o)
     );
     let events = String::from_utf8(read(&a.join("events.log"))).unwrap();

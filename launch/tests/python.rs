@@ -186,15 +186,6 @@ fn both_succeed(a: Child, b: Child) -> (Output, Output) {
     (oa, ob)
 }
 
-/// Column `name` of a log, every row.
-fn column(log: &Path, name: &str) -> Vec<f64> {
-    let t = cosim_plant::output::read_log(log).unwrap();
-    let i = t
-        .column(name)
-        .unwrap_or_else(|| panic!("no column {name} in {}", log.display()));
-    t.rows.iter().map(|r| r[i]).collect()
-}
-
 /// Largest |q_py − q_rust| over every joint and row; the logs must have the same rows.
 fn max_q_difference(a: &Path, b: &Path, dof: usize) -> f64 {
     let mut worst = 0.0f64;

@@ -8,19 +8,6 @@ use std::path::Path;
 
 use common::*;
 
-fn stdout(o: &std::process::Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-/// Column `name` of a CSV file, every row, as numbers.
-fn column(p: &Path, name: &str) -> Vec<f64> {
-    let t = cosim_plant::output::read_log(p).unwrap();
-    let i = t
-        .column(name)
-        .unwrap_or_else(|| panic!("no {name} in {}", p.display()));
-    t.rows.iter().map(|r| r[i]).collect()
-}
-
 /// `cosim replay` of the recording `rec` (of configs/paper.toml) into `controller` (the
 /// controller flags and any others), writing to `out`.
 fn replay(rec: &Path, controller: &[&str], out: &Path) -> std::process::Output {

@@ -67,6 +67,19 @@ pub fn wait_bounded(mut c: Child, limit: Duration) -> (Output, Duration) {
     }
 }
 
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Column `name` of a log (or any CSV of numbers with a header), every row.
+pub fn column(p: &Path, name: &str) -> Vec<f64> {
+    let t = cosim_plant::output::read_log(p).unwrap();
+    let i = t
+        .column(name)
+        .unwrap_or_else(|| panic!("no column {name} in {}", p.display()));
+    t.rows.iter().map(|r| r[i]).collect()
+}
+
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }

@@ -303,6 +303,21 @@ struct Panel<'a> {
     note: &'static str,
 }
 
+impl<'a> Panel<'a> {
+    /// A panel with nothing drawn in it yet.
+    fn empty(caption: &'static str, y_desc: &'static str, note: &'static str) -> Self {
+        Self {
+            caption,
+            y_desc,
+            traces: Vec::new(),
+            hlines: Vec::new(),
+            legend: Vec::new(),
+            compact_legend: Vec::new(),
+            note,
+        }
+    }
+}
+
 /// Colour of joint / axis / component `i`.
 fn color(i: usize) -> RGBColor {
     PALETTE[i % PALETTE.len()]
@@ -381,15 +396,7 @@ fn joint_panel<'a>(
     series: &'a [Vec<f64>],
     note: &'static str,
 ) -> Panel<'a> {
-    let mut panel = Panel {
-        caption,
-        y_desc,
-        traces: Vec::new(),
-        hlines: Vec::new(),
-        legend: Vec::new(),
-        compact_legend: Vec::new(),
-        note,
-    };
+    let mut panel = Panel::empty(caption, y_desc, note);
     for (j, ys) in series.iter().enumerate() {
         panel.traces.push(Trace {
             ys,
@@ -417,15 +424,7 @@ fn tracking_panel<'a>(
     name: impl Fn(usize) -> String,
     note: &'static str,
 ) -> Panel<'a> {
-    let mut panel = Panel {
-        caption,
-        y_desc,
-        traces: Vec::new(),
-        hlines: Vec::new(),
-        legend: Vec::new(),
-        compact_legend: Vec::new(),
-        note,
-    };
+    let mut panel = Panel::empty(caption, y_desc, note);
     for i in 0..desired.len().max(actual.len()) {
         let (light, dark) = (lighter(color(i), 0.35), color(i));
         // Actual first so that the dashes of the desired value stay visible on top.
