@@ -218,6 +218,8 @@ pub(crate) struct Session {
     pub log_every: u64,
     /// Token of the controller bound at the handshake (or at its rejoin); 0 before.
     pub controller: u64,
+    /// Whether `record` holds a completed step the recorder has not had yet.
+    unrecorded: bool,
     parent: Option<u32>,
 }
 
@@ -236,6 +238,7 @@ impl Session {
             },
             parts: ModelDigests::of(model),
             controller: 0,
+            unrecorded: false,
             record: StepRecord::new(n, model.task_dim(), r),
             stats: RunStats::default(),
             fallback: [0.0; MAX_DOF],
@@ -438,18 +441,46 @@ impl Session {
         cmd: &JointCommand,
         rec: &mut dyn Recorder,
     ) -> Result<(), PlantError> {
-        let (p, v, vnull) = self.plant.task_state();
-        let k = self.plant.step();
-        self.record
-            .fill(k, self.plant.time(), state, cmd, p, v, &vnull);
-        let at_limit = self.plant.advance(&cmd.tau[..self.n])?;
-        self.finish_step(at_limit, rec)
+        self.begin_step(state);
+        self.complete(cmd)?;
+        self.flush(rec)
     }
 
     /// Records and integrates step k with the torque of `policy` (no valid command).
     pub fn apply_fallback(
         &mut self,
         state: &PlantState,
+        policy: MissPolicy,
+        reason: &str,
+        rec: &mut dyn Recorder,
+    ) -> Result<(), PlantError> {
+        self.begin_step(state);
+        self.complete_fallback(policy, reason, rec)?;
+        self.flush(rec)
+    }
+
+    /// Starts the row of step k from `state`, the state just published: the task quantities
+    /// it implies. Nothing here needs the command, so the lockstep loop does it while the
+    /// controller computes.
+    pub fn begin_step(&mut self, state: &PlantState) {
+        let (p, v, vnull) = self.plant.task_state();
+        self.record
+            .fill_state(self.plant.step(), self.plant.time(), state, p, v, &vnull);
+    }
+
+    /// Completes the row begun by [`Session::begin_step`] with `cmd` (already classified
+    /// `Apply`) and integrates the step; the row waits for [`Session::flush`].
+    pub fn complete(&mut self, cmd: &JointCommand) -> Result<(), PlantError> {
+        self.record.fill_command(cmd);
+        let at_limit = self.plant.advance(&cmd.tau[..self.n])?;
+        self.settle(at_limit);
+        Ok(())
+    }
+
+    /// Completes the row begun by [`Session::begin_step`] with the torque of `policy` (no
+    /// valid command) and integrates the step; the row waits for [`Session::flush`].
+    pub fn complete_fallback(
+        &mut self,
         policy: MissPolicy,
         reason: &str,
         rec: &mut dyn Recorder,
@@ -471,19 +502,29 @@ impl Session {
         cmd.p_d = [f64::NAN; cosim_common::msg::MAX_TASK];
         cmd.v_d = [f64::NAN; cosim_common::msg::MAX_TASK];
         cmd.vnull_d = [f64::NAN; MAX_DOF];
-        let (p, v, vnull) = self.plant.task_state();
-        self.record
-            .fill(k, self.plant.time(), state, &cmd, p, v, &vnull);
+        self.record.fill_command(&cmd);
         self.record.tau_cmd[..n].fill(f64::NAN);
         let at_limit = self.plant.advance(&self.fallback[..n])?;
         self.stats.fallback_steps += 1;
         rec.event(&Event::Fallback { step: k, policy })?;
-        self.finish_step(at_limit, rec)
+        self.settle(at_limit);
+        Ok(())
     }
 
-    fn finish_step(&mut self, at_limit: u32, rec: &mut dyn Recorder) -> Result<(), PlantError> {
+    fn settle(&mut self, at_limit: u32) {
         self.record
             .set_applied(self.plant.applied_torque(), at_limit);
+        self.unrecorded = true;
+    }
+
+    /// Hands the completed row of the last step to the recorder (log row, summary
+    /// statistics), if it has not had it yet. The lockstep loop calls it once the next state
+    /// is on its way, so that this work overlaps the controller's; every exit path calls it
+    /// too, so a failing run keeps every completed step.
+    pub fn flush(&mut self, rec: &mut dyn Recorder) -> Result<(), PlantError> {
+        if !std::mem::take(&mut self.unrecorded) {
+            return Ok(());
+        }
         let k = self.record.step;
         rec.record(&self.record, k.is_multiple_of(self.log_every))?;
         self.stats.steps = k + 1;
@@ -592,34 +633,42 @@ pub fn run(
         .then(|| Effects::new(&spec.cfg));
     let result = (|| {
         for k in 0..steps {
-            s.check_stop()?;
+            if let Err(e) = s.check_stop() {
+                s.flush(rec)?;
+                return Err(e);
+            }
             if handovers.contains(&k) {
+                s.flush(rec)?;
                 s.hand_over(link, k, Instant::now() + spec.connect_timeout, rec)?;
             }
             let state = s.plant.observe(&s.hello);
-            link.send_state(&state)
-                .map_err(|e| PlantError::from_link(k, e))?;
+            let sent = link.send_state(&state);
+            // While the controller computes the answer to state k: the row of step k − 1
+            // (log, summary statistics) and the task quantities of step k. Same values, same
+            // order of records as doing them after the command arrives.
+            s.flush(rec)?;
+            sent.map_err(|e| PlantError::from_link(k, e))?;
+            s.begin_step(&state);
             match s.receive(link, k, Instant::now() + spec.step_timeout, rec)? {
                 Received::Command(cmd) => match effects.as_mut() {
-                    None => s.apply(&state, &cmd, rec)?,
+                    None => s.complete(&cmd)?,
                     Some(fx) => match fx.pass(k, cmd, rec)? {
-                        Some(due) => s.apply(&state, &due, rec)?,
-                        None => s.apply_fallback(
-                            &state,
+                        Some(due) => s.complete(&due)?,
+                        None => s.complete_fallback(
                             on_miss,
                             "no command due ([effects]: delay or loss)",
                             rec,
                         )?,
                     },
                 },
-                Received::Rejected(detail) => s.apply_fallback(&state, on_miss, &detail, rec)?,
+                Received::Rejected(detail) => s.complete_fallback(on_miss, &detail, rec)?,
                 Received::Aborted(step, reason) => {
                     return Err(PlantError::ControllerAborted { step, reason })
                 }
                 Received::Link(e) => return Err(PlantError::from_link(k, e)),
             }
         }
-        Ok::<(), PlantError>(())
+        s.flush(rec)
     })();
     let failure = result.as_ref().err().map(|e| format!("plant: {e}"));
     s.close(link, failure.as_deref(), true);

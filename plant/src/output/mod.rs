@@ -114,6 +114,7 @@ impl StepRecord {
     }
 
     /// Fills the state and command part of step `k`.
+    #[allow(clippy::too_many_arguments)]
     pub fn fill(
         &mut self,
         k: u64,
@@ -124,17 +125,37 @@ impl StepRecord {
         v: [f64; MAX_TASK],
         vnull: &[f64; MAX_DOF],
     ) {
+        self.fill_state(k, t, state, p, v, vnull);
+        self.fill_command(cmd);
+    }
+
+    /// Fills the part of step `k` that the plant knows before the command arrives: the state
+    /// and the task quantities computed from it.
+    pub fn fill_state(
+        &mut self,
+        k: u64,
+        t: f64,
+        state: &PlantState,
+        p: [f64; MAX_TASK],
+        v: [f64; MAX_TASK],
+        vnull: &[f64; MAX_DOF],
+    ) {
         self.step = k;
         self.t = t;
         self.q = state.q;
         self.qd = state.qd;
-        self.tau_raw = cmd.tau_raw;
-        self.tau_cmd = cmd.tau;
         self.p = p;
         self.v = v;
+        self.vnull = *vnull;
+    }
+
+    /// Fills the part of the step that the command brings: the torques, the desired task
+    /// quantities and the controller's flags.
+    pub fn fill_command(&mut self, cmd: &JointCommand) {
+        self.tau_raw = cmd.tau_raw;
+        self.tau_cmd = cmd.tau;
         self.p_d = cmd.p_d;
         self.v_d = cmd.v_d;
-        self.vnull = *vnull;
         self.vnull_d = cmd.vnull_d;
         self.task_not_held = cmd.flags & cosim_common::msg::FLAG_TASK_NOT_HELD != 0;
         self.task_residual = cmd.task_residual;

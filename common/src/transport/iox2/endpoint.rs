@@ -281,11 +281,10 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
     /// ([`super::STOP`]) ends the wait within one slice.
     pub(super) fn block_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
         loop {
-            // Forget wake-ups of messages already taken while spinning, then look once more:
-            // anything published after this look notifies the wait below.
-            self.listener
-                .try_wait(|_| {})
-                .map_err(|e| self.listener_err("try_wait", e))?;
+            // No draining of wake-ups before the look: a wake-up left by a message already
+            // taken (while spinning, or in the round before) only ends the wait below at once,
+            // and the loop comes round to block again. Draining first would cost two more
+            // system calls on every receive of `Block`, where no such wake-up is left.
             if let Some(m) = self.try_recv()? {
                 return Ok(Some(m));
             }
