@@ -83,3 +83,74 @@ fn plant_clamps_to_the_actuator_limit_and_reports_it() {
         assert_eq!(r.tau[0], 200.0f64.copysign(r.tau_cmd[0]));
     }
 }
+
+/// A controller behind an in-process link that vanishes once it has been sent state `at`.
+struct VanishesAt {
+    inner: InProcessLink,
+    at: u64,
+    last_sent: Option<u64>,
+}
+
+impl cosim_common::transport::PlantLink for VanishesAt {
+    fn connect(
+        &mut self,
+        hello: &PlantState,
+        deadline: std::time::Instant,
+    ) -> Result<cosim_common::msg::JointCommand, cosim_common::transport::TransportError> {
+        self.inner.connect(hello, deadline)
+    }
+
+    fn send_state(
+        &mut self,
+        state: &PlantState,
+    ) -> Result<(), cosim_common::transport::TransportError> {
+        self.last_sent = Some(state.header.step);
+        self.inner.send_state(state)
+    }
+
+    fn recv_command(
+        &mut self,
+        deadline: std::time::Instant,
+    ) -> Result<cosim_common::msg::JointCommand, cosim_common::transport::TransportError> {
+        if self.last_sent == Some(self.at) {
+            return Err(cosim_common::transport::TransportError::PeerGone {
+                run: "test".into(),
+                peer: cosim_common::transport::Role::Controller,
+                detail: "vanished in the test".into(),
+            });
+        }
+        self.inner.recv_command(deadline)
+    }
+}
+
+#[test]
+fn a_run_whose_controller_vanishes_keeps_every_step_completed_before() {
+    // The plant records step k − 1 only after it has sent state k: a controller lost while
+    // computing the answer to state k must still leave steps 0..k recorded, equal to a
+    // full run's.
+    let c = cfg(0.3);
+    let full = lockstep(&c, ControllerKind::Reconstruct);
+    for at in [0u64, 1, 137] {
+        let model = c.model().unwrap();
+        let runtime = ControllerRuntime::new(&c, &model, ControllerKind::Reconstruct).unwrap();
+        let mut link = VanishesAt {
+            inner: InProcessLink::new(runtime, "test"),
+            at,
+            last_sent: None,
+        };
+        let mut records: Vec<StepRecord> = Vec::new();
+        let err = run(&PlantSpec::new("test", c.clone()), &mut link, &mut records).unwrap_err();
+        assert!(err.to_string().contains("vanished in the test"), "{err}");
+        assert_eq!(
+            records.len() as u64,
+            at,
+            "rows recorded when lost at step {at}"
+        );
+        for (a, b) in records.iter().zip(&full) {
+            assert_eq!(a.step, b.step);
+            assert_eq!(a.q, b.q);
+            assert_eq!(a.tau, b.tau);
+            assert_eq!(a.p, b.p);
+        }
+    }
+}
