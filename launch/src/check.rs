@@ -159,7 +159,8 @@ pub fn check_determinism(opts: &DeterminismOptions) -> anyhow::Result<Determinis
             no_torque_limits: opts.no_torque_limits,
             transport,
             mode: Mode::Lockstep,
-            wait: Default::default(),
+            wait: None,
+            cpus: Default::default(),
             force: opts.force,
         };
         crate::supervisor::run(&spec).with_context(|| format!("run {name}"))?;

@@ -9,6 +9,7 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
 use cosim_bench::{BenchOptions, ChildCommand, Pinning, Section};
+use cosim_common::placement::CpuRequest;
 use cosim_common::transport::validate_run_id;
 use cosim_common::wait::WaitStrategy;
 
@@ -252,9 +253,15 @@ pub struct RunArgs {
     /// Lockstep (deterministic) or real time against the wall clock (two processes only).
     #[arg(long, value_name = "MODE", default_value_t)]
     pub mode: Mode,
-    /// How both processes wait for each other: spin, hybrid (spin, then block) or block.
-    #[arg(long, value_name = "STRATEGY", default_value_t)]
-    pub wait: WaitStrategy,
+    /// How both processes wait for each other: spin, hybrid (spin, then block) or block
+    /// [default: chosen with the CPUs, see --cpus].
+    #[arg(long, value_name = "STRATEGY")]
+    pub wait: Option<WaitStrategy>,
+    /// CPUs of the two processes: auto (two free CPUs: one each, waiting hybrid; one: both on
+    /// it, blocking; CPUs held by other runs are avoided), none (not pinned), A (both on CPU
+    /// A) or A,B (plant on A, controller on B). See docs/performance.md.
+    #[arg(long, value_name = "CPUS", default_value = "auto")]
+    pub cpus: CpuRequest,
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]
     pub force: bool,
@@ -299,6 +306,7 @@ impl RunArgs {
             transport: self.transport,
             mode: self.mode,
             wait: self.wait,
+            cpus: self.cpus.clone(),
             force: self.force,
         })
     }
@@ -484,7 +492,8 @@ mod tests {
         assert_eq!(s.label, "clip (configs/paper.toml)");
         assert_eq!(s.transport, RunTransport::InProcess);
         assert_eq!(s.mode, Mode::Realtime);
-        assert_eq!(s.wait, WaitStrategy::default());
+        assert_eq!(s.wait, None);
+        assert_eq!(s.cpus, CpuRequest::Auto);
     }
 
     #[test]

@@ -189,7 +189,8 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
             no_torque_limits: sc.no_torque_limits,
             transport: args.transport,
             mode: Mode::Lockstep,
-            wait: Default::default(),
+            wait: None,
+            cpus: Default::default(),
             force: args.force,
         };
         let summary = supervisor::run(&spec).with_context(|| format!("scenario {}", sc.name))?;

@@ -272,7 +272,8 @@ fn closed_loop(
         no_torque_limits: opts.no_torque_limits,
         transport: RunTransport::Processes(TransportKind::Iceoryx2),
         mode: Mode::Lockstep,
-        wait: Default::default(),
+        wait: None,
+        cpus: Default::default(),
         force: opts.force,
     };
     crate::supervisor::run(&spec).context("the closed-loop run")?;

@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use cosim_common::formats::config::RunConfig;
+use cosim_common::placement::{pin_process, place, CpuClaims, CpuRequest, Placement};
 use cosim_common::transport::TransportKind;
 use cosim_common::wait::WaitStrategy;
 use cosim_controller::inprocess::InProcessLink;
@@ -107,8 +108,11 @@ pub struct RunSpec {
     pub transport: RunTransport,
     /// Lockstep or real time.
     pub mode: Mode,
-    /// How the two processes wait for each other.
-    pub wait: WaitStrategy,
+    /// How the two processes wait for each other; `None`: chosen with the CPUs
+    /// ([`cosim_common::placement`]).
+    pub wait: Option<WaitStrategy>,
+    /// Which CPUs the two processes go to.
+    pub cpus: CpuRequest,
     /// Replace the outputs of an earlier run in `out`.
     pub force: bool,
 }
@@ -219,6 +223,38 @@ pub fn controller_process(
     Ok((program, args))
 }
 
+/// Where the two processes of `spec` go and how they wait ([`cosim_common::placement`]).
+/// In real time the launcher pins nothing unless `--cpus` names CPUs: the period, not the
+/// peer, sets the pace there, and `[realtime] cpu` pins the plant.
+fn placement(spec: &RunSpec) -> anyhow::Result<(Placement, CpuClaims)> {
+    if spec.mode == Mode::Realtime && spec.cpus == CpuRequest::Auto {
+        let wait = spec.wait.unwrap_or_default();
+        return Ok((
+            Placement {
+                wait,
+                plant_cpu: None,
+                controller_cpu: None,
+                chosen_by: "launcher".into(),
+                reason: format!(
+                    "real time: not pinned by the launcher ([realtime] cpu pins the plant), \
+                     waiting {wait}"
+                ),
+            },
+            CpuClaims::default(),
+        ));
+    }
+    place(spec.wait, &spec.cpus).map_err(anyhow::Error::msg)
+}
+
+/// Pins `child` to `cpu`; a failure is a warning (the run goes on unpinned).
+fn pin(child: &Child, cpu: Option<usize>, who: &str) {
+    if let Some(cpu) = cpu {
+        if let Err(e) = pin_process(child.id(), cpu) {
+            eprintln!("cosim: warning: the {who} runs unpinned: {e}");
+        }
+    }
+}
+
 /// The controllers `[[handover]]` names, in order.
 pub fn handover_controllers(cfg: &RunConfig) -> anyhow::Result<Vec<ControllerChoice>> {
     cfg.handover
@@ -280,6 +316,8 @@ fn run_processes(
     cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;
     let exe = std::env::current_exe().context("cannot locate the cosim executable")?;
     let config = spec.config.display().to_string();
+    // The claims are held until both processes have exited.
+    let (placement, _claims) = placement(spec)?;
     let mut plant_args = vec![
         "plant".to_string(),
         "--run".into(),
@@ -301,8 +339,12 @@ fn run_processes(
         plant_args.push("--force".into());
     }
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
-    plant_args.extend(["--wait".into(), spec.wait.as_str().into()]);
+    plant_args.extend(["--wait".into(), placement.wait.as_str().into()]);
     plant_args.extend(["--transport".into(), transport.as_str().into()]);
+    plant_args.extend([
+        "--placement".into(),
+        serde_json::to_string(&placement).context("the placement as JSON")?,
+    ]);
     let controller_command = |choice: &ControllerChoice| {
         controller_process(
             choice,
@@ -310,7 +352,7 @@ fn run_processes(
             &spec.run_id,
             &spec.config,
             spec.no_torque_limits,
-            spec.wait,
+            placement.wait,
             transport,
         )
     };
@@ -322,8 +364,12 @@ fn run_processes(
         .map(&controller_command)
         .collect::<anyhow::Result<_>>()?;
     let mut plant = child(&exe, &plant_args, &exe)?;
+    pin(&plant, placement.plant_cpu, "plant");
     let controller = match child(&ctrl_exe, &ctrl_args, &exe) {
-        Ok(c) => c,
+        Ok(c) => {
+            pin(&c, placement.controller_cpu, "controller");
+            c
+        }
         Err(e) => {
             // No plant may be left waiting for a controller that never started.
             let _ = plant.kill();
@@ -353,6 +399,7 @@ fn run_processes(
         if status[0].is_none() && status[1].is_some_and(|s| s.success()) {
             if let Some((program, args)) = next.pop_front() {
                 children[1].1 = child(&program, &args, &exe)?;
+                pin(&children[1].1, placement.controller_cpu, "controller");
                 status[1] = None;
             }
         }

@@ -35,6 +35,9 @@ pub struct PlantSpec {
     pub step_timeout: Duration,
     /// Stop when this process is no longer our parent (set by the launcher).
     pub parent: Option<u32>,
+    /// Where the run's processes run and how they wait, for `summary.json` (set by the
+    /// launcher).
+    pub placement: Option<cosim_common::placement::Placement>,
 }
 
 impl PlantSpec {
@@ -45,6 +48,7 @@ impl PlantSpec {
             connect_timeout: Duration::from_secs_f64(cfg.transport.connect_timeout),
             step_timeout: Duration::from_secs_f64(cfg.transport.step_timeout),
             parent: None,
+            placement: None,
             cfg,
         }
     }

@@ -55,6 +55,7 @@ fn plant_args(id: &str, cfg: &Path, out: &Path) -> PlantArgs {
         transport: Default::default(),
         force: false,
         exit_with_parent: None,
+        placement: None,
     }
 }
 

@@ -55,6 +55,10 @@ pub struct PlantArgs {
     /// that no plant outlives it).
     #[arg(long, value_name = "PID", hide = true)]
     pub exit_with_parent: Option<u32>,
+    /// Where the launcher placed the run's processes, as JSON, for `summary.json` (set by
+    /// the launcher).
+    #[arg(long, value_name = "JSON", hide = true)]
+    pub placement: Option<String>,
 }
 
 impl PlantArgs {
@@ -118,6 +122,7 @@ fn with_outputs(
         serde_json::to_value(spec.cfg.controller.table())
             .context("the [controller] table as JSON")?,
     );
+    outputs.set_placement(spec.placement.clone());
     let start = Instant::now();
     let result = body(spec, &mut outputs);
     let wall = start.elapsed().as_secs_f64();
@@ -238,6 +243,12 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
     let label = args.label.clone().unwrap_or_else(|| args.run.clone());
     let mut spec = PlantSpec::new(&args.run, cfg);
     spec.parent = args.exit_with_parent;
+    spec.placement = args
+        .placement
+        .as_deref()
+        .map(serde_json::from_str)
+        .transpose()
+        .context("--placement: not a placement (JSON)")?;
     let run_id = args.run.clone();
     // The outputs first: a run whose outputs cannot be written never opens its link.
     let claim = claim_out(&args.out_dir(), args.force)

@@ -350,6 +350,11 @@ impl RunOutputs {
         self.summary.set_controller_params(params);
     }
 
+    /// Records in `summary.json` where the run's processes ran and how they waited.
+    pub fn set_placement(&mut self, placement: Option<cosim_common::placement::Placement>) {
+        self.summary.set_placement(placement);
+    }
+
     /// The directory the outputs are written to.
     pub fn dir(&self) -> &Path {
         &self.dir

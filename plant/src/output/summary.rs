@@ -7,6 +7,7 @@ use std::io::Write;
 use std::path::Path;
 
 use cosim_common::physics::model::RobotModel;
+use cosim_common::placement::Placement;
 use serde::{Deserialize, Serialize};
 
 use super::timing::{QuantileStats, TimingHistograms};
@@ -77,6 +78,11 @@ pub struct Summary {
     /// Commands `[effects]` lost or made late (both 0 without it).
     #[serde(default)]
     pub effects: EffectsCounts,
+    /// Where the two processes ran and how they waited for each other, as the launcher
+    /// chose or was told (`cosim run --wait`, `--cpus`); `null` for an in-process run and
+    /// for a plant started by hand.
+    #[serde(default)]
+    pub placement: Option<Placement>,
     /// `"ok"` or `"failed"`.
     pub status: String,
     /// The error of a failed run.
@@ -261,6 +267,7 @@ pub struct SummaryRecorder {
     controller_params: serde_json::Value,
     controllers: Vec<ControllerSpan>,
     effects: EffectsCounts,
+    placement: Option<Placement>,
     model: RobotModel,
     dt: f64,
     steps: u64,
@@ -293,6 +300,7 @@ impl SummaryRecorder {
             controller_params: serde_json::Value::Null,
             controllers: Vec::new(),
             effects: EffectsCounts::default(),
+            placement: None,
             model: model.clone(),
             dt,
             steps: 0,
@@ -319,6 +327,11 @@ impl SummaryRecorder {
     /// Records the `[controller]` table the run's controller was given.
     pub fn set_controller_params(&mut self, params: serde_json::Value) {
         self.controller_params = params;
+    }
+
+    /// Records where the run's processes ran and how they waited.
+    pub fn set_placement(&mut self, placement: Option<Placement>) {
+        self.placement = placement;
     }
 
     /// The summary so far, with `error` for a failed run, the run's wall-clock time and the
@@ -352,6 +365,7 @@ impl SummaryRecorder {
             controller_params: self.controller_params.clone(),
             controllers: self.controllers.clone(),
             effects: self.effects,
+            placement: self.placement.clone(),
             status: if error.is_none() { "ok" } else { "failed" }.into(),
             error,
             steps: self.steps,

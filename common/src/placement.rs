@@ -1,0 +1,464 @@
+//! Where the two processes of a run execute and how they wait for each other, chosen from the
+//! CPUs this process may use and the CPUs other runs already hold.
+//!
+//! Measured on a 2-core machine (docs/performance.md): a lockstep pair on two CPUs of its own
+//! that polls before it blocks ([`WaitStrategy::Hybrid`]) steps at about half the in-process
+//! rate; the same pair blocking on two CPUs pays a cross-core wake-up per message (about 13 k
+//! steps/s), and blocking with both processes on one CPU costs one CPU's time in all and steps
+//! at about 90 k steps/s. Spinning on a CPU that another process needs starves that process.
+//! Hence the rule of [`decide`]:
+//!
+//! | CPUs free for this run | waiting | where |
+//! |---|---|---|
+//! | two or more | hybrid | plant on one, controller on another |
+//! | one | block | both on it |
+//! | none (other runs hold them all) | block | both on one CPU shared with another run |
+//!
+//! A CPU is *held* by a run while a launcher keeps an exclusive lock on its claim file
+//! ([`claim_dir`]`/cpuN.lock`, see [`CpuClaims`]); the kernel drops the lock when the
+//! launcher exits, however it exits, so a crashed run never keeps a CPU. Runs of different
+//! launchers on one machine thereby spread over the CPUs instead of spinning against each
+//! other.
+//!
+//! A waiting strategy or CPUs given on the command line override the choice ([`place`]).
+//! The outcome is a [`Placement`], which the plant writes into `summary.json`.
+
+use std::fs::{File, OpenOptions, TryLockError};
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::wait::WaitStrategy;
+
+/// Environment variable naming the directory of the claim files (default: `cosim-cpus` in
+/// the system's temporary directory).
+pub const CLAIM_DIR_ENV: &str = "COSIM_CPU_CLAIMS";
+
+/// Which CPUs a run's processes go to, as asked on the command line (`--cpus`).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum CpuRequest {
+    /// The launcher chooses ([`decide`]).
+    #[default]
+    Auto,
+    /// No pinning: the scheduler places the processes.
+    Unpinned,
+    /// The plant on the first CPU, the controller on the second (on the first when only one
+    /// is given).
+    Cpus(Vec<usize>),
+}
+
+impl std::str::FromStr for CpuRequest {
+    type Err = String;
+
+    /// Parses `auto`, `none`, `A` or `A,B` (CPU numbers).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let s = s.trim();
+        match s {
+            "auto" => return Ok(Self::Auto),
+            "none" => return Ok(Self::Unpinned),
+            _ => {}
+        }
+        let cpus = s
+            .split(',')
+            .map(|c| {
+                c.trim().parse::<usize>().map_err(|_| {
+                    format!("{c:?} is not a CPU number; use auto, none, A or A,B (e.g. 0,1)")
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        if cpus.len() > 2 {
+            return Err(format!(
+                "{s:?} names {} CPUs; a run has two processes: give A (both on CPU A) or A,B",
+                cpus.len()
+            ));
+        }
+        Ok(Self::Cpus(cpus))
+    }
+}
+
+impl std::fmt::Display for CpuRequest {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Auto => f.write_str("auto"),
+            Self::Unpinned => f.write_str("none"),
+            Self::Cpus(c) => {
+                let s: Vec<String> = c.iter().map(usize::to_string).collect();
+                f.write_str(&s.join(","))
+            }
+        }
+    }
+}
+
+/// Where a run's two processes execute and how they wait, as `summary.json` records it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Placement {
+    /// How both processes wait for each other.
+    pub wait: WaitStrategy,
+    /// The CPU the plant process is pinned to; `None`: not pinned.
+    pub plant_cpu: Option<usize>,
+    /// The CPU the controller process is pinned to; `None`: not pinned.
+    pub controller_cpu: Option<usize>,
+    /// `"launcher"` when the launcher chose the CPUs, `"command line"` when they were given.
+    pub chosen_by: String,
+    /// Why, in words: the CPUs that were free and the rule that applied.
+    pub reason: String,
+}
+
+/// Claims on CPUs, held until dropped (or until the process exits).
+#[derive(Debug, Default)]
+pub struct CpuClaims {
+    held: Vec<(usize, File)>,
+}
+
+impl CpuClaims {
+    /// The CPUs claimed.
+    pub fn cpus(&self) -> Vec<usize> {
+        self.held.iter().map(|(c, _)| *c).collect()
+    }
+}
+
+/// The directory of the claim files: `$COSIM_CPU_CLAIMS`, or `cosim-cpus` in the system's
+/// temporary directory.
+pub fn claim_dir() -> PathBuf {
+    std::env::var_os(CLAIM_DIR_ENV)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| std::env::temp_dir().join("cosim-cpus"))
+}
+
+/// Tries to claim `cpu` for this process in [`claim_dir`]: `Ok(Some(file))` holds it,
+/// `Ok(None)` means another run holds it, an error that the claim files cannot be used here.
+pub fn try_claim(cpu: usize) -> std::io::Result<Option<File>> {
+    try_claim_in(&claim_dir(), cpu)
+}
+
+/// [`try_claim`] with the claim files in `dir`.
+pub fn try_claim_in(dir: &std::path::Path, cpu: usize) -> std::io::Result<Option<File>> {
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    if !dir.is_dir() {
+        std::fs::create_dir_all(dir)?;
+        // Every user's runs claim CPUs in the same directory.
+        let _ = std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o1777));
+    }
+    let file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .mode(0o666)
+        .open(dir.join(format!("cpu{cpu}.lock")))?;
+    // Whoever created it, every user's runs open it (the umask narrows the mode above).
+    let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
+    match file.try_lock() {
+        Ok(()) => Ok(Some(file)),
+        Err(TryLockError::WouldBlock) => Ok(None),
+        Err(TryLockError::Error(e)) => Err(e),
+    }
+}
+
+/// The CPUs this process may run on (its affinity mask), in increasing order; all online CPUs
+/// where the mask cannot be read.
+pub fn allowed_cpus() -> Vec<usize> {
+    match nix::sched::sched_getaffinity(nix::unistd::Pid::from_raw(0)) {
+        Ok(set) => (0..nix::sched::CpuSet::count())
+            .filter(|&c| set.is_set(c).unwrap_or(false))
+            .collect(),
+        Err(_) => (0..std::thread::available_parallelism().map_or(1, usize::from)).collect(),
+    }
+}
+
+/// Pins process `pid` (all threads it creates from now on) to `cpu`.
+pub fn pin_process(pid: u32, cpu: usize) -> Result<(), String> {
+    let mut set = nix::sched::CpuSet::new();
+    set.set(cpu).map_err(|e| format!("CPU {cpu}: {e}"))?;
+    let pid = i32::try_from(pid).map_err(|_| format!("process id {pid} out of range"))?;
+    nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(pid), &set)
+        .map_err(|e| format!("cannot pin process {pid} to CPU {cpu}: {e}"))
+}
+
+/// `0-3`, `0,2`: a list of CPUs as `taskset` and the kernel write them.
+fn cpu_list(cpus: &[usize]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < cpus.len() {
+        let mut j = i;
+        while j + 1 < cpus.len() && cpus[j + 1] == cpus[j] + 1 {
+            j += 1;
+        }
+        parts.push(if j > i + 1 {
+            format!("{}-{}", cpus[i], cpus[j])
+        } else if j == i + 1 {
+            format!("{},{}", cpus[i], cpus[j])
+        } else {
+            cpus[i].to_string()
+        });
+        i = j + 1;
+    }
+    parts.join(",")
+}
+
+/// The launcher's rule (see the module documentation): with `wait` given, the placement that
+/// suits it; otherwise hybrid on two CPUs when `free` holds two, else block on one CPU — a
+/// free one, or when none is free the allowed CPU number `spread` (modulo their count) picks,
+/// so that runs started together spread over the CPUs.
+pub fn decide(
+    wait: Option<WaitStrategy>,
+    allowed: &[usize],
+    free: &[usize],
+    spread: usize,
+) -> Placement {
+    let launcher = |wait, plant_cpu, controller_cpu, reason: String| Placement {
+        wait,
+        plant_cpu,
+        controller_cpu,
+        chosen_by: "launcher".into(),
+        reason,
+    };
+    let given = if wait.is_some() {
+        " (--wait given)"
+    } else {
+        ""
+    };
+    let of = cpu_list(allowed);
+    match (wait, free) {
+        (None | Some(WaitStrategy::Spin | WaitStrategy::Hybrid), [a, b, ..]) => {
+            let w = wait.unwrap_or(WaitStrategy::Hybrid);
+            launcher(
+                w,
+                Some(*a),
+                Some(*b),
+                format!(
+                    "CPUs {a} and {b} of {of} were free: the plant on {a}, the controller on \
+                     {b}, waiting {w}{given}"
+                ),
+            )
+        }
+        (None | Some(WaitStrategy::Block), [a, ..]) => launcher(
+            WaitStrategy::Block,
+            Some(*a),
+            Some(*a),
+            format!(
+                "CPU {a} of {of} was free{}: both processes on it, blocking{given}",
+                if wait.is_none() {
+                    " and no second one"
+                } else {
+                    ""
+                }
+            ),
+        ),
+        (Some(w @ (WaitStrategy::Spin | WaitStrategy::Hybrid)), _) => launcher(
+            w,
+            None,
+            None,
+            format!(
+                "fewer than two CPUs of {of} were free for two processes that poll: not \
+                 pinned, waiting {w}{given}"
+            ),
+        ),
+        (None | Some(WaitStrategy::Block), []) => {
+            let c = allowed.get(spread % allowed.len().max(1)).copied();
+            launcher(
+                WaitStrategy::Block,
+                c,
+                c,
+                format!(
+                    "no CPU of {of} was free (other runs hold them): both processes share CPU \
+                     {}, blocking{given}",
+                    c.map_or("?".into(), |c| c.to_string())
+                ),
+            )
+        }
+    }
+}
+
+/// The placement of one run: `cpus` as asked (checked against the CPUs this process may use)
+/// and `wait` when given; otherwise [`decide`] over the CPUs that could be claimed. Returns
+/// the claims, to be held for the run's duration. Claims that cannot be made (a claim
+/// directory of another user, say) leave every allowed CPU counted free, and the reason says
+/// so.
+pub fn place(
+    wait: Option<WaitStrategy>,
+    cpus: &CpuRequest,
+) -> Result<(Placement, CpuClaims), String> {
+    let allowed = allowed_cpus();
+    let mut claims = CpuClaims::default();
+    match cpus {
+        CpuRequest::Unpinned => Ok((
+            Placement {
+                wait: wait.unwrap_or(WaitStrategy::Hybrid),
+                plant_cpu: None,
+                controller_cpu: None,
+                chosen_by: "command line".into(),
+                reason: "not pinned (--cpus none)".into(),
+            },
+            claims,
+        )),
+        CpuRequest::Cpus(list) => {
+            let (Some(&p), c) = (list.first(), list.get(1).copied()) else {
+                return Err("--cpus names no CPU".into());
+            };
+            let c = c.unwrap_or(p);
+            for cpu in [p, c] {
+                if !allowed.contains(&cpu) {
+                    return Err(format!(
+                        "--cpus: CPU {cpu} is not one this process may use ({})",
+                        cpu_list(&allowed)
+                    ));
+                }
+            }
+            // Held where possible, so that runs placed by the launcher keep off them.
+            for cpu in if p == c { vec![p] } else { vec![p, c] } {
+                if let Ok(Some(f)) = try_claim(cpu) {
+                    claims.held.push((cpu, f));
+                }
+            }
+            let w = wait.unwrap_or(if p == c {
+                WaitStrategy::Block
+            } else {
+                WaitStrategy::Hybrid
+            });
+            Ok((
+                Placement {
+                    wait: w,
+                    plant_cpu: Some(p),
+                    controller_cpu: Some(c),
+                    chosen_by: "command line".into(),
+                    reason: format!("--cpus {}: the plant on {p}, the controller on {c}", cpus),
+                },
+                claims,
+            ))
+        }
+        CpuRequest::Auto => {
+            let want = if wait == Some(WaitStrategy::Block) {
+                1
+            } else {
+                2
+            };
+            let spread = std::process::id() as usize;
+            let n = allowed.len().max(1);
+            let mut unavailable = None;
+            // Start at a CPU that depends on the process id, so that runs started at once
+            // try different CPUs first.
+            for i in 0..allowed.len() {
+                if claims.held.len() == want {
+                    break;
+                }
+                let cpu = allowed[(spread + i) % n];
+                match try_claim(cpu) {
+                    Ok(Some(f)) => claims.held.push((cpu, f)),
+                    Ok(None) => {}
+                    Err(e) => {
+                        unavailable = Some(e);
+                        break;
+                    }
+                }
+            }
+            let mut p = match &unavailable {
+                None => {
+                    let free = claims.cpus();
+                    decide(wait, &allowed, &free, spread)
+                }
+                Some(_) => {
+                    claims.held.clear();
+                    decide(wait, &allowed, &allowed, spread)
+                }
+            };
+            if let Some(e) = unavailable {
+                p.reason.push_str(&format!(
+                    " (claims on CPUs unavailable in {}: {e}; other runs are not seen)",
+                    claim_dir().display()
+                ));
+            }
+            if wait != Some(WaitStrategy::Block) && p.wait == WaitStrategy::Block {
+                // One CPU for the run: keep one claim, let the other go.
+                claims.held.truncate(1);
+            }
+            if p.plant_cpu.is_none() {
+                claims.held.clear();
+            }
+            Ok((p, claims))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_free_cpus_give_each_process_its_own_and_hybrid_waiting() {
+        let p = decide(None, &[0, 1, 2, 3], &[2, 3], 7);
+        assert_eq!(p.wait, WaitStrategy::Hybrid);
+        assert_eq!((p.plant_cpu, p.controller_cpu), (Some(2), Some(3)));
+        assert_eq!(p.chosen_by, "launcher");
+        assert!(p.reason.contains("CPUs 2 and 3 of 0-3"), "{}", p.reason);
+    }
+
+    #[test]
+    fn one_free_cpu_puts_both_processes_on_it_blocking() {
+        let p = decide(None, &[0, 1], &[1], 0);
+        assert_eq!(p.wait, WaitStrategy::Block);
+        assert_eq!((p.plant_cpu, p.controller_cpu), (Some(1), Some(1)));
+    }
+
+    #[test]
+    fn no_free_cpu_shares_one_picked_by_the_spread_and_blocks() {
+        for spread in 0..6 {
+            let p = decide(None, &[4, 5, 6], &[], spread);
+            assert_eq!(p.wait, WaitStrategy::Block);
+            let c = [4, 5, 6][spread % 3];
+            assert_eq!((p.plant_cpu, p.controller_cpu), (Some(c), Some(c)));
+            assert!(p.reason.contains("other runs hold them"), "{}", p.reason);
+        }
+    }
+
+    #[test]
+    fn a_given_wait_is_kept_and_placed_to_suit_it() {
+        let p = decide(Some(WaitStrategy::Block), &[0, 1], &[0, 1], 0);
+        assert_eq!(p.wait, WaitStrategy::Block);
+        assert_eq!((p.plant_cpu, p.controller_cpu), (Some(0), Some(0)));
+        let p = decide(Some(WaitStrategy::Spin), &[0, 1], &[0, 1], 0);
+        assert_eq!(p.wait, WaitStrategy::Spin);
+        assert_eq!((p.plant_cpu, p.controller_cpu), (Some(0), Some(1)));
+        // Polling processes are never put together on one CPU.
+        let p = decide(Some(WaitStrategy::Hybrid), &[0, 1], &[1], 0);
+        assert_eq!(p.wait, WaitStrategy::Hybrid);
+        assert_eq!((p.plant_cpu, p.controller_cpu), (None, None));
+        assert!(p.reason.contains("--wait given"), "{}", p.reason);
+    }
+
+    #[test]
+    fn cpu_lists_are_written_as_ranges() {
+        assert_eq!(cpu_list(&[0, 1, 2, 3]), "0-3");
+        assert_eq!(cpu_list(&[0, 1]), "0,1");
+        assert_eq!(cpu_list(&[0, 2, 3, 4, 7]), "0,2-4,7");
+        assert_eq!(cpu_list(&[5]), "5");
+    }
+
+    #[test]
+    fn cpu_requests_parse_and_bad_ones_are_refused_by_name() {
+        assert_eq!("auto".parse(), Ok(CpuRequest::Auto));
+        assert_eq!("none".parse(), Ok(CpuRequest::Unpinned));
+        assert_eq!("3".parse(), Ok(CpuRequest::Cpus(vec![3])));
+        assert_eq!(" 0, 1 ".parse(), Ok(CpuRequest::Cpus(vec![0, 1])));
+        let e = "0,x".parse::<CpuRequest>().unwrap_err();
+        assert!(e.contains("\"x\" is not a CPU number"), "{e}");
+        let e = "0,1,2".parse::<CpuRequest>().unwrap_err();
+        assert!(e.contains("names 3 CPUs"), "{e}");
+        for r in ["auto", "none", "3", "0,1"] {
+            assert_eq!(r.parse::<CpuRequest>().unwrap().to_string(), r);
+        }
+    }
+
+    #[test]
+    fn a_claimed_cpu_is_refused_to_a_second_claim_until_released() {
+        let dir = std::env::temp_dir().join(format!("cosim-claims-test-{}", std::process::id()));
+        let cpu = allowed_cpus()[0];
+        let first = try_claim_in(&dir, cpu).unwrap();
+        assert!(first.is_some());
+        // A second open of the file is a second claimant, even in this process.
+        assert!(try_claim_in(&dir, cpu).unwrap().is_none());
+        drop(first);
+        assert!(try_claim_in(&dir, cpu).unwrap().is_some());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
