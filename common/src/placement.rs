@@ -16,9 +16,16 @@
 //!
 //! A CPU is *held* by a run while a launcher keeps an exclusive lock on its claim file
 //! ([`claim_dir`]`/cpuN.lock`, see [`CpuClaims`]); the kernel drops the lock when the
-//! launcher exits, however it exits, so a crashed run never keeps a CPU. Runs of different
-//! launchers on one machine thereby spread over the CPUs instead of spinning against each
-//! other.
+//! launcher exits, however it exits, so a crashed run never keeps a CPU. A run that shares a
+//! CPU holds one of its share files (`cpuN.shareK.lock`, the lowest free K) and goes to the
+//! CPU with the fewest sharers. Runs of different launchers on one machine thereby spread over
+//! the CPUs instead of spinning against each other or piling onto one.
+//!
+//! Sharing costs more than the CPU time it divides (the processes evict each other's caches
+//! at every wake-up): measured on 2 CPUs, 8 pairs all at once deliver about two thirds of the
+//! runs per second of the same pairs started at most one per CPU at a time (`cosim bench
+//! --only many`, docs/performance.md). A launcher that starts several pairs itself should
+//! start at most one per CPU at a time.
 //!
 //! A waiting strategy or CPUs given on the command line override the choice ([`place`]).
 //! The outcome is a [`Placement`], which the plant writes into `summary.json`.
@@ -155,6 +162,47 @@ pub fn try_claim_in(dir: &std::path::Path, cpu: usize) -> std::io::Result<Option
     }
 }
 
+/// Most runs counted sharing one CPU (share files per CPU).
+pub const MAX_SHARERS: usize = 64;
+
+/// Joins the CPU of `allowed` with the fewest sharers, by holding its lowest free share file
+/// in `dir`; ties go to the earlier CPU in `allowed` from position `start` on. `Ok(None)` when
+/// every share file of every CPU is held.
+pub fn share_least_used_in(
+    dir: &std::path::Path,
+    allowed: &[usize],
+    start: usize,
+) -> std::io::Result<Option<(usize, File)>> {
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    let mut best: Option<(usize, usize, File)> = None;
+    let n = allowed.len().max(1);
+    for i in 0..allowed.len() {
+        let cpu = allowed[(start + i) % n];
+        let upto = best.as_ref().map_or(MAX_SHARERS, |b| b.1);
+        for k in 1..upto {
+            let file = OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .mode(0o666)
+                .open(dir.join(format!("cpu{cpu}.share{k}.lock")))?;
+            let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
+            match file.try_lock() {
+                Ok(()) => {
+                    // A lower slot than the best so far: this CPU has fewer sharers (the
+                    // earlier candidate's lock is released as it drops).
+                    best = Some((cpu, k, file));
+                    break;
+                }
+                Err(TryLockError::WouldBlock) => {}
+                Err(TryLockError::Error(e)) => return Err(e),
+            }
+        }
+    }
+    Ok(best.map(|(cpu, _, f)| (cpu, f)))
+}
+
 /// The CPUs this process may run on (its affinity mask), in increasing order; all online CPUs
 /// where the mask cannot be read.
 pub fn allowed_cpus() -> Vec<usize> {
@@ -198,13 +246,12 @@ fn cpu_list(cpus: &[usize]) -> String {
 
 /// The launcher's rule (see the module documentation): with `wait` given, the placement that
 /// suits it; otherwise hybrid on two CPUs when `free` holds two, else block on one CPU — a
-/// free one, or when none is free the allowed CPU number `spread` (modulo their count) picks,
-/// so that runs started together spread over the CPUs.
+/// free one, or when none is free `shared`, the CPU to share with other runs.
 pub fn decide(
     wait: Option<WaitStrategy>,
     allowed: &[usize],
     free: &[usize],
-    spread: usize,
+    shared: usize,
 ) -> Placement {
     let launcher = |wait, plant_cpu, controller_cpu, reason: String| Placement {
         wait,
@@ -254,19 +301,15 @@ pub fn decide(
                  pinned, waiting {w}{given}"
             ),
         ),
-        (None | Some(WaitStrategy::Block), []) => {
-            let c = allowed.get(spread % allowed.len().max(1)).copied();
-            launcher(
-                WaitStrategy::Block,
-                c,
-                c,
-                format!(
-                    "no CPU of {of} was free (other runs hold them): both processes share CPU \
-                     {}, blocking{given}",
-                    c.map_or("?".into(), |c| c.to_string())
-                ),
-            )
-        }
+        (None | Some(WaitStrategy::Block), []) => launcher(
+            WaitStrategy::Block,
+            Some(shared),
+            Some(shared),
+            format!(
+                "no CPU of {of} was free (other runs hold them): both processes share CPU \
+                 {shared}, the one with the fewest other runs, blocking{given}"
+            ),
+        ),
     }
 }
 
@@ -352,14 +395,28 @@ pub fn place(
                     }
                 }
             }
+            let fallback = allowed.get(spread % n).copied().unwrap_or(0);
             let mut p = match &unavailable {
+                None if claims.held.is_empty()
+                    && wait != Some(WaitStrategy::Spin)
+                    && wait != Some(WaitStrategy::Hybrid) =>
+                {
+                    let shared = match share_least_used_in(&claim_dir(), &allowed, spread) {
+                        Ok(Some((cpu, f))) => {
+                            claims.held.push((cpu, f));
+                            cpu
+                        }
+                        _ => fallback,
+                    };
+                    decide(wait, &allowed, &[], shared)
+                }
                 None => {
                     let free = claims.cpus();
-                    decide(wait, &allowed, &free, spread)
+                    decide(wait, &allowed, &free, fallback)
                 }
                 Some(_) => {
                     claims.held.clear();
-                    decide(wait, &allowed, &allowed, spread)
+                    decide(wait, &allowed, &allowed, fallback)
                 }
             };
             if let Some(e) = unavailable {
@@ -368,8 +425,8 @@ pub fn place(
                     claim_dir().display()
                 ));
             }
-            if wait != Some(WaitStrategy::Block) && p.wait == WaitStrategy::Block {
-                // One CPU for the run: keep one claim, let the other go.
+            if p.plant_cpu == p.controller_cpu {
+                // One CPU for the run: keep one claim (or share), let any other go.
                 claims.held.truncate(1);
             }
             if p.plant_cpu.is_none() {
@@ -401,14 +458,34 @@ mod tests {
     }
 
     #[test]
-    fn no_free_cpu_shares_one_picked_by_the_spread_and_blocks() {
-        for spread in 0..6 {
-            let p = decide(None, &[4, 5, 6], &[], spread);
-            assert_eq!(p.wait, WaitStrategy::Block);
-            let c = [4, 5, 6][spread % 3];
-            assert_eq!((p.plant_cpu, p.controller_cpu), (Some(c), Some(c)));
-            assert!(p.reason.contains("other runs hold them"), "{}", p.reason);
+    fn no_free_cpu_shares_the_given_one_and_blocks() {
+        let p = decide(None, &[4, 5, 6], &[], 5);
+        assert_eq!(p.wait, WaitStrategy::Block);
+        assert_eq!((p.plant_cpu, p.controller_cpu), (Some(5), Some(5)));
+        assert!(p.reason.contains("other runs hold them"), "{}", p.reason);
+    }
+
+    #[test]
+    fn sharers_go_to_the_cpu_with_the_fewest_and_leave_when_dropped() {
+        let dir = std::env::temp_dir().join(format!("cosim-share-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let allowed = [0, 1, 2];
+        let mut held = Vec::new();
+        // Six sharers spread two per CPU, whatever CPU each starts looking at.
+        for start in [0, 0, 1, 1, 2, 0] {
+            let (cpu, f) = share_least_used_in(&dir, &allowed, start).unwrap().unwrap();
+            held.push((cpu, f));
         }
+        let mut count = [0; 3];
+        for (cpu, _) in &held {
+            count[*cpu] += 1;
+        }
+        assert_eq!(count, [2, 2, 2], "{held:?}");
+        // Two leave CPU 1: the next sharer goes there.
+        held.retain(|(cpu, _)| *cpu != 1);
+        let (cpu, _f) = share_least_used_in(&dir, &allowed, 0).unwrap().unwrap();
+        assert_eq!(cpu, 1);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -13,6 +13,12 @@
 //!   writing `log.csv`.
 //! - `lockstep-log`: the same rows with the plant writing `log.csv` (the recorder of
 //!   `cosim run`; no summary or figure at the end).
+//! - `defaults`: the placement `cosim run` chooses with no options
+//!   ([`cosim_common::placement`]) against in-process, recording times and then writing
+//!   `log.csv`, and `--wait block` with both processes on one CPU.
+//! - `many`: 1, C, 2C and 4C lockstep pairs at once on C CPUs, each placed as `cosim run
+//!   --wait block` places it, each running ten times the configuration's steps: runs per
+//!   second against one pair's.
 //! - `breakdown`: the lockstep rows once more, each side timing how long it is busy between
 //!   its receive and its send, so the step splits into plant, controller and transport.
 //! - `pingpong`: the transport alone: a plant-like process sends a state, a controller-like
@@ -30,8 +36,8 @@
 //!   through the [`PaperRunner`] the caller passes.
 //!
 //! The lockstep and ping-pong rows are measured in child processes ([`run_child`], started as
-//! [`BenchOptions::child`] says: `cosim bench --child SPEC`), optionally under `taskset` for
-//! pinning, so that in-process and two-process figures are taken the same way. The two-process
+//! [`BenchOptions::child`] says: `cosim bench --child SPEC`), pinned right after the start
+//! where a row says so (as the launcher pins its children), so that in-process and two-process figures are taken the same way. The two-process
 //! children open the links the plant and controller processes open (the transport factory's,
 //! iceoryx2 between processes). Rows are measured in rounds ([`BenchOptions::reps`]), every round visiting
 //! every row, so that a noisy moment of a shared machine is spread over all rows; ratios are
@@ -67,7 +73,9 @@ pub use report::{render_markdown, BenchReport};
 use cases::{scaling_rows, step_rows};
 use child::ChildRole::{Controller, EchoController, EchoInprocess, EchoPlant, Inprocess, Plant};
 use report::{machine, utc_now};
-use runs::{breakdown_rows, has_taskset, paper_row, transport_rows, Env};
+use runs::{
+    breakdown_rows, default_rows, many_rows, paper_row, transport_rows, Env, MANY_STEPS_FACTOR,
+};
 
 /// The shipped paper configuration, the lockstep scenario when [`BenchOptions::config`] is
 /// not given.
@@ -90,6 +98,10 @@ pub enum Section {
     Lockstep,
     /// The lockstep runs again, with the plant writing `log.csv` as `cosim run` does.
     LockstepLog,
+    /// The launcher's default placement and one-CPU blocking against in-process.
+    Defaults,
+    /// Many pairs at once against one.
+    Many,
     /// Where the time of a lockstep step goes: plant busy, controller busy, the rest.
     Breakdown,
     /// The transport alone: state/command round trips with an answer-at-once peer.
@@ -107,7 +119,8 @@ pub enum Section {
 pub enum Pinning {
     /// Let the scheduler place the processes.
     Off,
-    /// Pin the plant side to CPU 0 and the controller side to CPU 1 (with `taskset`).
+    /// Pin the plant side to the first CPU this process may use, the controller side to the
+    /// second.
     On,
     /// Both of the above, one row each.
     Both,
@@ -115,9 +128,11 @@ pub enum Pinning {
 
 impl Section {
     /// Every section, in the order they run.
-    pub const ALL: [Section; 7] = [
+    pub const ALL: [Section; 9] = [
         Section::Lockstep,
         Section::LockstepLog,
+        Section::Defaults,
+        Section::Many,
         Section::Breakdown,
         Section::Pingpong,
         Section::Steps,
@@ -130,6 +145,8 @@ impl Section {
         match self {
             Section::Lockstep => "lockstep",
             Section::LockstepLog => "lockstep-log",
+            Section::Defaults => "defaults",
+            Section::Many => "many",
             Section::Breakdown => "breakdown",
             Section::Pingpong => "pingpong",
             Section::Steps => "steps",
@@ -207,7 +224,7 @@ pub struct BenchOptions {
     pub reps: u32,
     /// Waiting strategies of the two-process rows.
     pub wait: Vec<WaitStrategy>,
-    /// Pinning of the multi-process rows (needs `taskset` and two CPUs; otherwise off).
+    /// Pinning of the multi-process rows (needs two CPUs; otherwise off).
     pub pin: Pinning,
     /// Sections to run.
     pub only: Vec<Section>,
@@ -255,19 +272,28 @@ pub fn run(args: &BenchOptions, run_paper: PaperRunner<'_>) -> anyhow::Result<Be
         }
     };
     let cfg = RunConfig::from_file(&config)?;
-    let taskset = has_taskset();
+    let cpus = cosim_common::placement::allowed_cpus();
+    let pinning = cpus.len() >= 2;
+    let many_config = work.join("many.toml");
+    {
+        let mut long = cfg.clone();
+        long.sim.duration *= MANY_STEPS_FACTOR;
+        let text = toml::to_string(&long).context("the many-runs configuration as TOML")?;
+        std::fs::write(&many_config, text)
+            .with_context(|| format!("cannot write {}", many_config.display()))?;
+    }
     let env = Env {
         child: args.child.clone(),
         work: work.clone(),
         config: config.clone(),
-        taskset,
-        cpus: std::thread::available_parallelism().map_or(1, usize::from),
+        cpus,
+        many_config,
     };
     let budget = args.fn_time.clamp(MIN_FN_TIME, MAX_FN_TIME);
     let mut report = BenchReport {
         date,
         command: args.command.clone(),
-        machine: machine(taskset),
+        machine: machine(pinning),
         scenario: format!(
             "{} with controller {}, {} steps of {} s per run, {} runs per row",
             config.display(),
@@ -277,6 +303,8 @@ pub fn run(args: &BenchOptions, run_paper: PaperRunner<'_>) -> anyhow::Result<Be
             args.reps.max(1)
         ),
         lockstep: vec![],
+        defaults: vec![],
+        many: vec![],
         breakdown: vec![],
         pingpong: vec![],
         steps: vec![],
@@ -293,6 +321,14 @@ pub fn run(args: &BenchOptions, run_paper: PaperRunner<'_>) -> anyhow::Result<Be
         eprintln!("cosim bench: lockstep runs writing log.csv …");
         let rows = transport_rows(&env, args, IN_PROCESS, PAIR, true)?;
         report.lockstep.extend(rows);
+    }
+    if has(Section::Defaults) {
+        eprintln!("cosim bench: the launcher's defaults …");
+        report.defaults = default_rows(&env, args)?;
+    }
+    if has(Section::Many) {
+        eprintln!("cosim bench: many runs at once …");
+        report.many = many_rows(&env, args)?;
     }
     if has(Section::Breakdown) {
         eprintln!("cosim bench: breakdown of the lockstep step …");

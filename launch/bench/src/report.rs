@@ -15,8 +15,9 @@ pub struct TransportRow {
     pub transport: String,
     /// Waiting strategy (`-` in process).
     pub wait: String,
-    /// Whether the processes were pinned to CPUs.
-    pub pinned: bool,
+    /// The CPUs the processes were pinned to: `plant / controller`, or one CPU for a single
+    /// child; `-` when not pinned.
+    pub cpus: String,
     /// What the plant records per step: `times` (only the step times) or `log.csv`.
     pub recorder: String,
     /// Per-step (or per-round-trip) times.
@@ -48,6 +49,27 @@ pub struct BreakdownRow {
     pub controller_ns: f64,
     /// The step less both: moving the two messages and waking up, ns.
     pub transport_ns: f64,
+}
+
+/// Many lockstep pairs at once, each placed as `cosim run --wait block` places it.
+#[derive(Debug, Clone, Serialize)]
+pub struct ManyRow {
+    /// Pairs run.
+    pub pairs: usize,
+    /// Most pairs running at one time (the next starts when one has finished).
+    pub at_once: usize,
+    /// CPUs this process may use.
+    pub cpus: usize,
+    /// Steps of each pair's run.
+    pub steps_per_run: usize,
+    /// Wall time from the first start to the last exit, per round, s (sorted).
+    pub wall_s: Vec<f64>,
+    /// Median of `wall_s`, s.
+    pub median_s: f64,
+    /// Runs per second: `pairs` over the median wall time.
+    pub runs_per_s: f64,
+    /// `runs_per_s` over that of one pair.
+    pub speedup: f64,
 }
 
 /// A function timed in this process.
@@ -105,8 +127,8 @@ pub struct Machine {
     pub cpu_model: String,
     /// Kernel release.
     pub kernel: String,
-    /// Whether `taskset` was found (pinned rows need it).
-    pub taskset: bool,
+    /// Whether processes can be pinned to two CPUs (the pinned rows need it).
+    pub pinning: bool,
 }
 
 /// Everything one `cosim bench` invocation measured.
@@ -122,6 +144,10 @@ pub struct BenchReport {
     pub scenario: String,
     /// Whole lockstep runs (times only, then with `log.csv`).
     pub lockstep: Vec<TransportRow>,
+    /// The launcher's default placement and one-CPU blocking against in-process.
+    pub defaults: Vec<TransportRow>,
+    /// Many pairs at once.
+    pub many: Vec<ManyRow>,
     /// Where the time of a lockstep step goes.
     pub breakdown: Vec<BreakdownRow>,
     /// The transport alone.
@@ -136,8 +162,8 @@ pub struct BenchReport {
     pub targets: Vec<TargetRow>,
 }
 
-/// This machine: CPUs, CPU model and kernel; `taskset` as found by the caller.
-pub fn machine(taskset: bool) -> Machine {
+/// This machine: CPUs, CPU model and kernel; whether pinning is possible, as the caller found.
+pub fn machine(pinning: bool) -> Machine {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let cpu_model = cpuinfo
         .lines()
@@ -153,7 +179,7 @@ pub fn machine(taskset: bool) -> Machine {
         kernel: std::fs::read_to_string("/proc/sys/kernel/osrelease")
             .map(|s| s.trim().to_string())
             .unwrap_or_else(|_| "unknown".into()),
-        taskset,
+        pinning,
     }
 }
 
@@ -237,7 +263,7 @@ fn transport_table(s: &mut String, rows: &[TransportRow], unit: &str, ratio: boo
     let mut t = Table::new([
         ("transport".to_string(), false),
         ("wait".into(), false),
-        ("pinned".into(), false),
+        ("CPUs (plant / controller)".into(), false),
         ("plant records".into(), false),
         ("median [µs]".into(), true),
         ("p99 [µs]".into(), true),
@@ -257,7 +283,7 @@ fn transport_table(s: &mut String, rows: &[TransportRow], unit: &str, ratio: boo
         t.row([
             x.transport.clone(),
             x.wait.clone(),
-            yes_no(x.pinned),
+            x.cpus.clone(),
             x.recorder.clone(),
             us(x.stats.median_ns),
             us(x.stats.p99_ns),
@@ -281,15 +307,50 @@ pub fn render_markdown(r: &BenchReport) -> String {
         r.machine.cpus,
         r.machine.cpu_model,
         r.machine.kernel,
-        if r.machine.taskset {
+        if r.machine.pinning {
             ""
         } else {
-            " (no taskset: no pinned rows)"
+            " (fewer than two CPUs: no pinned rows)"
         }
     );
     if !r.lockstep.is_empty() {
         let _ = writeln!(s, "### Whole lockstep runs\n\n{}.\n", r.scenario);
         transport_table(&mut s, &r.lockstep, "steps", true);
+    }
+    if !r.defaults.is_empty() {
+        let _ = writeln!(
+            s,
+            "### The launcher's defaults (placement as `cosim run` chooses it)\n\n{}.\n",
+            r.scenario
+        );
+        transport_table(&mut s, &r.defaults, "steps", true);
+    }
+    if !r.many.is_empty() {
+        let _ = writeln!(
+            s,
+            "### Many runs (each pair placed as `cosim run --wait block` places it)\n"
+        );
+        let mut t = Table::new([
+            ("pairs", true),
+            ("at once", true),
+            ("CPUs", true),
+            ("steps per run", true),
+            ("median wall [s]", true),
+            ("runs/s", true),
+            ("× one pair", true),
+        ]);
+        for x in &r.many {
+            t.row([
+                x.pairs.to_string(),
+                x.at_once.to_string(),
+                x.cpus.to_string(),
+                x.steps_per_run.to_string(),
+                format!("{:.3}", x.median_s),
+                format!("{:.2}", x.runs_per_s),
+                format!("{:.2}", x.speedup),
+            ]);
+        }
+        t.render(&mut s);
     }
     if !r.breakdown.is_empty() {
         let _ = writeln!(
@@ -433,10 +494,12 @@ mod tests {
                 cpus: 2,
                 cpu_model: "test CPU".into(),
                 kernel: "6.0".into(),
-                taskset: true,
+                pinning: true,
             },
             scenario: "paper.toml".into(),
             lockstep: vec![],
+            defaults: vec![],
+            many: vec![],
             breakdown: vec![],
             pingpong: vec![],
             steps: vec![],
@@ -478,11 +541,11 @@ mod tests {
     #[test]
     fn the_report_has_a_table_for_each_section_with_rows() {
         let mut r = empty_report();
-        r.machine.taskset = false;
+        r.machine.pinning = false;
         r.lockstep.push(TransportRow {
             transport: "in-process".into(),
             wait: "-".into(),
-            pinned: false,
+            cpus: "-".into(),
             recorder: "times".into(),
             stats: stats(2000.0),
             per_second: 500_000.0,
@@ -510,10 +573,41 @@ mod tests {
             measured: "1.23 µs".into(),
             met: false,
         });
+        r.defaults.push(TransportRow {
+            transport: "2 processes, default options".into(),
+            wait: "hybrid".into(),
+            cpus: "0 / 1".into(),
+            recorder: "log.csv".into(),
+            stats: stats(4000.0),
+            per_second: 250_000.0,
+            ratio_to_in_process: 0.5,
+            median_ratio_to_in_process: 0.5,
+        });
+        r.many.push(ManyRow {
+            pairs: 4,
+            at_once: 2,
+            cpus: 2,
+            steps_per_run: 20000,
+            wall_s: vec![0.2, 0.25, 0.3],
+            median_s: 0.25,
+            runs_per_s: 16.0,
+            speedup: 1.9,
+        });
         let md = render_markdown(&r);
-        assert!(md.contains(" (no taskset: no pinned rows)\n"), "{md}");
         assert!(
-            md.contains("| in-process | - | no | times | 2.00 | 4.00 | 500000 | 100 % | 100 % |\n"),
+            md.contains(" (fewer than two CPUs: no pinned rows)\n"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| in-process | - | - | times | 2.00 | 4.00 | 500000 | 100 % | 100 % |\n"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| 2 processes, default options | hybrid | 0 / 1 | log.csv | 4.00 | 8.00 | 250000 | 50 % | 50 % |\n"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| 4 | 2 | 2 | 20000 | 0.250 | 16.00 | 1.90 |\n"),
             "{md}"
         );
         assert!(

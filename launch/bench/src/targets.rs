@@ -4,8 +4,18 @@
 use crate::cases::{PANDA_POSE, PAPER_ARM};
 use crate::report::{BenchReport, FnRow, TargetRow};
 
-/// Two-process steps per second, at least, as a fraction of the in-process rate.
+/// Two-process steps per second with the launcher's default options, at least, as a fraction
+/// of the in-process rate (the plant recording only step times).
 pub const MIN_RATE_TO_IN_PROCESS: f64 = 0.5;
+
+/// The same with `log.csv` written on both sides of the comparison.
+pub const MIN_LOG_RATE_TO_IN_PROCESS: f64 = 0.9;
+
+/// Steps per second, at least, of a pair blocking with both processes on one CPU.
+pub const MIN_ONE_CPU_RATE: f64 = 80_000.0;
+
+/// N pairs at once on C CPUs deliver at least this times min(N, C) the runs per second of one.
+pub const MIN_MANY_SCALING: f64 = 0.8;
 
 /// A bound on the median of one row of the steps section.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -92,39 +102,63 @@ fn us(ns: f64) -> String {
 /// The targets that `r` has figures for, met or missed, in the order of the report.
 pub fn evaluate(r: &BenchReport) -> Vec<TargetRow> {
     let mut t = Vec::new();
-    let rate = format!("{:.0} %", 100.0 * MIN_RATE_TO_IN_PROCESS);
-    // The two-process rate: the default strategy (hybrid) and the best.
-    for pinned in [false, true] {
-        let rows: Vec<_> = r
-            .lockstep
+    let pct = |x: f64| format!("{:.0} %", 100.0 * x);
+    let default_row = |recorder: &str| {
+        r.defaults
             .iter()
-            .filter(|x| x.pinned == pinned && x.wait != "-" && x.recorder == "times")
-            .collect();
-        if rows.is_empty() {
-            continue;
-        }
-        let pin = if pinned { "pinned" } else { "unpinned" };
-        let best = rows
-            .iter()
-            .max_by(|a, b| a.ratio_to_in_process.total_cmp(&b.ratio_to_in_process));
-        let hybrid = rows.iter().find(|x| x.wait == "hybrid");
-        for (which, row) in [("default hybrid", hybrid), ("best", best)] {
-            let Some(x) = row else { continue };
-            let which = if which == "best" {
-                format!("best: {}", x.wait)
-            } else {
-                which.to_string()
-            };
+            .find(|x| x.transport.contains("default options") && x.recorder == recorder)
+    };
+    for (recorder, bound, with) in [
+        ("times", MIN_RATE_TO_IN_PROCESS, ""),
+        (
+            "log.csv",
+            MIN_LOG_RATE_TO_IN_PROCESS,
+            ", both writing log.csv",
+        ),
+    ] {
+        if let Some(x) = default_row(recorder) {
             t.push(TargetRow {
-                target: format!("two-process rate ≥ {rate} of in-process ({which}, {pin})"),
-                measured: format!(
-                    "{:.0} % of the steps/s ({:.0} % from medians)",
-                    100.0 * x.ratio_to_in_process,
-                    100.0 * x.median_ratio_to_in_process
+                target: format!(
+                    "two-process rate with default options ≥ {} of in-process{with}",
+                    pct(bound)
                 ),
-                met: x.ratio_to_in_process >= MIN_RATE_TO_IN_PROCESS,
+                measured: format!(
+                    "{} of the steps/s ({} from medians; {}, CPUs {})",
+                    pct(x.ratio_to_in_process),
+                    pct(x.median_ratio_to_in_process),
+                    x.wait,
+                    x.cpus
+                ),
+                met: x.ratio_to_in_process >= bound,
             });
         }
+    }
+    if let Some(x) = r
+        .defaults
+        .iter()
+        .find(|x| x.transport.contains("--wait block"))
+    {
+        t.push(TargetRow {
+            target: format!(
+                "block, both processes on one CPU ≥ {:.0} k steps/s",
+                MIN_ONE_CPU_RATE * 1e-3
+            ),
+            measured: format!("{:.1} k steps/s (CPUs {})", x.per_second * 1e-3, x.cpus),
+            met: x.per_second >= MIN_ONE_CPU_RATE,
+        });
+    }
+    // The pairs one launcher starts are bounded by the CPUs; the rows with more pairs at once
+    // than CPUs show what sharing costs and are not judged.
+    for x in r.many.iter().filter(|x| x.pairs > 1 && x.at_once <= x.cpus) {
+        let bound = MIN_MANY_SCALING * x.pairs.min(x.cpus) as f64;
+        t.push(TargetRow {
+            target: format!(
+                "{} pairs, at most {} at once, on {} CPUs ≥ {bound:.1} × the runs/s of one",
+                x.pairs, x.at_once, x.cpus
+            ),
+            measured: format!("{:.2} ×", x.speedup),
+            met: x.speedup >= bound,
+        });
     }
     for s in &STEP_TARGETS {
         if let Some(c) = find_fn(&r.steps, s.arm, s.row) {
@@ -187,7 +221,7 @@ pub fn evaluate(r: &BenchReport) -> Vec<TargetRow> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::report::{Machine, PaperRow, ScalingRow, TransportRow};
+    use crate::report::{Machine, ManyRow, PaperRow, ScalingRow, TransportRow};
     use crate::timing::Stats;
 
     fn stats(median_ns: f64) -> Stats {
@@ -207,10 +241,12 @@ mod tests {
                 cpus: 2,
                 cpu_model: String::new(),
                 kernel: String::new(),
-                taskset: true,
+                pinning: true,
             },
             scenario: String::new(),
             lockstep: vec![],
+            defaults: vec![],
+            many: vec![],
             breakdown: vec![],
             pingpong: vec![],
             steps: vec![],
@@ -222,9 +258,9 @@ mod tests {
 
     fn lockstep(wait: &str, ratio: f64) -> TransportRow {
         TransportRow {
-            transport: "iceoryx2, 2 processes".into(),
+            transport: "2 processes, default options".into(),
             wait: wait.into(),
-            pinned: false,
+            cpus: "0 / 1".into(),
             recorder: "times".into(),
             stats: stats(1.0),
             per_second: 1.0,
@@ -274,15 +310,61 @@ mod tests {
     }
 
     #[test]
-    fn the_rate_targets_judge_the_default_and_the_best_strategy() {
+    fn the_rate_targets_judge_the_default_options_with_and_without_the_log() {
         let mut r = report();
-        r.lockstep = vec![lockstep("spin", 0.6), lockstep("hybrid", 0.4)];
+        let mut logged = lockstep("hybrid", 0.95);
+        logged.recorder = "log.csv".into();
+        r.defaults = vec![lockstep("hybrid", 0.4), logged];
         let t = evaluate(&r);
         assert_eq!(t.len(), 2, "{t:?}");
-        assert!(t[0].target.contains("default hybrid, unpinned"), "{t:?}");
-        assert!(!t[0].met);
-        assert!(t[1].target.contains("best: spin, unpinned"), "{t:?}");
-        assert!(t[1].met);
+        assert!(t[0].target.contains("default options ≥ 50 %"), "{t:?}");
+        assert!(!t[0].met, "40 % is below 50 %");
+        assert!(
+            t[1].target
+                .contains("≥ 90 % of in-process, both writing log.csv"),
+            "{t:?}"
+        );
+        assert!(t[1].met, "95 % is above 90 %");
+    }
+
+    #[test]
+    fn one_cpu_and_many_runs_targets_use_their_bounds() {
+        let mut r = report();
+        let mut one = lockstep("block", 0.2);
+        one.transport = "2 processes, --wait block (one CPU)".into();
+        one.per_second = 79_999.0;
+        r.defaults = vec![one];
+        let many = |pairs, at_once, speedup| ManyRow {
+            pairs,
+            at_once,
+            cpus: 2,
+            steps_per_run: 20_000,
+            wall_s: vec![1.0],
+            median_s: 1.0,
+            runs_per_s: speedup,
+            speedup,
+        };
+        r.many = vec![
+            many(1, 1, 1.0),
+            many(2, 2, 1.61),
+            many(8, 2, 1.59),
+            many(8, 8, 0.6),
+        ];
+        let t = evaluate(&r);
+        assert_eq!(t.len(), 3, "{t:?}");
+        assert!(t[0].target.contains("≥ 80 k steps/s") && !t[0].met, "{t:?}");
+        assert!(
+            t[1].target
+                .contains("2 pairs, at most 2 at once, on 2 CPUs ≥ 1.6 ×"),
+            "{t:?}"
+        );
+        assert!(t[1].met, "{t:?}");
+        assert!(
+            t[2].target
+                .contains("8 pairs, at most 2 at once, on 2 CPUs ≥ 1.6 ×"),
+            "{t:?}"
+        );
+        assert!(!t[2].met, "{t:?}");
     }
 
     #[test]

@@ -27,6 +27,35 @@ pub(super) struct Endpoint<S: Service, Tx: Wire, Rx: Wire> {
     peer_gone: Option<String>,
     /// When the peer's liveness was last looked up.
     last_liveness_check: Instant,
+    /// The peer's process as the node list last showed it alive: its id and start time.
+    peer_process: Option<(i32, u64)>,
+    /// When the node list was last read, and how long until it is read again while the
+    /// peer's process runs (see [`Endpoint::check_peer`]).
+    last_full_check: Instant,
+    full_check_every: Duration,
+}
+
+/// Shortest time between two readings of the node list while the peer's process is seen
+/// running.
+pub(super) const FULL_CHECK_PERIOD: Duration = Duration::from_secs(1);
+
+/// A reading of the node list is repeated no sooner than this many times its own duration
+/// later, so that it never takes more than a small share of a CPU, however many nodes there
+/// are.
+const FULL_CHECK_COST_FACTOR: u32 = 200;
+
+/// Start time of process `pid` (field 22 of `/proc/<pid>/stat`, clock ticks since boot), which
+/// a later process that reuses the id does not share; `None` when no such process is visible
+/// or it has ended (a zombie not yet reaped).
+pub(super) fn process_start_time(pid: i32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces: count after it.
+    let (_, rest) = stat.rsplit_once(')')?;
+    let mut fields = rest.split_whitespace();
+    if matches!(fields.next(), Some("Z" | "X" | "x")) {
+        return None;
+    }
+    fields.nth(18)?.parse().ok()
 }
 
 impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
@@ -125,6 +154,9 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
             peer_id: None,
             peer_gone: None,
             last_liveness_check: Instant::now(),
+            peer_process: None,
+            last_full_check: Instant::now(),
+            full_check_every: FULL_CHECK_PERIOD,
         })
     }
 
@@ -328,17 +360,33 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
     pub(super) fn forget_peer(&mut self) {
         self.peer_id = None;
         self.peer_gone = None;
+        self.peer_process = None;
     }
 
     /// Looks the peer's node up in the node list. Records its id the first time it is seen
     /// alive; marks the peer gone if that node is dead or no longer listed, or if a node with
     /// the peer's name is dead and no live one exists. Dead peer nodes get their stale
     /// resources removed. A failing node list is inconclusive and changes nothing.
+    ///
+    /// Reading the node list costs a file read and a parse per node of the machine, so while
+    /// the peer's process (id and start time, from the last reading) still runs, the list is
+    /// read again only every [`FULL_CHECK_PERIOD`] or [`FULL_CHECK_COST_FACTOR`] times the
+    /// last reading's duration, whichever is longer: a process that died is noticed at the
+    /// next check, one that left the run without exiting within that period.
     pub(super) fn check_peer(&mut self) {
         self.last_liveness_check = Instant::now();
+        if let (Some(_), Some((pid, start))) = (self.peer_id, self.peer_process) {
+            if self.last_full_check.elapsed() < self.full_check_every
+                && process_start_time(pid) == Some(start)
+            {
+                return;
+            }
+        }
+        let reading = Instant::now();
         let peer_name = self.names.node(self.role.peer()).to_owned();
         let known = self.peer_id;
         let mut alive: Option<UniqueNodeId> = None;
+        let mut alive_pid: Option<i32> = None;
         let mut dead: Vec<DeadNodeView<S>> = Vec::new();
         let listed = Node::<S>::list(self.node.config(), |state| {
             match state {
@@ -348,15 +396,21 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
                         && known.is_none_or(|id| id == *view.id()) =>
                 {
                     alive = Some(*view.id());
+                    alive_pid = view.details().as_ref().map(|d| d.process_id().value());
                 }
                 NodeState::Dead(view) if node_is_named(&view, &peer_name) => dead.push(view),
                 _ => {}
             }
             CallbackProgression::Continue
         });
+        self.last_full_check = Instant::now();
+        self.full_check_every = (reading.elapsed() * FULL_CHECK_COST_FACTOR).max(FULL_CHECK_PERIOD);
         if listed.is_err() {
             return;
         }
+        // Seen alive: its process stands for it until the next reading. A process this one
+        // cannot see (another PID namespace) leaves every check to the node list.
+        self.peer_process = alive_pid.and_then(|pid| Some((pid, process_start_time(pid)?)));
         let known_dead = known.is_some_and(|id| dead.iter().any(|v| *v.id() == id));
         let any_dead = !dead.is_empty();
         // A dead peer node whose resources could not be removed stays listed; once reported,

@@ -189,3 +189,27 @@ fn log_levels_parse() {
     assert_eq!(parse_log_level(" trace "), Some(LogLevel::Trace));
     assert_eq!(parse_log_level("loud"), None);
 }
+
+#[test]
+fn a_process_start_time_is_read_for_a_running_process_and_not_for_an_ended_one() {
+    let me = std::process::id() as i32;
+    let t = super::endpoint::process_start_time(me).expect("this process runs");
+    assert_eq!(super::endpoint::process_start_time(me), Some(t));
+    let mut child = std::process::Command::new("true").spawn().unwrap();
+    let pid = child.id() as i32;
+    // Ended but not yet reaped: a zombie counts as ended.
+    let start = std::time::Instant::now();
+    let zombie = || {
+        std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+            s.rsplit_once(')')
+                .is_some_and(|(_, r)| r.trim_start().starts_with('Z'))
+        })
+    };
+    while !zombie() {
+        assert!(start.elapsed().as_secs() < 30, "`true` did not end");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    assert_eq!(super::endpoint::process_start_time(pid), None);
+    child.wait().unwrap();
+    assert_eq!(super::endpoint::process_start_time(pid), None);
+}
