@@ -17,7 +17,8 @@ pub mod session;
 use cosim_common::formats::config::{MissPolicy, RunConfig};
 use cosim_common::msg::{HandshakeMismatch, Header, MsgKind, PlantState, MAX_DOF, MAX_TASK};
 use cosim_common::physics::dynamics::{
-    crba, forward_dynamics, rotation_log, task_kinematics, task_pinv, DynamicsError, RobotData,
+    crba, forward_dynamics, forward_dynamics_prepare, forward_dynamics_solve, rotation_log,
+    task_kinematics, task_pinv, DynamicsError, RobotData,
 };
 use cosim_common::physics::model::{RobotModel, TaskSpace};
 use cosim_common::physics::null_space::NullSpace;
@@ -170,6 +171,9 @@ pub struct Rk4 {
     kv: [DVector<f64>; 4],
     q_stage: DVector<f64>,
     v_stage: DVector<f64>,
+    /// Whether `data` holds the τ-independent part of the first stage at the state of the
+    /// next [`Rk4::step`] ([`Rk4::prepare`]).
+    prepared: bool,
 }
 
 impl Rk4 {
@@ -181,7 +185,28 @@ impl Rk4 {
             kv: [z(), z(), z(), z()],
             q_stage: z(),
             v_stage: z(),
+            prepared: false,
         }
+    }
+
+    /// Computes the part of the first stage that does not depend on the torque (positions, M,
+    /// h and M's factor at (q, q̇), [`forward_dynamics_prepare`]) into `data`, for the next
+    /// [`Rk4::step`] from this same (q, q̇) with `data` untouched in between. The step then
+    /// only solves for q̈: the same operations in the same order, so the same bits. A failure
+    /// leaves nothing prepared (the step recomputes, and reports it).
+    pub fn prepare(
+        &mut self,
+        model: &RobotModel,
+        data: &mut RobotData,
+        q: &DVector<f64>,
+        qd: &DVector<f64>,
+    ) {
+        self.prepared = forward_dynamics_prepare(model, data, q, qd).is_ok();
+    }
+
+    /// Forgets a [`Rk4::prepare`]: `data` was used for something else.
+    pub fn unprepare(&mut self) {
+        self.prepared = false;
     }
 
     /// Advances (q, q̇) by `h` seconds with `tau_held` constant at every stage. Allocates nothing.
@@ -202,7 +227,11 @@ impl Rk4 {
                 self.q_stage.axpy(C[s] * h, &self.kq[s - 1], 1.0);
                 self.v_stage.axpy(C[s] * h, &self.kv[s - 1], 1.0);
             }
-            let acc = forward_dynamics(model, data, &self.q_stage, &self.v_stage, tau_held)?;
+            let acc = if s == 0 && std::mem::take(&mut self.prepared) {
+                forward_dynamics_solve(data, tau_held)
+            } else {
+                forward_dynamics(model, data, &self.q_stage, &self.v_stage, tau_held)?
+            };
             self.kv[s].copy_from(acc);
             self.kq[s].copy_from(&self.v_stage);
         }
@@ -353,6 +382,13 @@ impl Plant {
         Ok(at_limit)
     }
 
+    /// Computes the torque-independent part of the next step's first RK4 stage now
+    /// ([`Rk4::prepare`]): the lockstep loop calls it while the controller computes.
+    pub fn prepare_step(&mut self) {
+        self.rk4
+            .prepare(&self.model, &mut self.data, &self.q, &self.qd);
+    }
+
     /// Writes the torque of a fallback `policy` into `out` (n entries): the previous applied
     /// torque (`hold`), zero, or the damping torque −D q̇⁺ (`damp`, q̇⁺ the implicitly damped
     /// velocity, see below). `stop` is handled by the caller.
@@ -368,6 +404,7 @@ impl Plant {
                 // which shrinks every velocity mode by m/(m + h D) per step, never reverses
                 // it, and tends to −D q̇ as h → 0.
                 let h = self.dt_ns as f64 * 1e-9;
+                self.rk4.unprepare();
                 let m = crba(&self.model, &mut self.data, &self.q).clone();
                 let mq = &m * &self.qd;
                 let mut a = m;
@@ -441,6 +478,34 @@ pub use session::{classify, run, PlantSpec, Rejection, RunStats, Verdict, STOP};
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A step whose first stage was prepared while waiting for the torque gives the bits of
+    /// one computed all at once, with substeps and after a fallback that used the dynamics
+    /// buffers in between.
+    #[test]
+    fn a_prepared_step_gives_the_bits_of_an_unprepared_one() {
+        let model = RobotModel::paper_3r().without_torque_limits();
+        let q0 = DVector::from_vec(vec![0.1, 0.5, -0.3]);
+        let qd0 = DVector::from_vec(vec![0.2, -0.1, 0.4]);
+        for substeps in [1, 3] {
+            let mut a = Plant::new(model.clone(), q0.clone(), qd0.clone(), 1_000_000, substeps);
+            let mut b = a.clone();
+            let mut out = [0.0; 3];
+            for k in 0..50 {
+                let tau = [3.0 * (k as f64 * 0.1).sin(), -2.0, 0.5];
+                b.prepare_step();
+                if k % 7 == 3 {
+                    // A fallback between the preparation and the step uses the buffers.
+                    a.fallback_torque(MissPolicy::Damp, 5.0, &mut out);
+                    b.fallback_torque(MissPolicy::Damp, 5.0, &mut out);
+                }
+                a.advance(&tau).unwrap();
+                b.advance(&tau).unwrap();
+                assert_eq!(a.q(), b.q(), "substeps {substeps}, step {k}");
+                assert_eq!(a.qd(), b.qd(), "substeps {substeps}, step {k}");
+            }
+        }
+    }
 
     /// Zero-order hold: one control period with RK4 substeps equals integrating the same held
     /// torque with the substep size, and time comes from the integer clock.

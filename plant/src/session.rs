@@ -648,11 +648,13 @@ pub fn run(
             let state = s.plant.observe(&s.hello);
             let sent = link.send_state(&state);
             // While the controller computes the answer to state k: the row of step k − 1
-            // (log, summary statistics) and the task quantities of step k. Same values, same
-            // order of records as doing them after the command arrives.
+            // (log, summary statistics), the task quantities of step k and the part of its
+            // first RK4 stage that needs no torque. Same values, same order of records as
+            // doing them after the command arrives.
             s.flush(rec)?;
             sent.map_err(|e| PlantError::from_link(k, e))?;
             s.begin_step(&state);
+            s.plant.prepare_step();
             match s.receive(link, k, Instant::now() + spec.step_timeout, rec)? {
                 Received::Command(cmd) => match effects.as_mut() {
                     None => s.complete(&cmd)?,
