@@ -333,18 +333,21 @@ pub struct BenchArgs {
         default_value = "spin,hybrid,block"
     )]
     pub wait: Vec<WaitStrategy>,
-    /// Pinning of the multi-process rows: off, on (plant on CPU 0, controller on CPU 1, with
-    /// `taskset`; needs two CPUs, otherwise off) or both, one row each.
+    /// Pinning of the multi-process rows of the lockstep, breakdown and ping-pong sections:
+    /// off, on (plant on the first CPU this process may use, controller on the second; needs
+    /// two CPUs, otherwise off) or both, one row each.
     #[arg(long, value_name = "WHICH", default_value = "both")]
     pub pin: Pinning,
     /// Sections to run (comma-separated): lockstep, lockstep-log (the same with `log.csv`
-    /// written), breakdown (where a step's time goes), pingpong (the transport alone), steps
-    /// (per-step work), scaling (with the number of joints), paper (`cosim paper` end to end).
+    /// written), defaults (the placement `cosim run` chooses, and --wait block on one CPU),
+    /// many (many pairs, at most one per CPU at a time and all at once), breakdown (where a
+    /// step's time goes), pingpong (the transport alone), steps (per-step work), scaling (with
+    /// the number of joints), paper (`cosim paper` end to end).
     #[arg(
         long,
         value_name = "LIST",
         value_delimiter = ',',
-        default_value = "lockstep,lockstep-log,breakdown,pingpong,steps,scaling,paper"
+        default_value = "lockstep,lockstep-log,defaults,many,breakdown,pingpong,steps,scaling,paper"
     )]
     pub only: Vec<Section>,
     /// Round trips per ping-pong row (over all rounds).
