@@ -18,7 +18,7 @@
 //! ([`claim_dir`]`/cpuN.lock`, see [`CpuClaims`]); the kernel drops the lock when the
 //! launcher exits, however it exits, so a crashed run never keeps a CPU. A run that shares a
 //! CPU holds one of its share files (`cpuN.shareK.lock`, the lowest free K) and goes to the
-//! CPU with the fewest sharers. Runs of different launchers on one machine thereby spread over
+//! CPU with the fewest sharers; a CPU counts as free only with neither an owner nor a sharer. Runs of different launchers on one machine thereby spread over
 //! the CPUs instead of spinning against each other or piling onto one.
 //!
 //! Sharing costs more than the CPU time it divides (the processes evict each other's caches
@@ -140,6 +140,13 @@ pub fn try_claim(cpu: usize) -> std::io::Result<Option<File>> {
 
 /// [`try_claim`] with the claim files in `dir`.
 pub fn try_claim_in(dir: &std::path::Path, cpu: usize) -> std::io::Result<Option<File>> {
+    try_lock_in(dir, &format!("cpu{cpu}.lock"))
+}
+
+/// Opens (creating them where missing) `dir` and its file `name`, both for every user, and
+/// tries an exclusive lock on the file: `Ok(Some(file))` holds it, `Ok(None)` means another
+/// holder has it.
+fn try_lock_in(dir: &std::path::Path, name: &str) -> std::io::Result<Option<File>> {
     use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
     if !dir.is_dir() {
         std::fs::create_dir_all(dir)?;
@@ -152,7 +159,7 @@ pub fn try_claim_in(dir: &std::path::Path, cpu: usize) -> std::io::Result<Option
         .create(true)
         .truncate(false)
         .mode(0o666)
-        .open(dir.join(format!("cpu{cpu}.lock")))?;
+        .open(dir.join(name))?;
     // Whoever created it, every user's runs open it (the umask narrows the mode above).
     let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
     match file.try_lock() {
@@ -173,34 +180,33 @@ pub fn share_least_used_in(
     allowed: &[usize],
     start: usize,
 ) -> std::io::Result<Option<(usize, File)>> {
-    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
     let mut best: Option<(usize, usize, File)> = None;
     let n = allowed.len().max(1);
     for i in 0..allowed.len() {
         let cpu = allowed[(start + i) % n];
-        let upto = best.as_ref().map_or(MAX_SHARERS, |b| b.1);
-        for k in 1..upto {
-            let file = OpenOptions::new()
-                .read(true)
-                .write(true)
-                .create(true)
-                .truncate(false)
-                .mode(0o666)
-                .open(dir.join(format!("cpu{cpu}.share{k}.lock")))?;
-            let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
-            match file.try_lock() {
-                Ok(()) => {
-                    // A lower slot than the best so far: this CPU has fewer sharers (the
-                    // earlier candidate's lock is released as it drops).
-                    best = Some((cpu, k, file));
-                    break;
-                }
-                Err(TryLockError::WouldBlock) => {}
-                Err(TryLockError::Error(e)) => return Err(e),
+        let (held, free) = sharers_in(dir, cpu)?;
+        if let Some(file) = free {
+            if best.as_ref().is_none_or(|b| held < b.1) {
+                // The earlier candidate's lock is released as it drops.
+                best = Some((cpu, held, file));
             }
         }
     }
     Ok(best.map(|(cpu, _, f)| (cpu, f)))
+}
+
+/// How many runs share `cpu` (share files held by others), and the lowest free share file,
+/// held.
+fn sharers_in(dir: &std::path::Path, cpu: usize) -> std::io::Result<(usize, Option<File>)> {
+    let (mut held, mut free) = (0, None);
+    for k in 1..=MAX_SHARERS {
+        match try_lock_in(dir, &format!("cpu{cpu}.share{k}.lock"))? {
+            None => held += 1,
+            Some(f) if free.is_none() => free = Some(f),
+            Some(_) => {}
+        }
+    }
+    Ok((held, free))
 }
 
 /// The CPUs this process may run on (its affinity mask), in increasing order; all online CPUs
@@ -386,7 +392,12 @@ pub fn place(
                     break;
                 }
                 let cpu = allowed[(spread + i) % n];
-                match try_claim(cpu) {
+                // Free: no owner, and no run sharing it (an owner may leave its sharers behind).
+                let claim = try_claim(cpu).and_then(|f| match f {
+                    Some(f) => Ok(sharers_in(&claim_dir(), cpu)?.0.eq(&0).then_some(f)),
+                    None => Ok(None),
+                });
+                match claim {
                     Ok(Some(f)) => claims.held.push((cpu, f)),
                     Ok(None) => {}
                     Err(e) => {
@@ -396,7 +407,7 @@ pub fn place(
                 }
             }
             let fallback = allowed.get(spread % n).copied().unwrap_or(0);
-            let mut p = match &unavailable {
+            let p = match &unavailable {
                 None if claims.held.is_empty()
                     && wait != Some(WaitStrategy::Spin)
                     && wait != Some(WaitStrategy::Hybrid) =>
@@ -414,17 +425,24 @@ pub fn place(
                     let free = claims.cpus();
                     decide(wait, &allowed, &free, fallback)
                 }
-                Some(_) => {
+                Some(e) => {
+                    // Other runs cannot be seen: pinning every run to the same CPUs would make
+                    // them poll against each other, so the scheduler places them.
                     claims.held.clear();
-                    decide(wait, &allowed, &allowed, fallback)
+                    let w = wait.unwrap_or(WaitStrategy::Hybrid);
+                    Placement {
+                        wait: w,
+                        plant_cpu: None,
+                        controller_cpu: None,
+                        chosen_by: "launcher".into(),
+                        reason: format!(
+                            "the CPU claims in {} cannot be used ({e}), so other runs are not \
+                             seen: not pinned, waiting {w}",
+                            claim_dir().display()
+                        ),
+                    }
                 }
             };
-            if let Some(e) = unavailable {
-                p.reason.push_str(&format!(
-                    " (claims on CPUs unavailable in {}: {e}; other runs are not seen)",
-                    claim_dir().display()
-                ));
-            }
             if p.plant_cpu == p.controller_cpu {
                 // One CPU for the run: keep one claim (or share), let any other go.
                 claims.held.truncate(1);
@@ -463,6 +481,21 @@ mod tests {
         assert_eq!(p.wait, WaitStrategy::Block);
         assert_eq!((p.plant_cpu, p.controller_cpu), (Some(5), Some(5)));
         assert!(p.reason.contains("other runs hold them"), "{}", p.reason);
+    }
+
+    #[test]
+    fn sharers_are_counted_wherever_their_slots_are() {
+        let dir = std::env::temp_dir().join(format!("cosim-count-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // CPU 0: slots 2 and 3 held (slot 1's sharer left); CPU 1: slot 1 held.
+        let _a = try_lock_in(&dir, "cpu0.share2.lock").unwrap().unwrap();
+        let _b = try_lock_in(&dir, "cpu0.share3.lock").unwrap().unwrap();
+        let _c = try_lock_in(&dir, "cpu1.share1.lock").unwrap().unwrap();
+        assert_eq!(sharers_in(&dir, 0).unwrap().0, 2);
+        assert_eq!(sharers_in(&dir, 1).unwrap().0, 1);
+        let (cpu, _f) = share_least_used_in(&dir, &[0, 1], 0).unwrap().unwrap();
+        assert_eq!(cpu, 1, "one sharer is fewer than two");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

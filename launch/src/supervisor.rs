@@ -383,52 +383,67 @@ fn run_processes(
     let mut first_failure: Option<Instant> = None;
     let mut interrupted: Option<Instant> = None;
     let mut killed = [false; 2];
-    loop {
-        for (i, (_, c)) in children.iter_mut().enumerate() {
-            if status[i].is_none() {
-                if let Some(s) = c.try_wait()? {
-                    status[i] = Some(s);
-                    if !s.success() && first_failure.is_none() {
-                        first_failure = Some(Instant::now());
+    // An error while watching (a failed wait, a successor that cannot start) must not leave a
+    // child running, nor the CPU claims released while it runs.
+    let watched = (|| -> anyhow::Result<()> {
+        loop {
+            for (i, (_, c)) in children.iter_mut().enumerate() {
+                if status[i].is_none() {
+                    if let Some(s) = c.try_wait()? {
+                        status[i] = Some(s);
+                        if !s.success() && first_failure.is_none() {
+                            first_failure = Some(Instant::now());
+                        }
                     }
                 }
             }
-        }
-        // A controller handed over from ends successfully while the plant goes on: start the
-        // one that takes over.
-        if status[0].is_none() && status[1].is_some_and(|s| s.success()) {
-            if let Some((program, args)) = next.pop_front() {
-                children[1].1 = child(&program, &args, &exe)?;
-                pin(&children[1].1, placement.controller_cpu, "controller");
-                status[1] = None;
-            }
-        }
-        if status.iter().all(Option::is_some) {
-            break;
-        }
-        if cosim_plant::STOP.load(Ordering::Relaxed) && interrupted.is_none() {
-            // Ctrl-C or SIGTERM: ask the plant to stop (it flushes its outputs and tells the
-            // controller), then the controller; kill whatever is left after the grace period.
-            interrupted = Some(Instant::now());
-            // Only the plant: it stops at its next step and tells the controller, which then
-            // exits by itself (a controller killed first would turn the stop into a fault).
-            if status[0].is_none() {
-                let pid = nix::unistd::Pid::from_raw(children[0].1.id() as i32);
-                let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-            }
-        }
-        let expired = |t: Option<Instant>, limit: Duration| t.is_some_and(|t| t.elapsed() > limit);
-        if expired(first_failure, grace) || expired(interrupted, Duration::from_secs(5)) {
-            for (i, (_, c)) in children.iter_mut().enumerate() {
-                if status[i].is_none() {
-                    let _ = c.kill();
-                    status[i] = Some(c.wait()?);
-                    killed[i] = true;
+            // A controller handed over from ends successfully while the plant goes on: start the
+            // one that takes over.
+            if status[0].is_none() && status[1].is_some_and(|s| s.success()) {
+                if let Some((program, args)) = next.pop_front() {
+                    children[1].1 = child(&program, &args, &exe)?;
+                    pin(&children[1].1, placement.controller_cpu, "controller");
+                    status[1] = None;
                 }
             }
-            break;
+            if status.iter().all(Option::is_some) {
+                break;
+            }
+            if cosim_plant::STOP.load(Ordering::Relaxed) && interrupted.is_none() {
+                // Ctrl-C or SIGTERM: ask the plant to stop (it flushes its outputs and tells the
+                // controller), then the controller; kill whatever is left after the grace period.
+                interrupted = Some(Instant::now());
+                // Only the plant: it stops at its next step and tells the controller, which then
+                // exits by itself (a controller killed first would turn the stop into a fault).
+                if status[0].is_none() {
+                    let pid = nix::unistd::Pid::from_raw(children[0].1.id() as i32);
+                    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+                }
+            }
+            let expired =
+                |t: Option<Instant>, limit: Duration| t.is_some_and(|t| t.elapsed() > limit);
+            if expired(first_failure, grace) || expired(interrupted, Duration::from_secs(5)) {
+                for (i, (_, c)) in children.iter_mut().enumerate() {
+                    if status[i].is_none() {
+                        let _ = c.kill();
+                        status[i] = Some(c.wait()?);
+                        killed[i] = true;
+                    }
+                }
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(2));
         }
-        std::thread::sleep(Duration::from_millis(2));
+        Ok(())
+    })();
+    if let Err(e) = watched {
+        for (i, (_, c)) in children.iter_mut().enumerate() {
+            if status[i].is_none() {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+        return Err(e);
     }
     // The one that failed by itself first; one the launcher had to stop afterwards only
     // followed it.

@@ -223,3 +223,39 @@ fn a_plant_refuses_a_placement_that_is_not_one() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--placement: not a placement"), "{err}");
 }
+
+#[test]
+fn a_cpu_other_runs_share_is_not_free_when_its_owner_has_left() {
+    use cosim_common::placement::share_least_used_in;
+    let (dir, id) = scratch("place-shared");
+    let claims = dir.join("claims");
+    let allowed = allowed_cpus();
+    // Every CPU but the first is owned; the first has no owner but one run sharing it.
+    let _owned: Vec<_> = allowed[1..]
+        .iter()
+        .map(|&c| {
+            try_claim_in(&claims, c)
+                .unwrap()
+                .expect("a fresh claim directory")
+        })
+        .collect();
+    let _sharer = share_least_used_in(&claims, &allowed[..1], 0)
+        .unwrap()
+        .expect("a free share slot");
+    let out = dir.join("out");
+    let o = run_with_claims(&claims, &out, &id, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let p = placement(&out);
+    assert_eq!(p["wait"], "block", "{p}");
+    assert!(
+        p["reason"]
+            .as_str()
+            .unwrap()
+            .contains("other runs hold them"),
+        "{p}"
+    );
+    if allowed.len() >= 2 {
+        // The CPU with fewer sharers is an owned one without sharers.
+        assert_ne!(p["plant_cpu"].as_u64(), Some(allowed[0] as u64), "{p}");
+    }
+}

@@ -159,7 +159,13 @@ fn measure_all(
             log_dir: log.then(|| env.work.join("logs")),
             timed_links: timed,
         };
-        children.push(spawn_child(env, &spec, cpus[i])?);
+        match spawn_child(env, &spec, cpus[i]) {
+            Ok(c) => children.push(c),
+            Err(e) => {
+                kill_all(&mut children);
+                return Err(e);
+            }
+        }
         results.push(result);
     }
     wait_children(&mut children, Duration::from_secs(600))?;
@@ -457,7 +463,13 @@ fn start_pair(env: &Env, args: &BenchOptions) -> anyhow::Result<RunningPair> {
             log_dir: None,
             timed_links: false,
         };
-        children.push(spawn_child(env, &spec, cpu)?);
+        match spawn_child(env, &spec, cpu) {
+            Ok(c) => children.push(c),
+            Err(e) => {
+                kill_all(&mut children);
+                return Err(e);
+            }
+        }
         results.push(result);
     }
     Ok(RunningPair {
@@ -465,6 +477,16 @@ fn start_pair(env: &Env, args: &BenchOptions) -> anyhow::Result<RunningPair> {
         _claims: claims,
         results,
     })
+}
+
+/// Kills and reaps every child of `children` still running.
+fn kill_all(children: &mut [Child]) {
+    for c in children {
+        if c.try_wait().ok().flatten().is_none() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
 }
 
 /// Runs `n` pairs, at most `at_once` at a time (the next starts when one has finished), and
@@ -478,49 +500,46 @@ fn run_pairs(
     let limit = Duration::from_secs(600);
     let t0 = Instant::now();
     let (mut pending, mut running, mut steps) = (n, Vec::<RunningPair>::new(), 0);
-    while pending > 0 || !running.is_empty() {
-        while pending > 0 && running.len() < at_once.max(1) {
-            running.push(start_pair(env, args)?);
-            pending -= 1;
-        }
-        let mut i = 0;
-        while i < running.len() {
-            let mut done = true;
-            for c in &mut running[i].children {
-                match c.try_wait()? {
-                    Some(s) if !s.success() => {
-                        for p in &mut running {
-                            for c in &mut p.children {
-                                let _ = c.kill();
-                                let _ = c.wait();
-                            }
+    let result = (|| -> anyhow::Result<()> {
+        while pending > 0 || !running.is_empty() {
+            while pending > 0 && running.len() < at_once.max(1) {
+                running.push(start_pair(env, args)?);
+                pending -= 1;
+            }
+            let mut i = 0;
+            while i < running.len() {
+                let mut done = true;
+                for c in &mut running[i].children {
+                    match c.try_wait()? {
+                        Some(s) if !s.success() => {
+                            bail!("a bench child of the many-runs rows exited with {s}")
                         }
-                        bail!("a bench child of the many-runs rows exited with {s}");
+                        Some(_) => {}
+                        None => done = false,
                     }
-                    Some(_) => {}
-                    None => done = false,
+                }
+                if done {
+                    let pair = running.swap_remove(i);
+                    steps = read_result(&pair.results[0])?.samples_ns.len() + 1;
+                    for r in &pair.results {
+                        let _ = std::fs::remove_file(r);
+                    }
+                } else {
+                    i += 1;
                 }
             }
-            if done {
-                let pair = running.swap_remove(i);
-                steps = read_result(&pair.results[0])?.samples_ns.len() + 1;
-                for r in &pair.results {
-                    let _ = std::fs::remove_file(r);
-                }
-            } else {
-                i += 1;
+            if t0.elapsed() > limit {
+                bail!("many-runs pairs still running after {limit:?}");
             }
+            std::thread::sleep(Duration::from_millis(1));
         }
-        if t0.elapsed() > limit {
-            for p in &mut running {
-                for c in &mut p.children {
-                    let _ = c.kill();
-                    let _ = c.wait();
-                }
-            }
-            bail!("many-runs pairs still running after {limit:?}");
+        Ok(())
+    })();
+    if let Err(e) = result {
+        for p in &mut running {
+            kill_all(&mut p.children);
         }
-        std::thread::sleep(Duration::from_millis(1));
+        return Err(e);
     }
     Ok((t0.elapsed().as_secs_f64(), steps))
 }

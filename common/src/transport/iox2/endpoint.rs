@@ -39,10 +39,30 @@ pub(super) struct Endpoint<S: Service, Tx: Wire, Rx: Wire> {
 /// running.
 pub(super) const FULL_CHECK_PERIOD: Duration = Duration::from_secs(1);
 
+/// Longest time between two readings of the node list, however long the last one took.
+pub(super) const FULL_CHECK_MAX_PERIOD: Duration = Duration::from_secs(5);
+
 /// A reading of the node list is repeated no sooner than this many times its own duration
 /// later, so that it never takes more than a small share of a CPU, however many nodes there
 /// are.
 const FULL_CHECK_COST_FACTOR: u32 = 200;
+
+/// Whether process `pid`, as this process sees it, runs `executable` (the file name iceoryx2
+/// records for a node's process): the file name of `/proc/<pid>/exe`, or where that link
+/// cannot be read (another user's process), the command name, which is its first 15 bytes. A
+/// node of a process in another PID namespace carries an id that here may name an unrelated
+/// process; this tells them apart.
+pub(super) fn runs_executable(pid: i32, executable: &str) -> bool {
+    if let Ok(target) = std::fs::read_link(format!("/proc/{pid}/exe")) {
+        return target
+            .file_name()
+            .is_some_and(|n| n.to_string_lossy() == executable);
+    }
+    std::fs::read_to_string(format!("/proc/{pid}/comm")).is_ok_and(|c| {
+        let c = c.trim_end_matches('\n');
+        !c.is_empty() && executable.starts_with(c) && (c.len() == executable.len() || c.len() == 15)
+    })
+}
 
 /// Start time of process `pid` (field 22 of `/proc/<pid>/stat`, clock ticks since boot), which
 /// a later process that reuses the id does not share; `None` when no such process is visible
@@ -370,9 +390,9 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
     ///
     /// Reading the node list costs a file read and a parse per node of the machine, so while
     /// the peer's process (id and start time, from the last reading) still runs, the list is
-    /// read again only every [`FULL_CHECK_PERIOD`] or [`FULL_CHECK_COST_FACTOR`] times the
-    /// last reading's duration, whichever is longer: a process that died is noticed at the
-    /// next check, one that left the run without exiting within that period.
+    /// read again only every [`FULL_CHECK_COST_FACTOR`] times the last reading's duration,
+    /// within [`FULL_CHECK_PERIOD`]..=[`FULL_CHECK_MAX_PERIOD`]: a process that died is
+    /// noticed at the next check, one that left the run without exiting within that period.
     pub(super) fn check_peer(&mut self) {
         self.last_liveness_check = Instant::now();
         if let (Some(_), Some((pid, start))) = (self.peer_id, self.peer_process) {
@@ -396,20 +416,25 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
                         && known.is_none_or(|id| id == *view.id()) =>
                 {
                     alive = Some(*view.id());
-                    alive_pid = view.details().as_ref().map(|d| d.process_id().value());
+                    alive_pid = view.details().as_ref().and_then(|d| {
+                        let pid = d.process_id().value();
+                        runs_executable(pid, &d.executable().to_string()).then_some(pid)
+                    });
                 }
                 NodeState::Dead(view) if node_is_named(&view, &peer_name) => dead.push(view),
                 _ => {}
             }
             CallbackProgression::Continue
         });
-        self.last_full_check = Instant::now();
-        self.full_check_every = (reading.elapsed() * FULL_CHECK_COST_FACTOR).max(FULL_CHECK_PERIOD);
         if listed.is_err() {
             return;
         }
-        // Seen alive: its process stands for it until the next reading. A process this one
-        // cannot see (another PID namespace) leaves every check to the node list.
+        self.last_full_check = Instant::now();
+        self.full_check_every = (reading.elapsed() * FULL_CHECK_COST_FACTOR)
+            .clamp(FULL_CHECK_PERIOD, FULL_CHECK_MAX_PERIOD);
+        // Seen alive: its process stands for it until the next reading. A process that cannot
+        // be matched to the node's executable (another PID namespace) leaves every check to
+        // the node list.
         self.peer_process = alive_pid.and_then(|pid| Some((pid, process_start_time(pid)?)));
         let known_dead = known.is_some_and(|id| dead.iter().any(|v| *v.id() == id));
         let any_dead = !dead.is_empty();

@@ -213,3 +213,12 @@ fn a_process_start_time_is_read_for_a_running_process_and_not_for_an_ended_one()
     child.wait().unwrap();
     assert_eq!(super::endpoint::process_start_time(pid), None);
 }
+
+#[test]
+fn a_process_is_matched_to_its_executable_and_not_to_another() {
+    let me = std::process::id() as i32;
+    let exe = std::env::current_exe().unwrap();
+    let name = exe.file_name().unwrap().to_string_lossy().to_string();
+    assert!(super::endpoint::runs_executable(me, &name));
+    assert!(!super::endpoint::runs_executable(me, "not-this-program"));
+}
