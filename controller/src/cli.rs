@@ -9,7 +9,7 @@ use cosim_common::wait::WaitStrategy;
 
 use cosim_common::physics::model::RobotModel;
 
-use crate::runtime::{run, ControllerRuntime, Timeouts};
+use crate::runtime::{run_noting, ControllerRuntime, Timeouts};
 use crate::{ControlError, Controller, ControllerKind};
 
 /// The flags of every controller process, built-in ([`ControllerArgs`]) or a user's own
@@ -91,7 +91,7 @@ pub fn main_with(args: &ControllerArgs) -> anyhow::Result<u64> {
 }
 
 /// Sets [`STOP`](cosim_common::transport::STOP) on SIGINT and SIGTERM: the controller's wait
-/// for the next state ends within one wait slice, and [`run`] tells the plant with an `Abort`
+/// for the next state ends within one wait slice, and [`crate::runtime::run`] tells the plant with an `Abort`
 /// that the controller was stopped, so the plant ends the run and keeps its outputs.
 pub fn install_stop_handler() {
     // A second installation (tests, embedding) is not an error worth reporting.
@@ -122,7 +122,13 @@ where
     let mut link = open_controller_link(args.transport, run_id, &LinkOptions { wait: args.wait })
         .with_context(|| format!("controller of run {run_id}"))?;
     // The error's Display already tells the whole story; keep anyhow from repeating its sources.
-    let result = run(&mut runtime, &mut link, Timeouts::from_config(&cfg));
+    let name = runtime.controller_name();
+    let result = run_noting(&mut runtime, &mut link, Timeouts::from_config(&cfg), || {
+        eprintln!(
+            "{name}: run {run_id}: waiting for the plant (one started with --run {run_id} and \
+             the same configuration, e.g. `cosim plant --run {run_id} --config FILE`)"
+        )
+    });
     if runtime.foreign() > 0 {
         eprintln!(
             "{}: warning: run {run_id}: ignored {} messages on its state service \

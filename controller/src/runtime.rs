@@ -281,10 +281,26 @@ pub fn run(
     link: &mut dyn ControllerLink,
     timeouts: Timeouts,
 ) -> Result<u64, ControllerError> {
+    run_noting(runtime, link, timeouts, || {})
+}
+
+/// [`run`], calling `notice` once when the plant has not appeared within
+/// [`cosim_common::transport::WAIT_NOTICE_AFTER`] (the controller goes on waiting until the
+/// connect timeout).
+pub fn run_noting(
+    runtime: &mut ControllerRuntime,
+    link: &mut dyn ControllerLink,
+    timeouts: Timeouts,
+    notice: impl FnOnce(),
+) -> Result<u64, ControllerError> {
     let transport = |step| move |source| ControllerError::Transport { step, source };
-    let plant = link
-        .connect(&runtime.hello_message(), Instant::now() + timeouts.connect)
-        .map_err(transport(0))?;
+    let hello = runtime.hello_message();
+    let plant = cosim_common::transport::connect_with_notice(
+        Instant::now() + timeouts.connect,
+        |until| link.connect(&hello, until),
+        notice,
+    )
+    .map_err(transport(0))?;
     let peer = plant.header;
     runtime.bind(&peer);
     let hello = runtime.hello();

@@ -161,6 +161,7 @@ pub fn check_determinism(opts: &DeterminismOptions) -> anyhow::Result<Determinis
             mode: Mode::Lockstep,
             wait: None,
             cpus: Default::default(),
+            quiet: false,
             force: opts.force,
         };
         crate::supervisor::run(&spec).with_context(|| format!("run {name}"))?;

@@ -262,6 +262,10 @@ pub struct RunArgs {
     /// A) or A,B (plant on A, controller on B). See docs/performance.md.
     #[arg(long, value_name = "CPUS", default_value = "auto")]
     pub cpus: CpuRequest,
+    /// Show nothing while the run goes: no progress bar (drawn on a terminal for runs longer
+    /// than 2 s), no line about waiting for the controller.
+    #[arg(long)]
+    pub quiet: bool,
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]
     pub force: bool,
@@ -307,6 +311,7 @@ impl RunArgs {
             mode: self.mode,
             wait: self.wait,
             cpus: self.cpus.clone(),
+            quiet: self.quiet,
             force: self.force,
         })
     }

@@ -191,6 +191,7 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
             mode: Mode::Lockstep,
             wait: None,
             cpus: Default::default(),
+            quiet: false,
             force: args.force,
         };
         let summary = supervisor::run(&spec).with_context(|| format!("scenario {}", sc.name))?;

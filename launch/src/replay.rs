@@ -274,6 +274,7 @@ fn closed_loop(
         mode: Mode::Lockstep,
         wait: None,
         cpus: Default::default(),
+        quiet: false,
         force: opts.force,
     };
     crate::supervisor::run(&spec).context("the closed-loop run")?;

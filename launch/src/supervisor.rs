@@ -113,6 +113,8 @@ pub struct RunSpec {
     pub wait: Option<WaitStrategy>,
     /// Which CPUs the two processes go to.
     pub cpus: CpuRequest,
+    /// Show no progress on stderr (the plant's `--quiet`).
+    pub quiet: bool,
     /// Replace the outputs of an earlier run in `out`.
     pub force: bool,
 }
@@ -163,6 +165,7 @@ pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
                 &spec.label,
                 &spec.out,
                 spec.force,
+                spec.quiet,
                 &mut link,
             )
         }
@@ -337,6 +340,9 @@ fn run_processes(
     }
     if spec.force {
         plant_args.push("--force".into());
+    }
+    if spec.quiet {
+        plant_args.push("--quiet".into());
     }
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
     plant_args.extend(["--wait".into(), placement.wait.as_str().into()]);

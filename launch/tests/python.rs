@@ -152,7 +152,7 @@ fn rust_reference(cfg: &Path, out: &Path, run: &str) {
     let law = JointPd::from_config(&config, &model).unwrap();
     let runtime = ControllerRuntime::with_controller(&config, &model, Box::new(law));
     let mut link = InProcessLink::new(runtime, run);
-    cosim_plant_cli::run_with_outputs(run, config, run, out, false, &mut link)
+    cosim_plant_cli::run_with_outputs(run, config, run, out, false, true, &mut link)
         .expect("the Rust example's run");
 }
 

@@ -38,6 +38,9 @@ pub struct PlantSpec {
     /// Where the run's processes run and how they wait, for `summary.json` (set by the
     /// launcher).
     pub placement: Option<cosim_common::placement::Placement>,
+    /// Show nothing on stderr while running: no progress bar, no line about waiting for a
+    /// controller ([`crate::output::progress`]).
+    pub quiet: bool,
 }
 
 impl PlantSpec {
@@ -49,6 +52,7 @@ impl PlantSpec {
             step_timeout: Duration::from_secs_f64(cfg.transport.step_timeout),
             parent: None,
             placement: None,
+            quiet: false,
             cfg,
         }
     }
@@ -333,9 +337,12 @@ impl Session {
         let invitation = self.invitation(k);
         let previous = self.controller;
         let reply = loop {
-            let reply = link
-                .connect(&invitation, deadline)
-                .map_err(|e| PlantError::from_link(k, e))?;
+            let reply = cosim_common::transport::connect_with_notice(
+                deadline,
+                |until| link.connect(&invitation, until),
+                || rec.waiting_for_controller(k),
+            )
+            .map_err(|e| PlantError::from_link(k, e))?;
             // A late Hello reply of the controller handed over from is not the next one.
             if previous == 0 || reply.header.controller_token != previous {
                 break reply;

@@ -13,6 +13,7 @@ import math
 import os
 import re
 import subprocess
+import time
 import unittest
 from pathlib import Path
 
@@ -249,6 +250,35 @@ class Loop(unittest.TestCase):
         self.assertEqual(link.sent[3].tau[0], 4.0)
         self.assertEqual(self.rt.foreign, 1)
         self.assertEqual(wire.unpack_text([link.sent[0].p_d, link.sent[0].v_d]), "test-law")
+
+    def test_a_late_plant_is_announced_once_and_still_awaited(self):
+        from cosim_controller import run
+        from cosim_controller.link import Timeout
+
+        class Late(FakeLink):
+            run, plant_node = "r", "cosim/r/plant"
+            waited = False
+
+            def recv(self, deadline):
+                if not self.waited:
+                    self.waited = True
+                    raise Timeout("nothing within the first second")
+                return super().recv(deadline)
+
+        notices = []
+        link = Late([[self.state(wire.HELLO, 0, tag=0)], [self.state(wire.END, 0)]])
+        self.assertEqual(run(self.rt, link, 5.0, 1.0, lambda: notices.append(1)), 0)
+        self.assertEqual(notices, [1])
+
+        class Silent(Late):
+            def recv(self, deadline):
+                time.sleep(max(0.0, deadline - time.monotonic()))
+                raise Timeout("nothing")
+
+        notices.clear()
+        with self.assertRaisesRegex(Timeout, r"no message from the plant \(cosim/r/plant\) within 1\.[2-9]"):
+            run(self.rt, Silent([]), 1.2, 1.0, lambda: notices.append(1))
+        self.assertEqual(notices, [1])
 
     def test_a_state_for_another_controller_ends_the_run(self):
         from cosim_controller import ControllerError, run

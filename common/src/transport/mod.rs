@@ -32,6 +32,36 @@ pub fn stop_requested() -> bool {
     STOP.load(Ordering::Relaxed)
 }
 
+/// How long a side connecting to its peer waits before it says what it waits for
+/// ([`connect_with_notice`]).
+pub const WAIT_NOTICE_AFTER: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Connects with `connect` (given the deadline of the attempt) until `deadline`; when the
+/// peer has not answered within [`WAIT_NOTICE_AFTER`], calls `notice` once and goes on
+/// waiting. A timeout reports the whole wait.
+pub fn connect_with_notice<T>(
+    deadline: Instant,
+    mut connect: impl FnMut(Instant) -> Result<T, TransportError>,
+    notice: impl FnOnce(),
+) -> Result<T, TransportError> {
+    let start = Instant::now();
+    let first = (start + WAIT_NOTICE_AFTER).min(deadline);
+    match connect(first) {
+        Err(TransportError::Timeout { .. }) if first < deadline => {
+            notice();
+            connect(deadline).map_err(|e| match e {
+                TransportError::Timeout { run, peer, .. } => TransportError::Timeout {
+                    run,
+                    peer,
+                    waited_ms: u64::try_from(start.elapsed().as_millis()).unwrap_or(u64::MAX),
+                },
+                e => e,
+            })
+        }
+        other => other,
+    }
+}
+
 /// Longest accepted run id, in bytes.
 pub const MAX_RUN_ID_LEN: usize = 64;
 
@@ -300,6 +330,80 @@ impl<L: ControllerLink + ?Sized> ControllerLink for Box<L> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::time::Duration;
+
+    fn timeout(started: Instant) -> TransportError {
+        TransportError::Timeout {
+            run: "r".into(),
+            peer: Role::Plant,
+            waited_ms: started.elapsed().as_millis() as u64,
+        }
+    }
+
+    #[test]
+    fn a_peer_that_answers_at_once_gets_no_notice() {
+        let mut notices = 0;
+        let r = connect_with_notice(
+            Instant::now() + Duration::from_secs(5),
+            |_| Ok(7),
+            || notices += 1,
+        );
+        assert_eq!(r.unwrap(), 7);
+        assert_eq!(notices, 0);
+    }
+
+    #[test]
+    fn a_late_peer_gets_one_notice_after_the_first_second_and_is_still_awaited() {
+        let start = Instant::now();
+        let mut attempts = Vec::new();
+        let mut notices = 0;
+        let r = connect_with_notice(
+            start + Duration::from_secs(60),
+            |until| {
+                attempts.push(until);
+                if attempts.len() == 1 {
+                    Err(timeout(start))
+                } else {
+                    Ok("connected")
+                }
+            },
+            || notices += 1,
+        );
+        assert_eq!(r.unwrap(), "connected");
+        assert_eq!(notices, 1);
+        assert_eq!(attempts.len(), 2);
+        // The first attempt ends at the notice, the second at the caller's deadline.
+        assert!(attempts[0] <= start + WAIT_NOTICE_AFTER + Duration::from_millis(50));
+        assert_eq!(attempts[1], start + Duration::from_secs(60));
+    }
+
+    #[test]
+    fn a_timeout_after_the_notice_reports_the_whole_wait() {
+        let start = Instant::now();
+        let mut first = true;
+        let r: Result<(), _> = connect_with_notice(
+            start + Duration::from_millis(1300),
+            |until| {
+                // Each attempt waits out its deadline, as a link does, and reports only its
+                // own wait.
+                let me = Instant::now();
+                std::thread::sleep(until.saturating_duration_since(me));
+                first = false;
+                Err(timeout(me))
+            },
+            || {},
+        );
+        assert!(!first);
+        match r.unwrap_err() {
+            TransportError::Timeout { waited_ms, .. } => {
+                assert!(
+                    waited_ms >= 1300,
+                    "{waited_ms} ms: only the last attempt's wait"
+                )
+            }
+            e => panic!("{e}"),
+        }
+    }
 
     #[test]
     fn every_transport_parses_back_from_its_name_and_an_unknown_one_lists_them() {

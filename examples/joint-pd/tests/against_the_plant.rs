@@ -56,6 +56,7 @@ fn plant_args(id: &str, cfg: &Path, out: &Path) -> PlantArgs {
         force: false,
         exit_with_parent: None,
         placement: None,
+        quiet: true,
     }
 }
 

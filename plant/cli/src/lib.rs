@@ -55,6 +55,10 @@ pub struct PlantArgs {
     /// that no plant outlives it).
     #[arg(long, value_name = "PID", hide = true)]
     pub exit_with_parent: Option<u32>,
+    /// Show nothing on stderr while running: no progress bar (drawn on a terminal for runs
+    /// longer than 2 s), no line about waiting for a controller.
+    #[arg(long)]
+    pub quiet: bool,
     /// Where the launcher placed the run's processes, as JSON, for `summary.json` (set by
     /// the launcher).
     #[arg(long, value_name = "JSON", hide = true)]
@@ -80,16 +84,19 @@ pub fn load_config(path: &Path, no_torque_limits: bool) -> anyhow::Result<RunCon
 }
 
 /// Runs a lockstep plant against `link`, writing the outputs to `out`; the outputs are
-/// finished (log flushed, summary written) whether the run succeeds or fails.
+/// finished (log flushed, summary written) whether the run succeeds or fails. `quiet` shows
+/// no progress on stderr.
 pub fn run_with_outputs(
     run_id: &str,
     cfg: RunConfig,
     label: &str,
     out: &Path,
     replace: bool,
+    quiet: bool,
     link: &mut dyn PlantLink,
 ) -> anyhow::Result<Summary> {
-    let spec = PlantSpec::new(run_id, cfg);
+    let mut spec = PlantSpec::new(run_id, cfg);
+    spec.quiet = quiet;
     let claim = claim_out(out, replace)?;
     with_outputs(&spec, label, &claim, |spec, outputs| {
         run(spec, link, outputs).map(|_| ())
@@ -123,6 +130,12 @@ fn with_outputs(
             .context("the [controller] table as JSON")?,
     );
     outputs.set_placement(spec.placement.clone());
+    outputs.set_progress(cosim_plant::output::progress::Progress::new(
+        run_id,
+        spec.cfg.steps(),
+        "cosim plant",
+        spec.quiet,
+    ));
     let start = Instant::now();
     let result = body(spec, &mut outputs);
     let wall = start.elapsed().as_secs_f64();
@@ -243,6 +256,7 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
     let label = args.label.clone().unwrap_or_else(|| args.run.clone());
     let mut spec = PlantSpec::new(&args.run, cfg);
     spec.parent = args.exit_with_parent;
+    spec.quiet = args.quiet;
     spec.placement = args
         .placement
         .as_deref()

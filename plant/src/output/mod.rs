@@ -10,6 +10,7 @@
 
 pub mod csv_log;
 pub mod events;
+pub mod progress;
 pub mod summary;
 pub mod tee;
 pub mod timing;
@@ -283,6 +284,10 @@ pub trait Recorder {
     fn timing(&mut self, _timing: &Timing) -> std::io::Result<()> {
         Ok(())
     }
+    /// The plant has waited [`cosim_common::transport::WAIT_NOTICE_AFTER`] for a controller
+    /// to drive the run from step `step` and goes on waiting (not an event of the run: nothing
+    /// is logged).
+    fn waiting_for_controller(&mut self, _step: u64) {}
     /// Writes out whatever is still buffered. Called when the run ends, whether it succeeded
     /// or failed; a recorder dropped without it still flushes, but loses the error.
     fn flush(&mut self) -> std::io::Result<()> {
@@ -307,6 +312,7 @@ pub struct RunOutputs {
     files: Tee,
     summary: SummaryRecorder,
     timing: TimingRecorder,
+    progress: Option<progress::Progress>,
 }
 
 /// What [`RunOutputs::finish`] hands back: the summary it wrote and, for a real-time run, the
@@ -342,7 +348,13 @@ impl RunOutputs {
             files,
             summary: SummaryRecorder::new(run, label, model, dt),
             timing: TimingRecorder::new(dir.join(TIMING_FILE)),
+            progress: None,
         })
+    }
+
+    /// Shows the run's progress and what it waits for on stderr ([`progress::Progress`]).
+    pub fn set_progress(&mut self, progress: progress::Progress) {
+        self.progress = Some(progress);
     }
 
     /// Records in `summary.json` the `[controller]` table the run's controller was given.
@@ -377,12 +389,21 @@ impl RunOutputs {
 impl Recorder for RunOutputs {
     fn record(&mut self, rec: &StepRecord, write_row: bool) -> std::io::Result<()> {
         self.files.record(rec, write_row)?;
+        if let Some(p) = &mut self.progress {
+            p.record(rec, write_row)?;
+        }
         self.summary.record(rec, write_row)
     }
 
     fn event(&mut self, event: &Event<'_>) -> std::io::Result<()> {
         self.summary.event(event)?;
         self.files.event(event)
+    }
+
+    fn waiting_for_controller(&mut self, step: u64) {
+        if let Some(p) = &mut self.progress {
+            p.waiting_for_controller(step);
+        }
     }
 
     fn timing(&mut self, timing: &Timing) -> std::io::Result<()> {
@@ -394,6 +415,9 @@ impl Recorder for RunOutputs {
     fn flush(&mut self) -> std::io::Result<()> {
         let files = self.files.flush();
         let timing = self.timing.flush();
+        if let Some(p) = &mut self.progress {
+            let _ = p.flush();
+        }
         files.and(timing)
     }
 }

@@ -54,6 +54,12 @@ impl Recorder for Tee {
         self.parts.iter_mut().try_for_each(|p| p.timing(timing))
     }
 
+    fn waiting_for_controller(&mut self, step: u64) {
+        for p in &mut self.parts {
+            p.waiting_for_controller(step);
+        }
+    }
+
     /// Flushes every recorder, also those after one that failed; returns the first error.
     fn flush(&mut self) -> std::io::Result<()> {
         let mut first = Ok(());

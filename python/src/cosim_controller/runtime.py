@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Callable, List, Optional, Sequence, Union
 
 from . import wire
-from .link import ControllerLink, Interrupted, LinkError
+from .link import ControllerLink, Interrupted, LinkError, Timeout
 from .model import Model
 
 #: Longest wait for the plant's answer to an Abort (so that it can still read ours).
@@ -165,14 +165,47 @@ class Runtime:
         return c
 
 
-def run(runtime: Runtime, link: ControllerLink, connect_timeout: float, step_timeout: float) -> int:
+# How long the controller waits for the plant before it says so (as the Rust processes do).
+WAIT_NOTICE_AFTER_S = 1.0
+
+
+def _recv_noting(link: ControllerLink, deadline: float, notice) -> wire.PlantState:
+    """``link.recv(deadline)``, calling ``notice()`` once if nothing came within
+    WAIT_NOTICE_AFTER_S; a Timeout then names the whole wait."""
+    started = time.monotonic()
+    first = min(deadline, started + WAIT_NOTICE_AFTER_S)
+    try:
+        return link.recv(first)
+    except Timeout:
+        if first >= deadline:
+            raise
+    if notice is not None:
+        notice()
+    try:
+        return link.recv(deadline)
+    except Timeout as e:
+        raise Timeout(
+            f"run {link.run}: no message from the plant ({link.plant_node}) within "
+            f"{time.monotonic() - started:.1f} s"
+        ) from e
+
+
+def run(
+    runtime: Runtime,
+    link: ControllerLink,
+    connect_timeout: float,
+    step_timeout: float,
+    notice=None,
+) -> int:
     """Runs the controller side until the plant sends End; returns the steps answered.
 
+    ``notice``, if given, is called once when the plant has not appeared within a second.
     Raises ControllerError (or LinkError) with the reason; before it does, it tells the plant
     with an Abort whenever the plant can still act on it."""
     deadline = time.monotonic() + connect_timeout
     while True:
-        plant = link.recv(deadline)
+        plant = _recv_noting(link, deadline, notice)
+        notice = None
         if plant.header.kind == wire.HELLO:
             break
         if plant.header.kind == wire.ABORT:

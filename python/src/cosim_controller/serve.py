@@ -130,7 +130,14 @@ def serve(name: str, build: Callable[[Model, Params], Law], argv=None) -> int:
             timeouts[key] = float(v)
         runtime = Runtime(model, law, name, model.dt_ns)
         link = ControllerLink(args.run, args.wait, stop=lambda: bool(stopped))
-        n = run(runtime, link, timeouts["connect_timeout"], timeouts["step_timeout"])
+        def waiting():
+            print(
+                f"{name}: run {args.run}: waiting for the plant (one started with --run "
+                f"{args.run} and the same configuration)",
+                file=sys.stderr,
+            )
+
+        n = run(runtime, link, timeouts["connect_timeout"], timeouts["step_timeout"], waiting)
         print(f"{name}: answered {n} steps", file=sys.stderr)
         return 0
     except (ParamError, ModelError, ControllerError, LinkError) as e:
