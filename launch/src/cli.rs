@@ -217,6 +217,10 @@ pub struct PaperArgs {
     /// (the command as for `cosim run --controller-cmd`).
     #[arg(long, value_name = "COMMAND")]
     pub controller_cmd: Option<String>,
+    /// Also write each scenario's arm.gif: the arm moving over its desired and actual tip
+    /// paths (`output.animation = true`; a few seconds more per scenario).
+    #[arg(long)]
+    pub animate: bool,
     /// Replace the outputs of an earlier `cosim paper` in the output directory (refused
     /// otherwise).
     #[arg(long)]
@@ -283,6 +287,7 @@ impl PaperArgs {
                 .as_deref()
                 .map(split_command)
                 .transpose()?,
+            animate: self.animate,
             force: self.force,
         })
     }

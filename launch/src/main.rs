@@ -110,6 +110,7 @@ fn bench(a: &cosim_launch::cli::BenchArgs) -> anyhow::Result<()> {
             config: None,
             transport: cosim_launch::supervisor::RunTransport::default(),
             controller_cmd: None,
+            animate: false,
             force: false,
         };
         cosim_launch::paper::run_paper(&options).map(|r| r.figure_errors)

@@ -69,6 +69,8 @@ pub struct PaperOptions {
     /// configuration's torque limits beside the paper's three (see `cosim run
     /// --controller-cmd`).
     pub controller_cmd: Option<Vec<String>>,
+    /// Also write each scenario's `arm.gif` (`output.animation = true`).
+    pub animate: bool,
     /// Replace the outputs of an earlier `cosim paper` in `out` (refused otherwise).
     pub force: bool,
 }
@@ -164,6 +166,22 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
             }
         }
         None => text,
+    };
+    let text = if args.animate {
+        let source = args
+            .config
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("configs/paper.toml"));
+        let mut cfg = RunConfig::from_toml_str(&text, &source)?;
+        cfg.output.animation = true;
+        let with = toml::to_string(&cfg)
+            .with_context(|| format!("cannot write {} back as TOML", source.display()))?;
+        format!(
+            "# {} with output.animation = true, as used by `cosim paper --animate`.\n{with}",
+            source.display()
+        )
+    } else {
+        text
     };
     // Every output directory is checked before the first run starts, so that a refusal
     // (earlier outputs without --force, another live run) leaves nothing half done.

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use nix::fcntl::{Flock, FlockArg, OFlag};
 
 /// Files a run writes into its output directory.
-pub const RUN_FILES: [&str; 7] = [
+pub const RUN_FILES: [&str; 8] = [
     "log.csv",
     "summary.json",
     "model.json",
@@ -23,6 +23,7 @@ pub const RUN_FILES: [&str; 7] = [
     "timing.csv",
     "figure.png",
     "latency.png",
+    "arm.gif",
 ];
 
 /// The lock file of an output directory.

@@ -537,11 +537,17 @@ pub struct OutputConfig {
     /// Write every k-th step to log.csv (default 1: every step). The summary always covers
     /// every step.
     pub log_every: u64,
+    /// Also write `arm.gif`, the arm moving over its desired and actual tip paths, after the
+    /// run (default false: it takes a few seconds to encode).
+    pub animation: bool,
 }
 
 impl Default for OutputConfig {
     fn default() -> Self {
-        Self { log_every: 1 }
+        Self {
+            log_every: 1,
+            animation: false,
+        }
     }
 }
 

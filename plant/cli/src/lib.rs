@@ -150,6 +150,14 @@ fn with_outputs(
     for e in write_figures(out, label, &model, &report) {
         eprintln!("cosim-plant: warning: figure not written: {e}");
     }
+    if spec.cfg.output.animation && report.summary.steps > 0 {
+        let gif = out.join(ANIMATION_FILE);
+        if let Err(e) = animation_from_log(&out.join(LOG_FILE), label, &model)
+            .and_then(|a| cosim_figures::animate_arm(&gif, &a).map_err(|e| e.to_string()))
+        {
+            eprintln!("cosim-plant: warning: {ANIMATION_FILE} not written: {e}");
+        }
+    }
     match error {
         Some(e) => bail!("{e} (outputs up to the failure are in {})", out.display()),
         None => Ok(report.summary),
@@ -180,6 +188,90 @@ pub fn figure_data_from_log(
         v_d: s.v_d,
         vnull: s.vnull,
         vnull_d: s.vnull_d,
+    })
+}
+
+/// The animation of a run (`output.animation = true`).
+pub const ANIMATION_FILE: &str = "arm.gif";
+
+/// Frames per second of `arm.gif`.
+pub const ANIMATION_FPS: u32 = 25;
+/// Most frames of `arm.gif`; a longer run is shown faster than real time.
+pub const ANIMATION_MAX_FRAMES: usize = 250;
+/// Most path samples drawn per frame.
+const ANIMATION_PATH_POINTS: usize = 2_000;
+
+/// The arm animation of a run from its log: the joint origins and the tip by forward
+/// kinematics of `model` at the logged joint angles, at [`ANIMATION_FPS`] frames per simulated
+/// second (at most [`ANIMATION_MAX_FRAMES`], evenly spread), over the desired and actual tip
+/// paths; saturated joints from the log's `saturated` mask.
+pub fn animation_from_log(
+    path: &Path,
+    title: &str,
+    model: &RobotModel,
+) -> Result<cosim_figures::ArmAnimation, String> {
+    use cosim_common::physics::dynamics::{forward_kinematics, RobotData};
+    let log = read_log(path)?;
+    let n = model.dof();
+    let col = |name: &str| {
+        log.column(name)
+            .ok_or_else(|| format!("{}: no column {name}", path.display()))
+    };
+    let t_col = col("t")?;
+    let q_cols: Vec<usize> = (1..=n)
+        .map(|j| col(&format!("q{j}")))
+        .collect::<Result<_, _>>()?;
+    let task = log.count("p").min(3);
+    let p_cols: Vec<usize> = (1..=task)
+        .map(|i| col(&format!("p{i}")))
+        .collect::<Result<_, _>>()?;
+    let pd_cols: Vec<usize> = (1..=task)
+        .map(|i| col(&format!("p_d{i}")))
+        .collect::<Result<_, _>>()?;
+    let sat_col = col("saturated")?;
+    let rows = &log.rows;
+    if rows.is_empty() {
+        return Err(format!("{}: no step recorded", path.display()));
+    }
+    let cell = |r: &Vec<f64>, c: usize| r.get(c).copied().unwrap_or(f64::NAN);
+    let point = |r: &Vec<f64>, cols: &[usize]| {
+        let mut p = [0.0; 3];
+        for (k, &c) in cols.iter().enumerate() {
+            p[k] = cell(r, c);
+        }
+        p
+    };
+    let duration = cell(rows.last().unwrap_or(&rows[0]), t_col) - cell(&rows[0], t_col);
+    let wanted =
+        ((duration * f64::from(ANIMATION_FPS)).ceil() as usize + 1).clamp(1, ANIMATION_MAX_FRAMES);
+    let mut data = RobotData::new(model);
+    let mut q = nalgebra::DVector::zeros(n);
+    let frames = (0..wanted)
+        .map(|i| {
+            let r = &rows[i * (rows.len() - 1) / (wanted - 1).max(1)];
+            for (j, &c) in q_cols.iter().enumerate() {
+                q[j] = cell(r, c);
+            }
+            forward_kinematics(model, &mut data, &q);
+            cosim_figures::ArmFrame {
+                t: cell(r, t_col),
+                // The base frame is the world frame.
+                base: [0.0; 3],
+                points: data.origin.iter().map(|o| [o.x, o.y, o.z]).collect(),
+                saturated: cell(r, sat_col) as u32,
+            }
+        })
+        .collect();
+    let stride = rows.len().div_ceil(ANIMATION_PATH_POINTS).max(1);
+    let sampled = || rows.iter().step_by(stride);
+    Ok(cosim_figures::ArmAnimation {
+        title: title.into(),
+        planar: model.task_dim() == 2,
+        frames,
+        desired: sampled().map(|r| point(r, &pd_cols)).collect(),
+        actual: sampled().map(|r| point(r, &p_cols)).collect(),
+        path_t: sampled().map(|r| cell(r, t_col)).collect(),
+        frame_ms: 1000 / ANIMATION_FPS,
     })
 }
 

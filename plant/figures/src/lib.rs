@@ -11,6 +11,7 @@
 //! [`FigureError::NoFont`]): the `COSIM_FONT` environment variable, if set, names the font file,
 //! otherwise a few common locations of DejaVu Sans, Liberation Sans and FreeSans are tried.
 //!
+//! [`animate_arm`] writes an animated GIF of the arm moving over its tip paths.
 //! [`plot_latency`] draws timing histograms. The crate takes plain data ([`FigureData`],
 //! [`HistogramSeries`]) and knows nothing of how a run produced it.
 //!
@@ -1077,9 +1078,258 @@ pub fn plot_latency(
     draw().map_err(|e| draw_error(e.to_string()))
 }
 
+/// One frame of an arm animation: where the joints and the tip are at time `t`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ArmFrame {
+    /// Time of the frame, s.
+    pub t: f64,
+    /// Where the arm is fixed to the world (drawn as a grey post to the first joint), m.
+    pub base: [f64; 3],
+    /// Joint origins from the base out, then the tip, world frame, m.
+    pub points: Vec<[f64; 3]>,
+    /// Joints at their torque limit, bit i = joint i + 1.
+    pub saturated: u32,
+}
+
+/// What [`animate_arm`] draws: the arm moving over its desired and actual tip paths.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ArmAnimation {
+    /// Title drawn above the views.
+    pub title: String,
+    /// A planar arm (motion in the x–y plane): one top view; otherwise a top view (x–y) and
+    /// a side view (x–z).
+    pub planar: bool,
+    /// The frames, in time order.
+    pub frames: Vec<ArmFrame>,
+    /// The desired tip path over the whole run, m.
+    pub desired: Vec<[f64; 3]>,
+    /// The actual tip path, paired with `desired` sample by sample: drawn up to the frame's
+    /// time, using `path_t`.
+    pub actual: Vec<[f64; 3]>,
+    /// Time of every path sample, s.
+    pub path_t: Vec<f64>,
+    /// Delay between frames, ms.
+    pub frame_ms: u32,
+}
+
+/// Image size of [`animate_arm`] per view, px.
+const ARM_VIEW_SIZE: (u32, u32) = (560, 560);
+
+/// An animated GIF at `path` (which must end in `.gif`): per frame, the arm's links as thick
+/// lines from joint to joint (a grey post from the base to the first), each joint a circle (filled red while at its torque limit),
+/// the desired tip path dashed grey, the actual path so far solid blue, in one top view for a
+/// planar arm and a top and a side view otherwise, all with the same fixed, equal-aspect
+/// ranges. Returns [`FigureError::Empty`] without frames.
+pub fn animate_arm(path: &Path, anim: &ArmAnimation) -> Result<(), FigureError> {
+    font()?;
+    if anim.frames.is_empty() {
+        return Err(FigureError::Empty);
+    }
+    let draw_error = |reason: String| FigureError::Draw {
+        path: path.display().to_string(),
+        reason,
+    };
+    // Views as pairs of coordinate indices: (x, y) from above, (x, z) from the side.
+    let views: &[(usize, usize, &str)] = if anim.planar {
+        &[(0, 1, "top view (x, y)")]
+    } else {
+        &[(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")]
+    };
+    let finite = |p: &&[f64; 3]| p.iter().all(|c| c.is_finite());
+    let all: Vec<[f64; 3]> = anim
+        .frames
+        .iter()
+        .flat_map(|f| f.points.iter().copied().chain(std::iter::once(f.base)))
+        .chain(anim.desired.iter().copied())
+        .chain(anim.actual.iter().copied())
+        .filter(|p| finite(&p))
+        .collect();
+    if all.is_empty() {
+        return Err(FigureError::Empty);
+    }
+    // One equal-aspect square range per view, 8 % margin.
+    let square = |a: usize, b: usize| {
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in &all {
+            for (k, c) in [a, b].into_iter().enumerate() {
+                lo[k] = lo[k].min(p[c]);
+                hi[k] = hi[k].max(p[c]);
+            }
+        }
+        let half = 0.5 * (hi[0] - lo[0]).max(hi[1] - lo[1]).max(1e-3) * 1.08;
+        let mid = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])];
+        (mid[0] - half..mid[0] + half, mid[1] - half..mid[1] + half)
+    };
+    let size = (ARM_VIEW_SIZE.0 * views.len() as u32, ARM_VIEW_SIZE.1 + 56);
+    let draw = || -> Result<(), Box<dyn Error>> {
+        let root = BitMapBackend::gif(path, size, anim.frame_ms.max(10))?.into_drawing_area();
+        for frame in &anim.frames {
+            root.fill(&WHITE)?;
+            let (head, body) = root.split_vertically(56);
+            head.draw(&Text::new(
+                format!("{}   t = {:.2} s", anim.title, frame.t),
+                (10, 8),
+                (FONT_FAMILY, 18).into_font(),
+            ))?;
+            head.draw(&Text::new(
+                "tip path: desired dashed grey, actual blue; a joint at its torque limit red",
+                (10, 32),
+                (FONT_FAMILY, 13).into_font(),
+            ))?;
+            let panes = body.split_evenly((1, views.len()));
+            for (pane, &(a, b, name)) in panes.iter().zip(views) {
+                let (xr, yr) = square(a, b);
+                let mut chart = ChartBuilder::on(pane)
+                    .caption(name, (FONT_FAMILY, 14))
+                    .margin(8)
+                    .x_label_area_size(30)
+                    .y_label_area_size(45)
+                    .build_cartesian_2d(xr, yr)?;
+                chart
+                    .configure_mesh()
+                    .x_desc("m")
+                    .y_desc("m")
+                    .label_style((FONT_FAMILY, 12))
+                    .light_line_style(WHITE.mix(0.0))
+                    .draw()?;
+                let xy = |p: &[f64; 3]| (p[a], p[b]);
+                chart.draw_series(std::iter::once(DashedPathElement::new(
+                    anim.desired.iter().filter(finite).map(xy),
+                    6,
+                    4,
+                    RGBColor(150, 150, 150).stroke_width(2),
+                )))?;
+                let upto = anim.path_t.partition_point(|&t| t <= frame.t);
+                chart.draw_series(LineSeries::new(
+                    anim.actual[..upto.min(anim.actual.len())]
+                        .iter()
+                        .filter(finite)
+                        .map(xy),
+                    BLUE.stroke_width(2),
+                ))?;
+                let pts: Vec<(f64, f64)> = frame.points.iter().map(xy).collect();
+                if let Some(&first) = pts.first() {
+                    let base = xy(&frame.base);
+                    chart.draw_series(std::iter::once(PathElement::new(
+                        vec![base, first],
+                        RGBColor(120, 120, 120).stroke_width(5),
+                    )))?;
+                }
+                chart.draw_series(std::iter::once(PathElement::new(
+                    pts.clone(),
+                    BLACK.stroke_width(5),
+                )))?;
+                let joints = pts.len().saturating_sub(1);
+                for (j, &p) in pts.iter().enumerate().take(joints) {
+                    if frame.saturated & (1 << j) != 0 {
+                        // Large enough to keep its colour through the GIF's palette.
+                        chart.draw_series(std::iter::once(Circle::new(p, 12, RED.filled())))?;
+                    } else {
+                        chart.draw_series(std::iter::once(Circle::new(p, 7, WHITE.filled())))?;
+                        chart.draw_series(std::iter::once(Circle::new(
+                            p,
+                            7,
+                            BLACK.stroke_width(2),
+                        )))?;
+                    }
+                }
+                if let Some(&tip) = pts.last() {
+                    chart.draw_series(std::iter::once(Circle::new(tip, 4, BLUE.filled())))?;
+                }
+            }
+            root.present()?;
+        }
+        Ok(())
+    };
+    draw().map_err(|e| draw_error(e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A two-link arm swinging through a quarter turn, joint 1 at its limit in the second
+    /// half.
+    fn swing(frames: usize) -> ArmAnimation {
+        let frames: Vec<ArmFrame> = (0..frames)
+            .map(|i| {
+                let a = std::f64::consts::FRAC_PI_2 * i as f64 / (frames - 1).max(1) as f64;
+                let elbow = [0.3 * a.cos(), 0.3 * a.sin(), 0.0];
+                let tip = [
+                    elbow[0] + 0.2 * (2.0 * a).cos(),
+                    elbow[1] + 0.2 * (2.0 * a).sin(),
+                    0.0,
+                ];
+                ArmFrame {
+                    t: i as f64 * 0.04,
+                    base: [0.0; 3],
+                    points: vec![[0.0; 3], elbow, tip],
+                    saturated: u32::from(2 * i >= frames),
+                }
+            })
+            .collect();
+        let path: Vec<[f64; 3]> = frames.iter().map(|f| f.points[2]).collect();
+        ArmAnimation {
+            title: "swing".into(),
+            planar: true,
+            path_t: frames.iter().map(|f| f.t).collect(),
+            desired: path.clone(),
+            actual: path,
+            frames,
+            frame_ms: 40,
+        }
+    }
+
+    /// Frames of the GIF at `path`, as RGBA images.
+    fn gif_frames(path: &Path) -> Vec<(u16, u16, Vec<u8>)> {
+        let mut opts = gif::DecodeOptions::new();
+        opts.set_color_output(gif::ColorOutput::RGBA);
+        let mut d = opts.read_info(std::fs::File::open(path).unwrap()).unwrap();
+        let mut out = Vec::new();
+        while let Some(f) = d.read_next_frame().unwrap() {
+            out.push((f.width, f.height, f.buffer.to_vec()));
+        }
+        out
+    }
+
+    fn reddish_pixels(rgba: &[u8]) -> usize {
+        rgba.chunks(4)
+            .filter(|p| p[0] > 200 && p[1] < 60 && p[2] < 60)
+            .count()
+    }
+
+    #[test]
+    fn an_arm_animation_has_a_frame_each_and_shows_a_saturated_joint_red() {
+        if font().is_err() {
+            eprintln!("skipped: no font for the figures");
+            return;
+        }
+        let dir = std::env::temp_dir().join(format!("cosim-anim-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("arm.gif");
+        animate_arm(&path, &swing(12)).unwrap();
+        let frames = gif_frames(&path);
+        assert_eq!(frames.len(), 12);
+        // Joint 1 is at its limit from frame 6 on: red appears then, and not before.
+        assert_eq!(reddish_pixels(&frames[2].2), 0);
+        assert!(
+            reddish_pixels(&frames[9].2) > 20,
+            "{}",
+            reddish_pixels(&frames[9].2)
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_arm_animation_without_frames_is_refused() {
+        let path = std::env::temp_dir().join("cosim-anim-empty.gif");
+        let mut a = swing(3);
+        a.frames.clear();
+        assert!(matches!(
+            animate_arm(&path, &a),
+            Err(FigureError::Empty | FigureError::NoFont { .. })
+        ));
+    }
 
     /// A fresh directory under the system temp dir for this test's images (removed when the
     /// test passes; set COSIM_FIG_SAMPLES=<dir> to keep copies of the two sample figures).
