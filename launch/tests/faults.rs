@@ -27,14 +27,6 @@ fn hold_config(dir: &Path, seconds: f64) -> std::path::PathBuf {
     )
 }
 
-/// Held by each real-time test and by the test that runs eight runs at once: real-time
-/// tests measure what a plant does against the wall clock, which sixteen busy processes on
-/// the machine's cores would distort. (Tests in this file run in parallel otherwise.)
-fn wall_clock_alone() -> std::sync::MutexGuard<'static, ()> {
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    LOCK.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 fn events(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("events.log")).unwrap_or_default()
 }

@@ -21,6 +21,7 @@ fn lines(p: &Path) -> Vec<String> {
 /// laws differ there (they do: reconstruct keeps the task under saturation).
 #[test]
 fn a_handover_from_one_builtin_law_to_another_switches_at_the_step() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("ho-switch");
     let plain = config_with(&dir, &[]);
     let text = std::fs::read_to_string(&plain).unwrap();
@@ -57,6 +58,7 @@ fn a_handover_from_one_builtin_law_to_another_switches_at_the_step() {
 /// with plant.on_miss until the next one answers its Hello, and records both.
 #[test]
 fn a_handover_works_in_real_time() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("ho-rt");
     let text = std::fs::read_to_string(paper_toml()).unwrap();
     let cfg = dir.join("handed.toml");

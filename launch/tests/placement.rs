@@ -259,3 +259,24 @@ fn a_cpu_other_runs_share_is_not_free_when_its_owner_has_left() {
         assert_ne!(p["plant_cpu"].as_u64(), Some(allowed[0] as u64), "{p}");
     }
 }
+
+#[test]
+fn a_claim_directory_that_cannot_be_used_leaves_the_run_unpinned_and_says_why() {
+    let (dir, id) = scratch("place-noclaims");
+    // A file where the claim directory should be: no claim file can be made in it.
+    let claims = dir.join("not-a-directory");
+    std::fs::write(&claims, b"").unwrap();
+    let out = dir.join("out");
+    let o = run_with_claims(&claims, &out, &id, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let p = placement(&out);
+    assert!(
+        p["plant_cpu"].is_null() && p["controller_cpu"].is_null(),
+        "{p}"
+    );
+    assert_eq!(p["wait"], "hybrid", "{p}");
+    assert!(
+        p["reason"].as_str().unwrap().contains("cannot be used"),
+        "{p}"
+    );
+}

@@ -154,3 +154,12 @@ pub fn ctrl_args<'a>(id: &'a str, cfg: &'a str, name: &'a str) -> Vec<&'a str> {
         name,
     ]
 }
+
+/// Held by each real-time test and by the tests of its file that would run beside it: a
+/// real-time test measures what a plant does against the wall clock, which busy lockstep
+/// pairs on the machine's two cores would distort. (Tests of one file run in parallel
+/// otherwise.)
+pub fn wall_clock_alone() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
