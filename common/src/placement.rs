@@ -384,6 +384,7 @@ pub fn place(
             };
             let spread = std::process::id() as usize;
             let n = allowed.len().max(1);
+            let dir = claim_dir();
             let mut unavailable = None;
             // Start at a CPU that depends on the process id, so that runs started at once
             // try different CPUs first.
@@ -393,8 +394,8 @@ pub fn place(
                 }
                 let cpu = allowed[(spread + i) % n];
                 // Free: no owner, and no run sharing it (an owner may leave its sharers behind).
-                let claim = try_claim(cpu).and_then(|f| match f {
-                    Some(f) => Ok(sharers_in(&claim_dir(), cpu)?.0.eq(&0).then_some(f)),
+                let claim = try_claim_in(&dir, cpu).and_then(|f| match f {
+                    Some(f) => Ok(sharers_in(&dir, cpu)?.0.eq(&0).then_some(f)),
                     None => Ok(None),
                 });
                 match claim {
@@ -412,7 +413,7 @@ pub fn place(
                     && wait != Some(WaitStrategy::Spin)
                     && wait != Some(WaitStrategy::Hybrid) =>
                 {
-                    let shared = match share_least_used_in(&claim_dir(), &allowed, spread) {
+                    let shared = match share_least_used_in(&dir, &allowed, spread) {
                         Ok(Some((cpu, f))) => {
                             claims.held.push((cpu, f));
                             cpu
@@ -438,7 +439,7 @@ pub fn place(
                         reason: format!(
                             "the CPU claims in {} cannot be used ({e}), so other runs are not \
                              seen: not pinned, waiting {w}",
-                            claim_dir().display()
+                            dir.display()
                         ),
                     }
                 }

@@ -151,37 +151,31 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
     let config = out.join("config.toml");
     // A URDF path in the configuration is relative to the file it was written in: check the
     // configuration where it is, and keep it resolved (absolute URDF path) with the results.
-    let text = match &args.config {
-        Some(p) => {
-            let cfg = RunConfig::from_toml_str(&text, p)?;
-            if cfg.robot.urdf.is_some() {
-                let resolved = toml::to_string(&cfg)
-                    .with_context(|| format!("cannot write {} back as TOML", p.display()))?;
-                format!(
-                    "# {} with its URDF path resolved, as used by `cosim paper`.\n{resolved}",
-                    p.display()
-                )
-            } else {
-                text
-            }
-        }
-        None => text,
-    };
-    let text = if args.animate {
-        let source = args
-            .config
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("configs/paper.toml"));
-        let mut cfg = RunConfig::from_toml_str(&text, &source)?;
+    // With --animate the copy also sets output.animation. Either way it is written back as
+    // TOML, with a first line that says why.
+    let source = args
+        .config
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("configs/paper.toml"));
+    let mut cfg = RunConfig::from_toml_str(&text, &source)?;
+    let mut changes = Vec::new();
+    if args.config.is_some() && cfg.robot.urdf.is_some() {
+        changes.push("its URDF path resolved");
+    }
+    if args.animate {
         cfg.output.animation = true;
-        let with = toml::to_string(&cfg)
+        changes.push("output.animation = true");
+    }
+    let text = if changes.is_empty() {
+        text
+    } else {
+        let written = toml::to_string(&cfg)
             .with_context(|| format!("cannot write {} back as TOML", source.display()))?;
         format!(
-            "# {} with output.animation = true, as used by `cosim paper --animate`.\n{with}",
-            source.display()
+            "# {} with {}, as used by `cosim paper`.\n{written}",
+            source.display(),
+            changes.join(" and ")
         )
-    } else {
-        text
     };
     // Every output directory is checked before the first run starts, so that a refusal
     // (earlier outputs without --force, another live run) leaves nothing half done.
