@@ -15,8 +15,9 @@ use std::path::{Path, PathBuf};
 use nix::fcntl::{Flock, FlockArg, OFlag};
 
 /// Files a run writes into its output directory.
-pub const RUN_FILES: [&str; 8] = [
+pub const RUN_FILES: [&str; 9] = [
     "log.csv",
+    "log.mcap",
     "summary.json",
     "model.json",
     "events.log",

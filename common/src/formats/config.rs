@@ -540,6 +540,9 @@ pub struct OutputConfig {
     /// Also write `arm.gif`, the arm moving over its desired and actual tip paths, after the
     /// run (default false: it takes a few seconds to encode).
     pub animation: bool,
+    /// Also write `log.mcap` beside `log.csv`: the same rows, the link transforms and the
+    /// robot description, for Foxglove and PlotJuggler (default false).
+    pub mcap: bool,
 }
 
 impl Default for OutputConfig {
@@ -547,6 +550,7 @@ impl Default for OutputConfig {
         Self {
             log_every: 1,
             animation: false,
+            mcap: false,
         }
     }
 }

@@ -125,6 +125,23 @@ fn with_outputs(
         .with_context(|| format!("cannot create outputs in {}", out.display()))?;
     cosim_plant::output::write_model_file(out, &model, spec.cfg.dt_ns())
         .with_context(|| format!("cannot write the model description in {}", out.display()))?;
+    if spec.cfg.output.mcap {
+        let mcap = cosim_plant::output::McapLog::create(
+            &out.join(cosim_plant::output::MCAP_FILE),
+            run_id,
+            label,
+            &model,
+            spec.cfg.dt_ns(),
+        )
+        .with_context(|| {
+            format!(
+                "cannot create {} in {}",
+                cosim_plant::output::MCAP_FILE,
+                out.display()
+            )
+        })?;
+        outputs.add(mcap);
+    }
     outputs.set_controller_params(
         serde_json::to_value(spec.cfg.controller.table())
             .context("the [controller] table as JSON")?,

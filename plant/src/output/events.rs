@@ -20,6 +20,14 @@ pub const FOREIGN_EVENTS_LOGGED: u64 = 100;
 pub struct EventsLog {
     path: PathBuf,
     out: Option<BufWriter<File>>,
+    text: EventText,
+}
+
+/// The one-line text of each event, as `events.log` and the MCAP log's `/events` write it;
+/// counts the foreign messages to stop describing them after the first
+/// [`FOREIGN_EVENTS_LOGGED`].
+#[derive(Debug, Default)]
+pub struct EventText {
     foreign: u64,
 }
 
@@ -29,14 +37,16 @@ impl EventsLog {
         Self {
             path,
             out: None,
-            foreign: 0,
+            text: EventText::default(),
         }
     }
+}
 
+impl EventText {
     /// The line of `event`, or `None` for a foreign message beyond the first
     /// [`FOREIGN_EVENTS_LOGGED`] + 1 (the last of those says that further ones are only
     /// counted).
-    fn line(&mut self, event: &Event<'_>) -> Option<String> {
+    pub fn line(&mut self, event: &Event<'_>) -> Option<String> {
         Some(match event {
             Event::Rejected {
                 step,
@@ -111,7 +121,7 @@ impl Recorder for EventsLog {
     }
 
     fn event(&mut self, event: &Event<'_>) -> std::io::Result<()> {
-        let Some(text) = self.line(event) else {
+        let Some(text) = self.text.line(event) else {
             return Ok(());
         };
         let out = match &mut self.out {

@@ -1,15 +1,16 @@
 //! What a run leaves behind, written by [`Recorder`]s as the run goes: `log.csv` (one row per
 //! logged control step, full f64 precision, [`csv_log`]), `summary.json` (error, torque and
 //! timing figures, [`summary`]), `events.log` ([`events`]) and, in real time, `timing.csv`
-//! with the timing histograms ([`timing`]). [`RunOutputs`] is the set a run writes, composed
-//! with a [`Tee`]; a further output format is one more `Recorder` added where that tee is
-//! built.
+//! with the timing histograms ([`timing`]); `log.mcap` when asked ([`mcap_log`]).
+//! [`RunOutputs`] is the set a run writes, composed with a [`Tee`]; a further output format is
+//! one more `Recorder` ([`RunOutputs::add`]).
 //!
 //! Every file is written as the run goes and flushed when the run ends, successfully or not,
 //! so a run that fails keeps every step it had recorded.
 
 pub mod csv_log;
 pub mod events;
+pub mod mcap_log;
 pub mod progress;
 pub mod summary;
 pub mod tee;
@@ -21,7 +22,8 @@ use cosim_common::msg::{JointCommand, PlantState, MAX_DOF, MAX_TASK};
 use cosim_common::physics::model::RobotModel;
 
 pub use csv_log::{csv_header, read_log, CsvLog, LogSeries, LogTable, LOG_FILE};
-pub use events::{EventsLog, EVENTS_FILE, FOREIGN_EVENTS_LOGGED};
+pub use events::{EventText, EventsLog, EVENTS_FILE, FOREIGN_EVENTS_LOGGED};
+pub use mcap_log::{McapLog, MCAP_FILE};
 pub use summary::{
     rss_kib, write_summary, ErrorStats, RealtimeSummary, Summary, SummaryRecorder, SUMMARY_FILE,
 };
@@ -350,6 +352,12 @@ impl RunOutputs {
             timing: TimingRecorder::new(dir.join(TIMING_FILE)),
             progress: None,
         })
+    }
+
+    /// Adds a further output, fed every step and event after those already there and
+    /// flushed with them.
+    pub fn add(&mut self, recorder: impl Recorder + Send + 'static) {
+        self.files = std::mem::take(&mut self.files).with(recorder);
     }
 
     /// Shows the run's progress and what it waits for on stderr ([`progress::Progress`]).
