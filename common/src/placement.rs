@@ -229,6 +229,17 @@ pub fn pin_process(pid: u32, cpu: usize) -> Result<(), String> {
         .map_err(|e| format!("cannot pin process {pid} to CPU {cpu}: {e}"))
 }
 
+/// Lets the calling thread run on any of `cpus` (e.g. a helper thread of a pinned process
+/// that should also use its peer's CPU).
+pub fn allow_this_thread(cpus: &[usize]) -> Result<(), String> {
+    let mut set = nix::sched::CpuSet::new();
+    for &cpu in cpus {
+        set.set(cpu).map_err(|e| format!("CPU {cpu}: {e}"))?;
+    }
+    nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
+        .map_err(|e| format!("cannot move this thread to CPUs {}: {e}", cpu_list(cpus)))
+}
+
 /// `0-3`, `0,2`: a list of CPUs as `taskset` and the kernel write them.
 fn cpu_list(cpus: &[usize]) -> String {
     let mut parts: Vec<String> = Vec::new();

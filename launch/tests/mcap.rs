@@ -66,9 +66,13 @@ fn same_as_log(
     );
     for (i, v) in values.iter().enumerate() {
         let col = table.column(&format!("{field}{}", i + 1)).unwrap();
-        let x = v
-            .as_f64()
-            .unwrap_or_else(|| panic!("step {step}: {field}[{i}] = {v}"));
+        // JSON has no NaN: serde_json writes it as null.
+        let x = match v {
+            Value::Null => f64::NAN,
+            v => v
+                .as_f64()
+                .unwrap_or_else(|| panic!("step {step}: {field}[{i}] = {v}")),
+        };
         assert!(
             x == row[col] || (x.is_nan() && row[col].is_nan()),
             "step {step}: {field}[{i}] is {x} in log.mcap, {} in log.csv",
@@ -247,5 +251,50 @@ fn a_run_that_fails_keeps_a_finished_mcap_with_the_rows_its_log_has() {
         summary.stats.map(|s| s.message_count as usize),
         Some(topics.values().map(Vec::len).sum()),
     );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn steps_without_a_valid_command_read_back_as_null_where_the_log_has_nan() {
+    let (dir, id) = scratch("mcap-lost");
+    let config = config_with(&dir, &[("mcap = false", "mcap = true")]);
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    text.push_str("\n[effects]\nloss = 0.05\nseed = 7\n");
+    std::fs::write(&config, text).unwrap();
+    let out = dir.join("out");
+    let o = run_cmd(&config, "reconstruct", &out, "in-process", &id);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let table = cosim_plant::output::read_log(&out.join("log.csv")).unwrap();
+    let (topics, _, _) = read_mcap(&out.join("log.mcap"));
+    let tau_cmd1 = table.column("tau_cmd1").unwrap();
+    let lost = table.rows.iter().filter(|r| r[tau_cmd1].is_nan()).count();
+    assert!(lost > 20, "about 5 % of 2000 steps lost, got {lost}");
+    let mut nulls = 0;
+    for (k, row) in table.rows.iter().enumerate() {
+        let (js, task) = (&topics["/joint_states"][k].1, &topics["/task"][k].1);
+        for f in ["q", "qd", "tau_raw", "tau_cmd", "tau"] {
+            same_as_log(js, f, row, &table, k as u64);
+        }
+        for f in ["p", "p_d", "v", "v_d", "vnull", "vnull_d"] {
+            same_as_log(task, f, row, &table, k as u64);
+        }
+        nulls += usize::from(js["tau_cmd"][0].is_null());
+    }
+    assert_eq!(nulls, lost);
+    // The scene leaves the missing targets out instead of writing null points.
+    for (_, s) in &topics["/scene"] {
+        for e in s["entities"].as_array().unwrap() {
+            for sph in e["spheres"].as_array().unwrap() {
+                assert!(sph["pose"]["position"]["x"].is_f64(), "{sph}");
+            }
+            for l in e["lines"].as_array().unwrap() {
+                assert!(l["points"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .all(|p| p["x"].is_f64()));
+            }
+        }
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

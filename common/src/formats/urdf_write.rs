@@ -24,6 +24,32 @@ pub fn link_name(model: &RobotModel, i: usize) -> String {
     }
 }
 
+/// `s` as XML attribute text.
+fn escape(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            '\'' => out.push_str("&apos;"),
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// The name of the fixed joint from the last link to the tip: `tip_joint`, with `_` added
+/// until no joint of the model has it.
+pub fn tip_joint_name(model: &RobotModel) -> String {
+    let mut name = "tip_joint".to_string();
+    while model.joints().iter().any(|j| j.name == name) {
+        name.push('_');
+    }
+    name
+}
+
 /// Roll, pitch and yaw of a rotation matrix in URDF's convention (R = Rz(yaw) Ry(pitch) Rx(roll)).
 fn rpy(rot: &Matrix3<f64>) -> [f64; 3] {
     if *rot == Matrix3::identity() {
@@ -57,12 +83,12 @@ pub fn to_urdf(model: &RobotModel) -> String {
     let reach: f64 = (0..n).map(|i| segment(model, i).norm()).sum::<f64>()
         + model.joints().first().map_or(0.0, |j| j.translation.norm());
     let radius = (0.025 * reach).clamp(0.005, 0.05);
-    let name = model.name().replace(['"', '<', '>', '&'], "_");
+    let name = escape(model.name());
     let mut out = String::new();
     let _ = writeln!(out, r#"<?xml version="1.0"?>"#);
     let _ = writeln!(
         out,
-        "<!-- {name}: written by cosim from the model it simulates (links base, link1..link{n}, tip). -->"
+        "<!-- Written by cosim from the model it simulates: links base, link1..link{n}, tip. -->"
     );
     let _ = writeln!(out, r#"<robot name="{name}">"#);
     let _ = writeln!(
@@ -120,7 +146,7 @@ pub fn to_urdf(model: &RobotModel) -> String {
             JointKind::Revolute => "revolute",
             JointKind::Prismatic => "prismatic",
         };
-        let jname = j.name.replace(['"', '<', '>', '&'], "_");
+        let jname = escape(&j.name);
         let _ = write!(out, r#"  <joint name="{jname}" type="{kind}">"#);
         let _ = write!(
             out,
@@ -144,7 +170,8 @@ pub fn to_urdf(model: &RobotModel) -> String {
     }
     let _ = write!(
         out,
-        r#"  <joint name="tip_joint" type="fixed"><parent link="{}"/><child link="tip"/>"#,
+        r#"  <joint name="{}" type="fixed"><parent link="{}"/><child link="tip"/>"#,
+        escape(&tip_joint_name(model)),
         link_name(model, n)
     );
     origin(&mut out, model.tip_rotation(), model.tip_translation());
@@ -227,10 +254,15 @@ mod tests {
     }
 
     /// The links are named base, link1..linkn and tip, each joint joins consecutive links,
-    /// and every moving link is drawn.
+    /// and every moving link is drawn; names that XML or the file's own tip joint would trip
+    /// over come through as they are.
     #[test]
     fn the_description_names_its_links_as_the_transforms_do() {
-        let model = RobotModel::paper_3r();
+        let mut parts = RobotModel::paper_3r().parts();
+        parts.name = "arm -- \"<&>\"".into();
+        parts.joints[0].name = "tip_joint".into();
+        parts.joints[1].name = "a<b>&\"c'".into();
+        let model = RobotModel::from_parts(parts).unwrap();
         let text = to_urdf(&model);
         let robot = urdf_rs::read_from_string(&text).unwrap();
         let names: Vec<&str> = robot.links.iter().map(|l| l.name.as_str()).collect();
@@ -242,5 +274,10 @@ mod tests {
         for l in &robot.links[1..4] {
             assert_eq!(l.visual.len(), 2, "{}: a sphere and a cylinder", l.name);
         }
+        assert_eq!(robot.name, model.name());
+        assert_eq!(robot.joints[0].name, "tip_joint");
+        assert_eq!(robot.joints[1].name, "a<b>&\"c'");
+        assert_eq!(robot.joints[3].name, "tip_joint_");
+        assert_eq!(read_back(&model).dof(), 3);
     }
 }

@@ -566,7 +566,7 @@ impl RobotModel {
     }
 
     /// Everything the model was built from.
-    fn parts(&self) -> ModelParts {
+    pub fn parts(&self) -> ModelParts {
         ModelParts {
             name: self.name.clone(),
             joints: self.joints.clone(),

@@ -132,6 +132,11 @@ fn with_outputs(
             label,
             &model,
             spec.cfg.dt_ns(),
+            // The writing thread may use both of the pair's CPUs.
+            spec.placement.as_ref().and_then(|p| {
+                let cpus: Vec<usize> = p.plant_cpu.into_iter().chain(p.controller_cpu).collect();
+                (!cpus.is_empty()).then_some(cpus)
+            }),
         )
         .with_context(|| {
             format!(

@@ -84,13 +84,16 @@ fn io_err(e: mcap::McapError) -> std::io::Error {
 impl McapLog {
     /// Creates the log at `path` (a new file; an existing one is an error) for a run of
     /// `model` with control period `dt_ns`, writes its description (schemas, channels, robot
-    /// description, attachments, metadata) and starts the writing thread.
+    /// description, attachments, metadata) and starts the writing thread, on `cpus` when
+    /// given (the CPUs of the run's two processes, so that the thread can use the
+    /// controller's while the plant's is busy) and otherwise where the plant runs.
     pub fn create(
         path: &Path,
         run: &str,
         label: &str,
         model: &RobotModel,
         dt_ns: u64,
+        cpus: Option<Vec<usize>>,
     ) -> std::io::Result<Self> {
         let file = create_file(path)?;
         let mut writer = Writer::start(BufWriter::new(file), run, label, model, dt_ns)?;
@@ -103,11 +106,12 @@ impl McapLog {
         let thread = std::thread::Builder::new()
             .name("cosim-mcap".into())
             .spawn(move || {
+                if let Some(cpus) = cpus {
+                    // Best effort: a thread that stays on the plant's CPU only runs slower.
+                    let _ = cosim_common::placement::allow_this_thread(&cpus);
+                }
                 let mut result = Ok(());
                 for msg in rx {
-                    if result.is_err() {
-                        continue;
-                    }
                     result = match msg {
                         Msg::Step(rec) => {
                             let r = writer.step(&rec);
@@ -116,6 +120,11 @@ impl McapLog {
                         }
                         Msg::Event { step, level, text } => writer.event(step, level, &text),
                     };
+                    if result.is_err() {
+                        // The queue closes with the receiver: the run's next record
+                        // fails with this error (see `send`).
+                        break;
+                    }
                 }
                 result.and_then(|()| writer.finish())
             })?;
@@ -154,7 +163,7 @@ impl McapLog {
         if sent {
             Ok(())
         } else {
-            // The thread has stopped: report why.
+            // The thread has stopped (a write failed): report why.
             self.finish()?;
             Err(std::io::Error::other(format!(
                 "{MCAP_FILE}: already finished"
@@ -475,14 +484,19 @@ struct SceneUpdate<'a> {
     entities: &'a [Entity<'a>],
 }
 
-/// The tip position of a task vector: its first three entries, z = 0 for a planar task.
-fn tip_point(x: &[f64]) -> Xyz {
+/// The tip position of a task vector: its first three entries; a planar task has two, and
+/// its plane's height is `z` (the tip's, by forward kinematics).
+fn tip_point(x: &[f64], z: f64) -> Xyz {
     let c = |i: usize| x.get(i).copied().unwrap_or(0.0);
     Xyz {
         x: c(0),
         y: c(1),
-        z: if x.len() >= 3 { c(2) } else { 0.0 },
+        z: if x.len() >= 3 { c(2) } else { z },
     }
+}
+
+fn finite(p: &Xyz) -> bool {
+    p.x.is_finite() && p.y.is_finite() && p.z.is_finite()
 }
 
 /// The JSON Schemas of the file, by name.
@@ -558,7 +572,7 @@ fn schemas() -> Vec<(&'static str, serde_json::Value)> {
                 json!({
             "timestamp": time, "step": step, "t": t,
             "task_not_held": {"type": "boolean", "description": "the controller could not hold the task within the limits"},
-            "task_residual": {"type": "number", "description": "task acceleration it could not deliver"}}),
+            "task_residual": {"type": ["number", "null"], "description": "task acceleration it could not deliver"}}),
             ),
         ),
         (
@@ -620,6 +634,8 @@ struct Writer {
     actual: Vec<Xyz>,
     pieces: usize,
     last_ts: Time,
+    /// The tip's height at the last transforms (the plane of a planar task).
+    tip_z: f64,
 }
 
 impl Writer {
@@ -675,7 +691,7 @@ impl Writer {
                 ("label".into(), label.into()),
                 ("model".into(), model.name().into()),
                 ("model_hash".into(), format!("{:016x}", model.hash())),
-                ("joints".into(), names.join(",")),
+                ("joints".into(), serde_json::to_string(&names)?),
                 ("dt_ns".into(), dt_ns.to_string()),
                 ("task".into(), model.task_space().name().into()),
                 ("fixed_frame".into(), "base".into()),
@@ -696,6 +712,7 @@ impl Writer {
             actual: Vec::with_capacity(PATH_PIECE + 1),
             pieces: 0,
             last_ts: Time::of_ns(0),
+            tip_z: 0.0,
         };
         w.buf.clear();
         serde_json::to_writer(&mut w.buf, &json!({ "data": urdf }))?;
@@ -779,11 +796,15 @@ impl Writer {
         let n = q.len();
         let joints = self.model.joints();
         let mut list = Vec::with_capacity(n + 1);
+        // The tip in the base frame, composed along the way.
+        let (mut world_rot, mut world_pos) = (Matrix3::identity(), Vector3::zeros());
         for (i, j) in joints.iter().enumerate() {
             let (rot, pos) = match j.kind {
                 JointKind::Revolute => (j.rotation * axis_rotation(&j.axis, q[i]), j.translation),
                 JointKind::Prismatic => (j.rotation, j.translation + j.rotation * j.axis * q[i]),
             };
+            world_pos += world_rot * pos;
+            world_rot *= rot;
             list.push(FrameTransform {
                 timestamp: ts,
                 parent_frame_id: &self.frames[i],
@@ -799,6 +820,7 @@ impl Writer {
             translation: (*self.model.tip_translation()).into(),
             rotation: self.model.tip_rotation().into(),
         });
+        self.tip_z = (world_pos + world_rot * self.model.tip_translation()).z;
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, &FrameTransforms { transforms: &list })
             .map_err(std::io::Error::other)
@@ -807,12 +829,23 @@ impl Writer {
     /// `/scene` into `self.buf`: the tip and its target, and a further piece of each path every
     /// [`PATH_PIECE`] rows.
     fn scene(&mut self, ts: Time, rec: &StepRecord) -> std::io::Result<()> {
-        let (p, p_d) = (tip_point(&rec.p[..rec.m]), tip_point(&rec.p_d[..rec.m]));
-        self.desired.push(p_d);
-        self.actual.push(p);
-        let spheres = [sphere(p_d, 0.02, DESIRED), sphere(p, 0.015, ACTUAL)];
+        let z = self.tip_z;
+        let (p, p_d) = (
+            tip_point(&rec.p[..rec.m], z),
+            tip_point(&rec.p_d[..rec.m], z),
+        );
+        // A step without a valid command has no target (NaN): no sphere, no path point.
+        let mut spheres = Vec::with_capacity(2);
+        if finite(&p_d) {
+            self.desired.push(p_d);
+            spheres.push(sphere(p_d, 0.02, DESIRED));
+        }
+        if finite(&p) {
+            self.actual.push(p);
+            spheres.push(sphere(p, 0.015, ACTUAL));
+        }
         let tip = entity(ts, "tip", &spheres, &[]);
-        if self.desired.len() > PATH_PIECE {
+        if self.desired.len().max(self.actual.len()) > PATH_PIECE {
             self.path_piece(ts, Some(tip))
         } else {
             self.encode(&SceneUpdate {
@@ -844,14 +877,11 @@ impl Writer {
         .map_err(std::io::Error::other)?;
         drop(entities);
         self.pieces += 1;
-        let (d, a) = (
-            self.desired[self.desired.len() - 1],
-            self.actual[self.actual.len() - 1],
-        );
-        self.desired.clear();
-        self.actual.clear();
-        self.desired.push(d);
-        self.actual.push(a);
+        for path in [&mut self.desired, &mut self.actual] {
+            let last = path.last().copied();
+            path.clear();
+            path.extend(last);
+        }
         Ok(())
     }
 
@@ -865,7 +895,7 @@ impl Writer {
     }
 
     fn finish(mut self) -> std::io::Result<()> {
-        if self.desired.len() > 1 {
+        if self.desired.len().max(self.actual.len()) > 1 {
             let ts = self.last_ts;
             self.path_piece(ts, None)?;
             let ns = ts.sec * 1_000_000_000 + ts.nsec;
