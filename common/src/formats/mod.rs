@@ -1,10 +1,12 @@
-//! What cosim reads from files: the TOML run configuration ([`config`]) and robot
-//! descriptions in URDF ([`urdf`]); and what it writes for other programs: the model of a run
-//! as JSON ([`model_json`]) and as URDF for viewers ([`urdf_write`]). The readers turn text into the plain types of
-//! [`crate::physics`] and name the file, line and element of what they refuse.
+//! What cosim reads from files: the TOML run configuration ([`config`]), the sweep file of
+//! `cosim sweep` ([`sweep`]) and robot descriptions in URDF ([`urdf`]); and what it writes
+//! for other programs: the model of a run as JSON ([`model_json`]) and as URDF for viewers
+//! ([`urdf_write`]). The readers turn text into the plain types of [`crate::physics`] and
+//! name the file, line and element of what they refuse.
 
 pub mod config;
 pub mod model_json;
+pub mod sweep;
 pub mod urdf;
 pub mod urdf_write;
 
