@@ -47,6 +47,11 @@ pub enum Cmd {
     /// recorded states, no plant; commands compared) or closed loop (the configuration run
     /// again; joint angles compared).
     Replay(ReplayArgs),
+    /// Run a family of variations of one configuration (a grid of configuration keys, named
+    /// cases, several controllers), one pair per CPU at a time, each in its own directory;
+    /// resumable; writes a table (CSV, Markdown) and figures of the metrics against the
+    /// varied parameters. See docs/sweeps.md.
+    Sweep(SweepArgs),
     /// Print the robot model of a configuration as JSON (model.json: joints, bodies, limits,
     /// gravity, task, dt and the identity both sides compare; docs/protocol.md, section 3.1).
     Model(ModelArgs),
@@ -184,6 +189,139 @@ impl ReplayArgs {
                 .clone()
                 .unwrap_or_else(|| self.recording.join("replay")),
             force: self.force,
+        })
+    }
+}
+
+/// Arguments of `cosim sweep`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SweepArgs {
+    /// The sweep file (TOML; see docs/sweeps.md). Without it, --config and --vary say what
+    /// to sweep.
+    #[arg(value_name = "SWEEP")]
+    pub file: Option<PathBuf>,
+    /// The base configuration (instead of the file's `config`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// A further axis of the grid: a configuration key and a TOML array of its values, e.g.
+    /// `controller.kappa=[10.0, 30.0, 100.0]` or `robot.link[0].torque_limit=[[-150.0,
+    /// 150.0], [-250.0, 250.0]]`. Repeatable.
+    #[arg(long, value_name = "KEY=VALUES")]
+    pub vary: Vec<String>,
+    /// The built-in controllers, comma-separated (instead of the file's).
+    #[arg(long, value_name = "LIST", value_delimiter = ',')]
+    pub controllers: Option<Vec<String>>,
+    /// A controller program of your own, as NAME=COMMAND (the command as for `cosim run
+    /// --controller-cmd`). Repeatable; added to the controllers.
+    #[arg(long, value_name = "NAME=COMMAND")]
+    pub controller_cmd: Vec<String>,
+    /// The summary.json fields to tabulate and plot, comma-separated, e.g.
+    /// `velocity_error.rms,saturated_fraction` (an array counts as its largest element).
+    #[arg(long, value_name = "LIST", value_delimiter = ',')]
+    pub metrics: Option<Vec<String>>,
+    /// Output directory [default: the file's `out`, else out/sweep-STEM].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Runs at a time [default: the file's `parallel`, else one per CPU].
+    #[arg(long, value_name = "N")]
+    pub parallel: Option<usize>,
+    /// Transport of every run: ipc (two processes), a transport's name, or in-process.
+    #[arg(long, value_name = "NAME", default_value = "ipc")]
+    pub transport: RunTransport,
+    /// How each pair's processes wait for each other [default: block with one CPU per pair
+    /// when more than one run goes at a time, else chosen with the CPUs as by `cosim run`].
+    #[arg(long, value_name = "STRATEGY")]
+    pub wait: Option<WaitStrategy>,
+    /// Run every run again, also those done by an earlier invocation.
+    #[arg(long)]
+    pub redo: bool,
+    /// No progress on stderr.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl SweepArgs {
+    /// The options of [`crate::sweep::run_sweep`]: the file read (or a sweep made from the
+    /// command line) with the command line's additions, checked.
+    pub fn options(&self) -> anyhow::Result<crate::sweep::SweepOptions> {
+        use cosim_common::formats::sweep::{Axis, SweepController, SweepFile};
+        let mut sweep = match (&self.file, &self.config) {
+            (Some(f), _) => SweepFile::from_file(f)?,
+            (None, Some(c)) => SweepFile::from_toml_str(
+                &format!("config = {:?}", c.display().to_string()),
+                std::path::Path::new("command line"),
+            )?,
+            (None, None) => bail!("give a sweep file, or --config and --vary"),
+        };
+        if let (Some(_), Some(c)) = (&self.file, &self.config) {
+            sweep.config = c.clone();
+        }
+        for v in &self.vary {
+            let (key, values) = v.split_once('=').with_context(|| {
+                format!("--vary {v:?}: write KEY=VALUES, e.g. controller.kappa=[10.0, 30.0]")
+            })?;
+            let table: toml::Table =
+                toml::from_str(&format!("values = {values}")).map_err(|e| {
+                    anyhow::anyhow!(
+                        "--vary {v:?}: the values are not TOML: {}",
+                        e.to_string().trim_end()
+                    )
+                })?;
+            let Some(toml::Value::Array(values)) = table.get("values").cloned() else {
+                bail!("--vary {v:?}: the values are a TOML array, e.g. [1.0, 2.0]");
+            };
+            sweep.vary.push(Axis {
+                key: key.trim().to_string(),
+                name: None,
+                values,
+            });
+        }
+        if let Some(names) = &self.controllers {
+            sweep.controllers = names
+                .iter()
+                .map(|n| SweepController::Builtin(n.trim().to_string()))
+                .collect();
+        }
+        for c in &self.controller_cmd {
+            let (name, command) = c
+                .split_once('=')
+                .with_context(|| format!("--controller-cmd {c:?}: write NAME=COMMAND"))?;
+            sweep.controllers.push(SweepController::Command {
+                name: name.trim().to_string(),
+                command: command.to_string(),
+            });
+        }
+        if let Some(m) = &self.metrics {
+            sweep.metrics = Some(m.iter().map(|s| s.trim().to_string()).collect());
+        }
+        sweep.check()?;
+        let stem = self
+            .file
+            .as_ref()
+            .unwrap_or(&sweep.config)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "sweep".into());
+        let out = self
+            .out
+            .clone()
+            .or_else(|| sweep.out.clone())
+            .unwrap_or_else(|| PathBuf::from("out").join(format!("sweep-{stem}")));
+        let parallel = self
+            .parallel
+            .or(sweep.parallel)
+            .unwrap_or_else(crate::sweep::default_parallel);
+        if parallel == 0 {
+            bail!("--parallel must be ≥ 1");
+        }
+        Ok(crate::sweep::SweepOptions {
+            sweep,
+            out,
+            parallel,
+            transport: self.transport,
+            wait: self.wait,
+            redo: self.redo,
+            quiet: self.quiet,
         })
     }
 }

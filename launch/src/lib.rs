@@ -8,7 +8,8 @@
 //! child processes are `cosim bench --child …` again.
 //!
 //! [`cli`] parses the arguments into the plain types of [`supervisor`] (one run), [`paper`]
-//! (the paper's three scenarios) and `cosim_bench`; it is the only module that knows clap.
+//! (the paper's three scenarios), [`sweep`] (a family of runs) and `cosim_bench`; it is the
+//! only module that knows clap.
 #![warn(missing_docs)]
 
 pub mod check;
@@ -16,3 +17,4 @@ pub mod cli;
 pub mod paper;
 pub mod replay;
 pub mod supervisor;
+pub mod sweep;

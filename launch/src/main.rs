@@ -11,7 +11,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(
         cli.cmd,
-        Cmd::Run(_) | Cmd::Paper(_) | Cmd::Check(_) | Cmd::Replay(_)
+        Cmd::Run(_) | Cmd::Paper(_) | Cmd::Check(_) | Cmd::Replay(_) | Cmd::Sweep(_)
     ) {
         // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
         cosim_plant_cli::install_stop_handler();
@@ -28,6 +28,7 @@ fn main() -> ExitCode {
         Cmd::Model(a) => ("cosim model", model(a)),
         Cmd::Check(a) => ("cosim check", check(a)),
         Cmd::Replay(a) => ("cosim replay", replay(a)),
+        Cmd::Sweep(a) => ("cosim sweep", sweep(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -70,6 +71,39 @@ fn check(a: &cosim_launch::cli::CheckArgs) -> anyhow::Result<()> {
 fn replay(a: &cosim_launch::cli::ReplayArgs) -> anyhow::Result<()> {
     let report = cosim_launch::replay::run_replay(&a.options()?)?;
     print!("{report}");
+    Ok(())
+}
+
+fn sweep(a: &cosim_launch::cli::SweepArgs) -> anyhow::Result<()> {
+    let opts = a.options()?;
+    let report = cosim_launch::sweep::run_sweep(&opts)?;
+    print!("{}", report.table);
+    for e in &report.figure_errors {
+        eprintln!("cosim sweep: warning: figure not written: {e}");
+    }
+    let out = opts.out.display();
+    println!(
+        "table: {out}/sweep.csv and {out}/sweep.md; figures: {out}/{}; runs: {out}/runs/",
+        report
+            .metrics
+            .iter()
+            .map(|m| cosim_launch::sweep::figure_name(m))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let [_, _, failed, not_run] = report.counts;
+    if report.interrupted {
+        anyhow::bail!(
+            "interrupted with {not_run} of {} runs not done; the same command goes on from there",
+            report.rows.len()
+        );
+    }
+    if failed > 0 {
+        anyhow::bail!(
+            "{failed} of {} runs failed (their errors are in {out}/sweep.csv); the same command runs them again",
+            report.rows.len()
+        );
+    }
     Ok(())
 }
 

@@ -12,8 +12,9 @@
 //! otherwise a few common locations of DejaVu Sans, Liberation Sans and FreeSans are tried.
 //!
 //! [`animate_arm`] writes an animated GIF of the arm moving over its tip paths.
-//! [`plot_latency`] draws timing histograms. The crate takes plain data ([`FigureData`],
-//! [`HistogramSeries`]) and knows nothing of how a run produced it.
+//! [`plot_latency`] draws timing histograms, [`plot_sweep`] a metric of a sweep against its
+//! varied parameters. The crate takes plain data ([`FigureData`], [`HistogramSeries`],
+//! [`SweepFigure`]) and knows nothing of how a run produced it.
 //!
 //! (About 1,000 lines of drawing and 250 of tests in one file on purpose: the panels, legends,
 //! ranges and the font share private types, and the crate is only this.)
@@ -23,6 +24,9 @@ use std::error::Error;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+
+mod sweep;
+pub use sweep::{plot_sweep, SweepAxis, SweepFigure, SweepPoint};
 
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;

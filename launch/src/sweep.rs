@@ -1,0 +1,663 @@
+//! `cosim sweep`: every run of a sweep file ([`cosim_common::formats::sweep`]), at most one
+//! pair per CPU at a time, each in its own directory `OUT/runs/NAME/` with its own run id;
+//! then `sweep.csv`, `sweep.md` and one figure per metric in `OUT`.
+//!
+//! A sweep resumes: a run whose directory holds a `summary.json` with status `ok` and a
+//! `sweep-run.json` whose digest matches the run's configuration and controller is done and
+//! is not run again (`--redo` runs everything). A run that fails is recorded in the table
+//! with its error and the sweep goes on; the sweep then exits with an error naming how many
+//! failed. Ctrl-C stops the runs in progress (their outputs flushed), starts no more, writes
+//! the table of what is done, and the same command later goes on from there.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use cosim_common::formats::config::RunConfig;
+use cosim_common::formats::sweep::{
+    display, parse_key, slug_name, KeyPart, PlannedRun, SweepController, SweepFile,
+};
+use cosim_common::wait::WaitStrategy;
+use cosim_plant::out_dir;
+use serde::{Deserialize, Serialize};
+
+use crate::supervisor::{self, ControllerChoice, Mode, RunSpec, RunTransport};
+
+/// Files `cosim sweep` writes at the top of its output directory (figures besides).
+pub const SWEEP_FILES: [&str; 2] = ["sweep.csv", "sweep.md"];
+
+/// The marker a sweep leaves in each run's directory.
+pub const MARKER_FILE: &str = "sweep-run.json";
+
+/// What `cosim sweep` is asked to do.
+#[derive(Debug, Clone)]
+pub struct SweepOptions {
+    /// The sweep (read from a file, or made from the command line).
+    pub sweep: SweepFile,
+    /// Output directory.
+    pub out: PathBuf,
+    /// Runs at a time.
+    pub parallel: usize,
+    /// One process or two, and the transport.
+    pub transport: RunTransport,
+    /// How each pair waits (`None`: block with one CPU per pair when `parallel` > 1, else
+    /// the launcher's choice).
+    pub wait: Option<WaitStrategy>,
+    /// Run everything again, done or not.
+    pub redo: bool,
+    /// No progress display.
+    pub quiet: bool,
+}
+
+/// What the marker of a run says: which configuration and controller made its outputs.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+struct Marker {
+    name: String,
+    controller: String,
+    digest: String,
+}
+
+/// How one run of the sweep went.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// It ran now and succeeded.
+    Ran,
+    /// It was done before (resumed).
+    Done,
+    /// It failed, with the error.
+    Failed(String),
+    /// It did not run (the sweep was interrupted first).
+    NotRun,
+}
+
+impl Outcome {
+    /// The table's `status` cell.
+    pub fn status(&self) -> &'static str {
+        match self {
+            Outcome::Ran | Outcome::Done => "ok",
+            Outcome::Failed(_) => "failed",
+            Outcome::NotRun => "not run",
+        }
+    }
+}
+
+/// One row of the sweep's table.
+#[derive(Debug, Clone)]
+pub struct SweepRow {
+    /// The planned run.
+    pub run: PlannedRun,
+    /// How it went.
+    pub outcome: Outcome,
+    /// Its `summary.json`, when it has one.
+    pub summary: Option<serde_json::Value>,
+    /// The metrics, in the sweep's order (NaN where there is none).
+    pub metrics: Vec<f64>,
+}
+
+/// What a sweep did.
+#[derive(Debug, Clone)]
+pub struct SweepReport {
+    /// Every run, in the plan's order.
+    pub rows: Vec<SweepRow>,
+    /// The metrics' names.
+    pub metrics: Vec<String>,
+    /// The Markdown table (also `sweep.md`).
+    pub table: String,
+    /// Runs done now, before (skipped), failed, not run.
+    pub counts: [usize; 4],
+    /// Wall time of the sweep, s.
+    pub wall_time_s: f64,
+    /// Figures that could not be drawn, and why.
+    pub figure_errors: Vec<String>,
+    /// Stopped by Ctrl-C or SIGTERM.
+    pub interrupted: bool,
+}
+
+/// The default number of runs at a time: one pair per CPU this process may use.
+pub fn default_parallel() -> usize {
+    cosim_common::placement::allowed_cpus().len().max(1)
+}
+
+/// A digest of what makes a run's outputs: its configuration text and its controller.
+fn digest(run: &PlannedRun, controller: &SweepController) -> String {
+    let mut h = sha1_smol::Sha1::new();
+    h.update(run.config_text.as_bytes());
+    h.update(b"\0");
+    h.update(format!("{controller:?}").as_bytes());
+    h.digest().to_string()
+}
+
+/// Whether `dir` holds a finished run of `marker` (a matching marker and an `ok` summary).
+fn is_done(dir: &Path, marker: &Marker) -> Option<serde_json::Value> {
+    let m: Marker =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(MARKER_FILE)).ok()?).ok()?;
+    if m != *marker {
+        return None;
+    }
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).ok()?).ok()?;
+    (s["status"] == "ok").then_some(s)
+}
+
+/// The value at `path` (`a.b[0]`) of a summary: a number, a boolean as 0 or 1, an array as
+/// its largest element (`saturated_fraction`: the most saturated joint), anything else NaN.
+pub fn metric(summary: &serde_json::Value, path: &str) -> f64 {
+    let Ok(parts) = parse_key(path) else {
+        return f64::NAN;
+    };
+    let mut v = summary;
+    for p in &parts {
+        v = match p {
+            KeyPart::Field(f) => &v[f.as_str()],
+            KeyPart::Index(i) => &v[*i],
+        };
+    }
+    scalar(v)
+}
+
+fn scalar(v: &serde_json::Value) -> f64 {
+    match v {
+        serde_json::Value::Number(n) => n.as_f64().unwrap_or(f64::NAN),
+        serde_json::Value::Bool(b) => f64::from(u8::from(*b)),
+        serde_json::Value::Array(a) => a.iter().map(scalar).fold(f64::NAN, f64::max),
+        _ => f64::NAN,
+    }
+}
+
+/// Checks the metrics against the summary a run of `cfg` writes: each must name a field of
+/// it (an optional one such as `orientation_error` may be null for this task).
+fn check_metrics(metrics: &[String], cfg: &RunConfig) -> anyhow::Result<()> {
+    let model = cfg.model()?;
+    let probe = cosim_plant::output::SummaryRecorder::new("probe", "probe", &model, cfg.sim.dt)
+        .summary(None, 0.0, None);
+    let probe = serde_json::to_value(probe)?;
+    for m in metrics {
+        let parts = parse_key(m).map_err(|e| anyhow::anyhow!("metric {m:?}: {e}"))?;
+        let mut v = &probe;
+        for p in &parts {
+            v = match (p, v) {
+                (KeyPart::Field(f), serde_json::Value::Object(o)) if o.contains_key(f) => &o[f],
+                (KeyPart::Index(_), serde_json::Value::Array(_)) => break,
+                (_, serde_json::Value::Null) => break,
+                _ => {
+                    let fields: Vec<&str> = probe
+                        .as_object()
+                        .map(|o| o.keys().map(String::as_str).collect())
+                        .unwrap_or_default();
+                    bail!(
+                        "metric {m:?} is not a field of summary.json (its fields: {})",
+                        fields.join(", ")
+                    )
+                }
+            };
+        }
+    }
+    Ok(())
+}
+
+/// Runs the sweep (see the module documentation).
+pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
+    let start = Instant::now();
+    let sweep = &opts.sweep;
+    let plan = sweep.plan()?;
+    let metrics = sweep.metrics();
+    let first = RunConfig::from_toml_str(&plan[0].config_text, Path::new("sweep run"))?;
+    check_metrics(&metrics, &first)?;
+    let choices: Vec<ControllerChoice> = sweep
+        .controllers
+        .iter()
+        .map(|c| match c {
+            SweepController::Builtin(name) => Ok(ControllerChoice::Builtin(
+                cosim_controller::cli::parse_kind(name)
+                    .with_context(|| format!("sweep {}: controllers", sweep.source.display()))?,
+            )),
+            SweepController::Command { name, command } => Ok(ControllerChoice::Command(
+                supervisor::split_command(&format!("controller {name}: command"), command)?,
+            )),
+        })
+        .collect::<anyhow::Result<_>>()?;
+    if opts.transport == RunTransport::InProcess
+        && choices
+            .iter()
+            .any(|c| matches!(c, ControllerChoice::Command(_)))
+    {
+        bail!("a controller command runs as a process of its own: drop --transport in-process");
+    }
+    let out = &opts.out;
+    // One sweep at a time in a directory; its table and figures are written anew each time.
+    let _claim = out_dir::claim(out, &SWEEP_FILES, true)?;
+    let runs_dir = out.join("runs");
+    std::fs::create_dir_all(&runs_dir)
+        .with_context(|| format!("cannot create {}", runs_dir.display()))?;
+
+    let mut rows: Vec<SweepRow> = plan
+        .iter()
+        .map(|run| SweepRow {
+            run: run.clone(),
+            outcome: Outcome::NotRun,
+            summary: None,
+            metrics: vec![f64::NAN; metrics.len()],
+        })
+        .collect();
+    let mut todo = Vec::new();
+    for (i, row) in rows.iter_mut().enumerate() {
+        let marker = Marker {
+            name: row.run.name.clone(),
+            controller: sweep.controllers[row.run.controller].name().into(),
+            digest: digest(&row.run, &sweep.controllers[row.run.controller]),
+        };
+        match is_done(&runs_dir.join(&row.run.name), &marker) {
+            Some(s) if !opts.redo => {
+                row.outcome = Outcome::Done;
+                row.summary = Some(s);
+            }
+            _ => todo.push((i, marker)),
+        }
+    }
+    let total = rows.len();
+    let skipped = total - todo.len();
+    let progress = Progress::new(total, skipped, opts.quiet);
+    if skipped > 0 {
+        progress.line(&format!(
+            "cosim sweep: {skipped} of {total} runs done before, {} to run",
+            todo.len()
+        ));
+    }
+    let parallel = opts.parallel.clamp(1, todo.len().max(1));
+    // One pair per CPU at a time: with more than one run at a time each pair shares one CPU,
+    // blocking (docs/performance.md, "Many runs at once").
+    let wait = opts.wait.or((parallel > 1).then_some(WaitStrategy::Block));
+    let queue = Mutex::new(todo.into_iter());
+    let results: Mutex<Vec<(usize, Outcome, Option<serde_json::Value>)>> = Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..parallel {
+            scope.spawn(|| loop {
+                if cosim_plant::STOP.load(Ordering::Relaxed) {
+                    return;
+                }
+                let Some((i, marker)) = queue.lock().map(|mut q| q.next()).ok().flatten() else {
+                    return;
+                };
+                let run = &plan[i];
+                let dir = runs_dir.join(&run.name);
+                let t0 = Instant::now();
+                let result = run_one(run, &dir, &marker, &choices[run.controller], wait, opts);
+                let stopped = cosim_plant::STOP.load(Ordering::Relaxed);
+                let (outcome, summary) = match result {
+                    Ok(s) => (Outcome::Ran, Some(s)),
+                    // A run that ended as the stop came is complete (an interrupted
+                    // plant records status "failed"), and a resumed sweep will skip it.
+                    Err(_) if stopped => match read_summary(&dir) {
+                        Some(s) if s["status"] == "ok" => (Outcome::Ran, Some(s)),
+                        s => (Outcome::NotRun, s),
+                    },
+                    Err(e) => {
+                        // The plant's own error (a diverged state, a refused command) says
+                        // more than which process exited.
+                        let summary = read_summary(&dir);
+                        let why = summary
+                            .as_ref()
+                            .and_then(|s| s["error"].as_str().map(str::to_string))
+                            .unwrap_or_else(|| format!("{e:#}"));
+                        (Outcome::Failed(why), summary)
+                    }
+                };
+                progress.finished(&run.name, &outcome, t0.elapsed().as_secs_f64());
+                if let Ok(mut r) = results.lock() {
+                    r.push((i, outcome, summary));
+                }
+            });
+        }
+    });
+    progress.done();
+    for (i, outcome, summary) in results.into_inner().unwrap_or_default() {
+        rows[i].outcome = outcome;
+        rows[i].summary = summary;
+    }
+    for row in &mut rows {
+        if let Some(s) = &row.summary {
+            row.metrics = metrics.iter().map(|m| metric(s, m)).collect();
+        }
+    }
+    let mut counts = [0usize; 4];
+    for row in &rows {
+        counts[match row.outcome {
+            Outcome::Ran => 0,
+            Outcome::Done => 1,
+            Outcome::Failed(_) => 2,
+            Outcome::NotRun => 3,
+        }] += 1;
+    }
+    let interrupted = cosim_plant::STOP.load(Ordering::Relaxed);
+    let wall_time_s = start.elapsed().as_secs_f64();
+    let csv = table_csv(sweep, &metrics, &rows);
+    let table = table_markdown(sweep, &metrics, &rows, counts, wall_time_s);
+    for (name, text) in [("sweep.csv", &csv), ("sweep.md", &table)] {
+        let p = out.join(name);
+        out_dir::create_file(&p)
+            .and_then(|mut f| f.write_all(text.as_bytes()))
+            .with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    let figure_errors = figures(sweep, &metrics, &rows, out);
+    Ok(SweepReport {
+        rows,
+        metrics,
+        table,
+        counts,
+        wall_time_s,
+        figure_errors,
+        interrupted,
+    })
+}
+
+fn read_summary(dir: &Path) -> Option<serde_json::Value> {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).ok()?).ok()
+}
+
+/// Runs one planned run in `dir`: its configuration and marker first, then the run.
+fn run_one(
+    run: &PlannedRun,
+    dir: &Path,
+    marker: &Marker,
+    controller: &ControllerChoice,
+    wait: Option<WaitStrategy>,
+    opts: &SweepOptions,
+) -> anyhow::Result<serde_json::Value> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let config = dir.join("config.toml");
+    std::fs::write(&config, &run.config_text)
+        .with_context(|| format!("cannot write {}", config.display()))?;
+    std::fs::write(dir.join(MARKER_FILE), serde_json::to_string_pretty(marker)?)
+        .with_context(|| format!("cannot write {}", dir.join(MARKER_FILE).display()))?;
+    let spec = RunSpec {
+        run_id: supervisor::fresh_run_id(&format!("sweep{}", std::process::id() % 1000)),
+        config,
+        controller: controller.clone(),
+        out: dir.to_path_buf(),
+        label: run.name.clone(),
+        no_torque_limits: false,
+        transport: opts.transport,
+        mode: Mode::Lockstep,
+        wait,
+        cpus: Default::default(),
+        quiet: true,
+        // A run that failed or was interrupted before leaves outputs to replace.
+        force: true,
+    };
+    supervisor::run(&spec)?;
+    read_summary(dir).context("no readable summary.json")
+}
+
+/// The table's parameter cells of a row: controller, case (if any), each axis' value.
+fn parameters(sweep: &SweepFile, row: &SweepRow) -> Vec<String> {
+    let mut cells = vec![sweep.controllers[row.run.controller].name().to_string()];
+    if !sweep.cases.is_empty() {
+        cells.push(row.run.case.clone().unwrap_or_default());
+    }
+    for (a, &i) in sweep.vary.iter().zip(&row.run.coords) {
+        cells.push(display(&a.values[i]));
+    }
+    cells
+}
+
+fn header(sweep: &SweepFile, metrics: &[String]) -> Vec<String> {
+    let mut h = vec!["run".to_string(), "controller".into()];
+    if !sweep.cases.is_empty() {
+        h.push("case".into());
+    }
+    h.extend(sweep.vary.iter().map(|a| a.column().to_string()));
+    h.push("status".into());
+    h.extend(metrics.iter().cloned());
+    h.push("wall_time_s".into());
+    h.push("error".into());
+    h
+}
+
+fn number(x: f64) -> String {
+    if x.is_finite() {
+        x.to_string()
+    } else {
+        String::new()
+    }
+}
+
+/// `sweep.csv`: one row per run, every number in full precision, empty where there is none.
+pub fn table_csv(sweep: &SweepFile, metrics: &[String], rows: &[SweepRow]) -> String {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    let _ = w.write_record(header(sweep, metrics));
+    for row in rows {
+        let mut rec = vec![row.run.name.clone()];
+        rec.extend(parameters(sweep, row));
+        rec.push(row.outcome.status().into());
+        rec.extend(row.metrics.iter().map(|&m| number(m)));
+        rec.push(
+            row.summary
+                .as_ref()
+                .map(|s| number(metric(s, "wall_time_s")))
+                .unwrap_or_default(),
+        );
+        rec.push(match &row.outcome {
+            Outcome::Failed(e) => e.clone(),
+            _ => String::new(),
+        });
+        let _ = w.write_record(rec);
+    }
+    String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
+}
+
+fn short(x: f64) -> String {
+    if !x.is_finite() {
+        "–".into()
+    } else if x == 0.0 || (1e-3..1e4).contains(&x.abs()) {
+        format!("{}", (x * 1e4).round() / 1e4)
+    } else {
+        format!("{x:.3e}")
+    }
+}
+
+/// `sweep.md`: the table, numbers to four significant places, and a line of counts.
+pub fn table_markdown(
+    sweep: &SweepFile,
+    metrics: &[String],
+    rows: &[SweepRow],
+    counts: [usize; 4],
+    wall_time_s: f64,
+) -> String {
+    let mut h = header(sweep, metrics);
+    h.retain(|c| c != "run");
+    let mut out = format!(
+        "# Sweep {}\n\nBase configuration {}; {} runs: {} run now, {} done before, {} failed, {} not run; {:.1} s.\n\n",
+        sweep.source.display(),
+        sweep.config.display(),
+        rows.len(),
+        counts[0],
+        counts[1],
+        counts[2],
+        counts[3],
+        wall_time_s
+    );
+    out.push_str(&format!("| {} |\n", h.join(" | ")));
+    out.push_str(&format!("|{}\n", "---|".repeat(h.len())));
+    for row in rows {
+        let mut cells = parameters(sweep, row);
+        cells.push(row.outcome.status().into());
+        cells.extend(row.metrics.iter().map(|&m| short(m)));
+        cells.push(
+            row.summary
+                .as_ref()
+                .map(|s| format!("{:.2}", metric(s, "wall_time_s")))
+                .unwrap_or_else(|| "–".into()),
+        );
+        cells.push(match &row.outcome {
+            Outcome::Failed(e) => e.replace('|', "\\|").replace('\n', " "),
+            _ => String::new(),
+        });
+        out.push_str(&format!("| {} |\n", cells.join(" | ")));
+    }
+    out
+}
+
+/// The file name of a metric's figure.
+pub fn figure_name(metric: &str) -> String {
+    format!("{}.png", slug_name(metric))
+}
+
+/// One figure per metric (`figure_name`): the metric against each varied parameter, one
+/// colour per controller; returns why each figure that could not be drawn was not.
+fn figures(sweep: &SweepFile, metrics: &[String], rows: &[SweepRow], out: &Path) -> Vec<String> {
+    use cosim_figures::{plot_sweep, SweepAxis, SweepFigure, SweepPoint};
+    // With nothing varied but the controller (or the case), that is the axis.
+    /// A row's index per axis of the figure.
+    type Coords<'a> = Box<dyn Fn(&SweepRow) -> Vec<usize> + 'a>;
+    let (axes, coords): (Vec<SweepAxis>, Coords) = if !sweep.vary.is_empty() {
+        (
+            sweep
+                .vary
+                .iter()
+                .map(|a| SweepAxis {
+                    name: a.column().into(),
+                    values: a.values.iter().map(display).collect(),
+                })
+                .collect(),
+            Box::new(|r: &SweepRow| r.run.coords.clone()),
+        )
+    } else if !sweep.cases.is_empty() {
+        (
+            vec![SweepAxis {
+                name: "case".into(),
+                values: sweep.cases.iter().map(|c| c.name.clone()).collect(),
+            }],
+            Box::new(|r: &SweepRow| {
+                vec![sweep
+                    .cases
+                    .iter()
+                    .position(|c| Some(&c.name) == r.run.case.as_ref())
+                    .unwrap_or(0)]
+            }),
+        )
+    } else {
+        (
+            vec![SweepAxis {
+                name: "controller".into(),
+                values: sweep.controllers.iter().map(|c| c.name().into()).collect(),
+            }],
+            Box::new(|r: &SweepRow| vec![r.run.controller]),
+        )
+    };
+    let mut errors = Vec::new();
+    for (mi, m) in metrics.iter().enumerate() {
+        let fig = SweepFigure {
+            title: format!(
+                "{m}: sweep {}",
+                sweep.source.file_name().map_or_else(
+                    || sweep.source.display().to_string(),
+                    |f| f.to_string_lossy().into_owned()
+                )
+            ),
+            metric: m.clone(),
+            axes: axes.clone(),
+            points: rows
+                .iter()
+                .map(|r| SweepPoint {
+                    group: sweep.controllers[r.run.controller].name().into(),
+                    coords: coords(r),
+                    value: r.metrics[mi],
+                })
+                .collect(),
+        };
+        let path = out.join(figure_name(m));
+        let _ = std::fs::remove_file(&path);
+        if let Err(e) = plot_sweep(&path, &fig) {
+            errors.push(format!("{}: {e}", path.display()));
+        }
+    }
+    errors
+}
+
+/// The sweep's progress on stderr: a bar where stderr is a terminal (not with `--quiet`),
+/// otherwise a line per finished run.
+struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    total: usize,
+    done: Mutex<usize>,
+    quiet: bool,
+}
+
+impl Progress {
+    fn new(total: usize, done: usize, quiet: bool) -> Self {
+        let bar = (!quiet && std::io::stderr().is_terminal()).then(|| {
+            let bar = indicatif::ProgressBar::new(total as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "cosim sweep {bar:30} {pos}/{len} runs, {elapsed} elapsed, about {eta} left",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            bar.set_position(done as u64);
+            bar
+        });
+        Self {
+            bar,
+            total,
+            done: Mutex::new(done),
+            quiet,
+        }
+    }
+
+    fn line(&self, text: &str) {
+        match &self.bar {
+            Some(b) => b.println(text),
+            None if !self.quiet => eprintln!("{text}"),
+            None => {}
+        }
+    }
+
+    fn finished(&self, name: &str, outcome: &Outcome, seconds: f64) {
+        let k = self.done.lock().map(|mut d| {
+            *d += 1;
+            *d
+        });
+        let k = k.unwrap_or(0);
+        if let Some(b) = &self.bar {
+            b.set_position(k as u64);
+        }
+        let what = match outcome {
+            Outcome::Failed(e) => format!("failed: {}", e.lines().next().unwrap_or("")),
+            other => other.status().to_string(),
+        };
+        self.line(&format!(
+            "[{k}/{}] {name}: {what} ({seconds:.1} s)",
+            self.total
+        ));
+    }
+
+    fn done(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_metric_is_a_number_a_flag_or_the_largest_of_an_array() {
+        let s = serde_json::json!({
+            "velocity_error": {"rms": 0.5, "max": 2.0},
+            "saturated_fraction": [0.1, 0.4, 0.0],
+            "ok": true,
+            "orientation_error": null
+        });
+        assert_eq!(metric(&s, "velocity_error.rms"), 0.5);
+        assert_eq!(metric(&s, "saturated_fraction"), 0.4);
+        assert_eq!(metric(&s, "saturated_fraction[2]"), 0.0);
+        assert_eq!(metric(&s, "ok"), 1.0);
+        assert!(metric(&s, "orientation_error.rms").is_nan());
+        assert!(metric(&s, "nothing").is_nan());
+    }
+}
