@@ -160,3 +160,57 @@ fn a_controller_without_a_plant_says_what_it_waits_for() {
     );
     assert!(err.contains("no message from the plant within"), "{err}");
 }
+
+#[test]
+fn a_sweep_shows_a_bar_of_runs_on_a_terminal_a_line_per_run_through_a_pipe_and_nothing_when_quiet()
+{
+    if !has_script() {
+        eprintln!("skipped: util-linux `script` (a pseudo-terminal) is not installed");
+        return;
+    }
+    let (dir, _) = scratch("progress-sweep");
+    let paper = paper_toml().display().to_string();
+    let out = |name: &str| dir.join(name).display().to_string();
+    let args = |o: &str| {
+        vec![
+            "sweep".to_string(),
+            "--config".into(),
+            paper.clone(),
+            "--vary".into(),
+            "controller.kappa=[10.0, 30.0]".into(),
+            "--controllers".into(),
+            "clip".into(),
+            "--transport".into(),
+            "in-process".into(),
+            "--out".into(),
+            o.to_string(),
+        ]
+    };
+    let terminal = on_a_terminal(
+        &args(&out("tty"))
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert!(
+        terminal.contains("cosim sweep") && terminal.contains("/2 runs"),
+        "{terminal}"
+    );
+    // Each finished run is also printed, above the bar.
+    assert!(terminal.contains("[2/2] clip__controller.kappa=30: ok"), "{terminal}");
+    let a = args(&out("pipe"));
+    let piped = cosim(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(piped.status.success(), "{}", stderr(&piped));
+    assert!(
+        stderr(&piped).contains("[1/2]") && stderr(&piped).contains("[2/2]"),
+        "{}",
+        stderr(&piped)
+    );
+    assert!(!stderr(&piped).contains("runs, "), "no bar through a pipe");
+    let mut q = args(&out("quiet"));
+    q.push("--quiet".into());
+    let quiet = cosim(&q.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(quiet.status.success());
+    assert_eq!(stderr(&quiet), "", "nothing with --quiet");
+    std::fs::remove_dir_all(&dir).ok();
+}

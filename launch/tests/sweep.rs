@@ -252,3 +252,35 @@ fn bad_sweeps_are_refused_before_any_run_naming_the_problem() {
     assert!(stderr(&o).contains("give a sweep file"), "{}", stderr(&o));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_controller_command_in_a_sweep_runs_like_the_built_in_law_it_wraps() {
+    let (dir, _) = scratch("sweep-cmd");
+    let out = dir.join("out");
+    let cmd = format!("own={COSIM} controller --controller clip");
+    let o = cosim(&[
+        "sweep",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--controllers",
+        "clip",
+        "--controller-cmd",
+        &cmd,
+        "--vary",
+        "controller.kappa=[20.0]",
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows = table(&out);
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[1]["controller"], "own");
+    // The same law over the same protocol: the same log, byte for byte.
+    let runs = out.join("runs");
+    assert_eq!(
+        read(&runs.join("clip__controller.kappa=20").join("log.csv")),
+        read(&runs.join("own__controller.kappa=20").join("log.csv"))
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
