@@ -197,7 +197,10 @@ fn a_sweep_shows_a_bar_of_runs_on_a_terminal_a_line_per_run_through_a_pipe_and_n
         "{terminal}"
     );
     // Each finished run is also printed, above the bar.
-    assert!(terminal.contains("[2/2] clip__controller.kappa=30: ok"), "{terminal}");
+    assert!(
+        terminal.contains("[2/2] clip__controller.kappa=30: ok"),
+        "{terminal}"
+    );
     let a = args(&out("pipe"));
     let piped = cosim(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(piped.status.success(), "{}", stderr(&piped));
