@@ -193,8 +193,13 @@ fn both_processes_really_run_on_the_cpu_they_were_given() {
         if kids.len() == 2 {
             let lists: Vec<_> = kids.iter().filter_map(|&p| cpus_allowed_list(p)).collect();
             if lists.len() == 2 {
+                // The launcher pins each child right after it starts: a first look may come
+                // before that, so look until both are pinned (or the time is up).
+                let pinned = lists.iter().all(|l| *l == cpu.to_string());
                 seen = Some(lists);
-                break;
+                if pinned {
+                    break;
+                }
             }
         }
         std::thread::sleep(Duration::from_millis(5));
