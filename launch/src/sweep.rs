@@ -124,7 +124,12 @@ pub fn default_parallel() -> usize {
 /// A digest of what makes a run's outputs: its configuration text and its controller.
 fn digest(run: &PlannedRun, controller: &SweepController) -> String {
     let mut h = sha1_smol::Sha1::new();
-    h.update(run.config_text.as_bytes());
+    // Not the first line: it names the files as they were spelled on the command line.
+    let body = run
+        .config_text
+        .split_once('\n')
+        .map_or(run.config_text.as_str(), |(_, b)| b);
+    h.update(body.as_bytes());
     h.update(b"\0");
     h.update(format!("{controller:?}").as_bytes());
     h.digest().to_string()
@@ -219,6 +224,15 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
             )),
         })
         .collect::<anyhow::Result<_>>()?;
+    // The controllers' own checks of their parameters, for every run, before any starts.
+    for run in &plan {
+        if let ControllerChoice::Builtin(kind) = choices[run.controller] {
+            let cfg = RunConfig::from_toml_str(&run.config_text, Path::new(&run.name))?;
+            let model = cfg.model()?;
+            kind.build(&cfg, &model)
+                .with_context(|| format!("run {}: controller {}", run.name, kind.name()))?;
+        }
+    }
     if opts.transport == RunTransport::InProcess
         && choices
             .iter()
@@ -284,14 +298,16 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
                 let run = &plan[i];
                 let dir = runs_dir.join(&run.name);
                 let t0 = Instant::now();
-                let result = run_one(run, &dir, &marker, &choices[run.controller], wait, opts);
+                let result = run_one(i, run, &dir, &marker, &choices[run.controller], wait, opts);
                 let stopped = cosim_plant::STOP.load(Ordering::Relaxed);
                 let (outcome, summary) = match result {
                     Ok(s) => (Outcome::Ran, Some(s)),
                     // A run that ended as the stop came is complete (an interrupted
                     // plant records status "failed"), and a resumed sweep will skip it.
                     Err(_) if stopped => match read_summary(&dir) {
-                        Some(s) if s["status"] == "ok" => (Outcome::Ran, Some(s)),
+                        Some(s) if s["status"] == "ok" && write_marker(&dir, &marker).is_ok() => {
+                            (Outcome::Ran, Some(s))
+                        }
                         s => (Outcome::NotRun, s),
                     },
                     Err(e) => {
@@ -359,6 +375,7 @@ fn read_summary(dir: &Path) -> Option<serde_json::Value> {
 
 /// Runs one planned run in `dir`: its configuration and marker first, then the run.
 fn run_one(
+    index: usize,
     run: &PlannedRun,
     dir: &Path,
     marker: &Marker,
@@ -367,13 +384,23 @@ fn run_one(
     opts: &SweepOptions,
 ) -> anyhow::Result<serde_json::Value> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    // An earlier attempt's marker and summary go first: a run that fails before the plant
+    // replaces its outputs must not leave them to answer for this one.
+    for stale in [MARKER_FILE, "summary.json"] {
+        match std::fs::remove_file(dir.join(stale)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e)
+                    .with_context(|| format!("cannot remove {}", dir.join(stale).display()))
+            }
+            _ => {}
+        }
+    }
     let config = dir.join("config.toml");
     std::fs::write(&config, &run.config_text)
         .with_context(|| format!("cannot write {}", config.display()))?;
-    std::fs::write(dir.join(MARKER_FILE), serde_json::to_string_pretty(marker)?)
-        .with_context(|| format!("cannot write {}", dir.join(MARKER_FILE).display()))?;
     let spec = RunSpec {
-        run_id: supervisor::fresh_run_id(&format!("sweep{}", std::process::id() % 1000)),
+        // The plan index makes the id unique among the sweep's own concurrent runs.
+        run_id: supervisor::fresh_run_id(&format!("sweep{index}")),
         config,
         controller: controller.clone(),
         out: dir.to_path_buf(),
@@ -388,7 +415,15 @@ fn run_one(
         force: true,
     };
     supervisor::run(&spec)?;
-    read_summary(dir).context("no readable summary.json")
+    let summary = read_summary(dir).context("no readable summary.json")?;
+    write_marker(dir, marker)?;
+    Ok(summary)
+}
+
+/// Marks `dir` as the finished run of `marker`.
+fn write_marker(dir: &Path, marker: &Marker) -> anyhow::Result<()> {
+    std::fs::write(dir.join(MARKER_FILE), serde_json::to_string_pretty(marker)?)
+        .with_context(|| format!("cannot write {}", dir.join(MARKER_FILE).display()))
 }
 
 /// The table's parameter cells of a row: controller, case (if any), each axis' value.

@@ -25,16 +25,17 @@ fn table(dir: &Path) -> Vec<BTreeMap<String, String>> {
         .collect()
 }
 
-/// The run id in each finished run's summary.json, by run directory.
+/// The run id in the summary.json of each run marked done, by run directory.
 fn run_ids(dir: &Path) -> BTreeMap<String, String> {
     let mut ids = BTreeMap::new();
     let Ok(entries) = std::fs::read_dir(dir.join("runs")) else {
         return ids;
     };
     for e in entries.flatten() {
-        if let Ok(text) = std::fs::read_to_string(e.path().join("summary.json")) {
-            let s: serde_json::Value = serde_json::from_str(&text).unwrap();
-            if s["status"] == "ok" {
+        // A summary being written reads as no summary yet; a run counts once marked done.
+        let text = std::fs::read_to_string(e.path().join("summary.json")).unwrap_or_default();
+        if let Ok(s) = serde_json::from_str::<serde_json::Value>(&text) {
+            if s["status"] == "ok" && e.path().join("sweep-run.json").exists() {
                 ids.insert(
                     e.file_name().to_string_lossy().into_owned(),
                     s["run"].as_str().unwrap().to_string(),
@@ -204,6 +205,14 @@ fn a_failed_run_is_recorded_the_sweep_goes_on_and_the_next_invocation_retries_on
         assert_eq!(rows[0]["status"], "failed");
         assert!(rows[0]["error"].contains("diverged"), "{:?}", rows[0]);
         assert_eq!(rows[1]["status"], "ok");
+        // Only a run that succeeded is marked done.
+        let marked = |r: &BTreeMap<String, String>| {
+            out.join("runs")
+                .join(&r["run"])
+                .join("sweep-run.json")
+                .exists()
+        };
+        assert!(!marked(&rows[0]) && marked(&rows[1]));
     }
     // A changed base configuration changes every run: nothing counts as done.
     let text = std::fs::read_to_string(&config)
@@ -240,6 +249,12 @@ fn bad_sweeps_are_refused_before_any_run_naming_the_problem() {
             "\"speed\" is not a field of summary.json",
         ),
         (vec!["--controller-cmd", "mine"], "NAME=COMMAND"),
+        (vec!["--controller-cmd", "a__b=true"], "separates the parts"),
+        // The controller's own check of its parameters, for every run, up front.
+        (
+            vec!["--vary", "controller.kp=[[1.0, 1.0], [1.0]]"],
+            "run reconstruct__controller.kp=1: controller reconstruct",
+        ),
     ] {
         let mut all = vec!["sweep", "--config", &paper, "--out", o_s, "--quiet"];
         all.extend(&args);

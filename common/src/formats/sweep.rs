@@ -36,6 +36,9 @@ use super::config::RunConfig;
 /// Largest sweep file read, bytes.
 pub const MAX_SWEEP_BYTES: u64 = 1 << 20;
 
+/// Longest run directory name, bytes.
+pub const MAX_NAME: usize = 200;
+
 /// Most runs one sweep may stand for.
 pub const MAX_RUNS: usize = 100_000;
 
@@ -342,6 +345,7 @@ impl SweepFile {
                 .collect();
         }
         let mut runs = Vec::new();
+        let mut names = std::collections::HashSet::new();
         for (ci, controller) in self.controllers.iter().enumerate() {
             for case in &cases {
                 for coords in &grid {
@@ -363,7 +367,36 @@ impl SweepFile {
                         parts.push(format!("{}={}", slug_name(a.column()), slug(v)));
                         said.push(format!("{} = {v}", a.key));
                     }
+                    // A URDF path set by the sweep is relative to the sweep file.
+                    if let Some(Value::String(urdf)) =
+                        table.get_mut("robot").and_then(|r| r.get_mut("urdf"))
+                    {
+                        let p = Path::new(urdf.as_str());
+                        if p.is_relative() {
+                            let joined = self.source.parent().unwrap_or(Path::new("")).join(p);
+                            *urdf = std::path::absolute(&joined)
+                                .unwrap_or(joined)
+                                .display()
+                                .to_string();
+                        }
+                    }
                     let name = parts.join("__");
+                    if name.len() > MAX_NAME {
+                        return Err(self.invalid(
+                            format!("run {name}"),
+                            format!(
+                                "its directory name is longer than {MAX_NAME} bytes: give the \
+                                 axes shorter names (`name = ...`)"
+                            ),
+                        ));
+                    }
+                    if !names.insert(name.clone()) {
+                        return Err(self.invalid(
+                            format!("run {name}"),
+                            "two runs would share this directory name (values that differ \
+                             only in characters a directory name cannot hold)",
+                        ));
+                    }
                     let body = toml::to_string(&table)
                         .map_err(|e| self.invalid(format!("run {name}"), e.to_string()))?;
                     let config_text = format!(
@@ -398,6 +431,11 @@ impl SweepFile {
 /// A controller or case name: a non-empty directory name part of letters, digits, `-`, `_`
 /// and `.`, not starting with a dot.
 fn check_name(name: &str) -> Result<(), String> {
+    if name.contains("__") {
+        return Err(format!(
+            "{name:?}: \"__\" separates the parts of a run's directory name"
+        ));
+    }
     if name.is_empty()
         || name.starts_with('.')
         || !name
