@@ -302,14 +302,28 @@ pub enum TorqueHandling {
     Clip,
     /// Reconstruct the torque under saturation (eqs. 14–21).
     Reconstruct,
+    /// Saturation in the null space with task scaling ([`crate::allocate::sns`]).
+    Sns,
+    /// The quadratic program over the torque ([`crate::allocate::qp`]).
+    Qp,
 }
 
-/// [`Kdc`] composed with a [`TorqueHandling`]: the `clip` and `reconstruct` controllers.
-#[derive(Debug, Clone)]
+/// [`Kdc`] composed with a [`TorqueHandling`]: the `clip`, `reconstruct`, `sns` and `qp`
+/// controllers.
 pub struct KdcController {
     kdc: Kdc,
     handling: TorqueHandling,
     reconstruction: Reconstruction,
+    allocator: Option<Box<dyn crate::allocate::Allocator>>,
+    measure: crate::allocate::Measure,
+}
+
+impl std::fmt::Debug for KdcController {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("KdcController")
+            .field("handling", &self.handling)
+            .finish_non_exhaustive()
+    }
 }
 
 impl KdcController {
@@ -325,10 +339,17 @@ impl KdcController {
         if model.task_space() == TaskSpace::Pose {
             kdc = kdc.with_orientation(initial_orientation(cfg, model)?);
         }
+        let allocator = match handling {
+            TorqueHandling::Sns => Some(crate::allocate::AllocatorKind::Sns.build(model)),
+            TorqueHandling::Qp => Some(crate::allocate::AllocatorKind::Qp.build(model)),
+            TorqueHandling::Clip | TorqueHandling::Reconstruct => None,
+        };
         Ok(Self {
             kdc,
             handling,
             reconstruction: Reconstruction::new(model),
+            allocator,
+            measure: crate::allocate::Measure::new(model),
         })
     }
 
@@ -343,6 +364,8 @@ impl Controller for KdcController {
         match self.handling {
             TorqueHandling::Clip => ControllerKind::Clip.name(),
             TorqueHandling::Reconstruct => ControllerKind::Reconstruct.name(),
+            TorqueHandling::Sns => ControllerKind::Sns.name(),
+            TorqueHandling::Qp => ControllerKind::Qp.name(),
         }
     }
 
@@ -374,6 +397,25 @@ impl Controller for KdcController {
                 out.saturated = report.saturated;
                 out.task_not_held = !report.task_held;
                 out.task_residual = report.task_residual;
+            }
+            TorqueHandling::Sns | TorqueHandling::Qp => {
+                let err = |source| ControlError::Dynamics {
+                    step: input.step,
+                    source,
+                };
+                let allocator = self
+                    .allocator
+                    .as_mut()
+                    .expect("built with the controller for these handlings");
+                let mut a = allocator
+                    .allocate(&self.kdc.model, &self.kdc.data, &out.tau_raw, &mut out.tau)
+                    .map_err(err)?;
+                self.measure
+                    .measure(&self.kdc.data, &out.tau_raw, &out.tau, &mut a)
+                    .map_err(err)?;
+                out.saturated = a.saturated;
+                out.task_not_held = !a.task_held;
+                out.task_residual = a.task_residual;
             }
         }
         Ok(())

@@ -12,6 +12,7 @@
 //! Controllers are deterministic functions of their state and input: no clocks, no I/O.
 #![warn(missing_docs)]
 
+pub mod allocate;
 pub mod cli;
 pub mod inprocess;
 pub mod kdc;
@@ -109,7 +110,8 @@ pub enum ControlError {
 /// A control law: state in, torque out.
 ///
 /// Implementations own their model and per-step buffers and allocate nothing in
-/// [`Controller::compute`]. They must be deterministic: the same sequence of inputs after
+/// [`Controller::compute`] (the built-in `qp` is the one exception, see
+/// [`ControllerKind::allocation_free`]). They must be deterministic: the same sequence of inputs after
 /// [`Controller::reset`] gives bit-identical outputs.
 pub trait Controller: Send {
     /// Name as used on the command line.
@@ -134,12 +136,22 @@ pub enum ControllerKind {
     Reconstruct,
     /// Resolved-acceleration control with joint damping of the null motion (baseline).
     ResolvedAcceleration,
+    /// Eq. 5, then saturation in the null space with task scaling ([`allocate::sns`]).
+    Sns,
+    /// Eq. 5, then the torque QP: least null degradation with the task held and the limits
+    /// met ([`allocate::qp`]).
+    Qp,
 }
 
 impl ControllerKind {
     /// All built-in controllers.
-    pub const ALL: [ControllerKind; 3] =
-        [Self::Clip, Self::Reconstruct, Self::ResolvedAcceleration];
+    pub const ALL: [ControllerKind; 5] = [
+        Self::Clip,
+        Self::Reconstruct,
+        Self::ResolvedAcceleration,
+        Self::Sns,
+        Self::Qp,
+    ];
 
     /// Command-line name.
     pub fn name(self) -> &'static str {
@@ -147,6 +159,8 @@ impl ControllerKind {
             Self::Clip => "clip",
             Self::Reconstruct => "reconstruct",
             Self::ResolvedAcceleration => "resolved-acceleration",
+            Self::Sns => "sns",
+            Self::Qp => "qp",
         }
     }
 
@@ -156,6 +170,8 @@ impl ControllerKind {
             Self::Clip => "kinematically decomposed dynamic controller (eq. 5, eqs. 22-24) sent as computed; the plant's actuator limits clip it (paper Fig. 2; Fig. 1 with --no-torque-limits)",
             Self::Reconstruct => "eq. 5 with the saturated torque reconstructed through the redundancy (eqs. 14-21, paper Fig. 3)",
             Self::ResolvedAcceleration => "resolved-acceleration control, null motion only damped (baseline)",
+            Self::Sns => "eq. 5 with saturation in the null space: the most critical joint saturated in turn, the task acceleration scaled when it cannot be met (docs/allocation.md)",
+            Self::Qp => "eq. 5 with the torque QP: least null-space degradation subject to the task identity and the limits, clarabel (docs/allocation.md)",
         }
     }
 
@@ -177,6 +193,12 @@ impl ControllerKind {
         )
     }
 
+    /// Whether its `compute` allocates nothing (the contract of [`Controller`]): all but
+    /// `qp`, whose solver sets itself up, with allocations, at every cycle it solves.
+    pub fn allocation_free(self) -> bool {
+        self != Self::Qp
+    }
+
     /// Builds the controller for a configuration.
     pub fn build(
         self,
@@ -195,6 +217,16 @@ impl ControllerKind {
                 kdc::TorqueHandling::Reconstruct,
             )?),
             Self::ResolvedAcceleration => Box::new(ResolvedAcceleration::new(cfg, model)?),
+            Self::Sns => Box::new(kdc::KdcController::new(
+                cfg,
+                model,
+                kdc::TorqueHandling::Sns,
+            )?),
+            Self::Qp => Box::new(kdc::KdcController::new(
+                cfg,
+                model,
+                kdc::TorqueHandling::Qp,
+            )?),
         })
     }
 }

@@ -32,7 +32,7 @@ fn sha1sum(p: &Path) -> Option<String> {
 fn the_check_passes_for_every_builtin_controller_on_every_shipped_configuration() {
     let (dir, _) = scratch("check-all");
     for config in ["paper", "paper-urdf", "planar-4r", "panda", "panda-pose"] {
-        for controller in ["clip", "reconstruct", "resolved-acceleration"] {
+        for controller in ["clip", "reconstruct", "resolved-acceleration", "sns", "qp"] {
             let out = dir.join(format!("{config}-{controller}"));
             let cfg = workspace().join(format!("configs/{config}.toml"));
             let o = cosim(&[

@@ -528,7 +528,7 @@ fn help_documents_every_command_and_bad_arguments_are_refused() {
     }
     let o = cosim(&["controller", "--list"]);
     let list = String::from_utf8_lossy(&o.stdout);
-    for name in ["clip", "reconstruct", "resolved-acceleration"] {
+    for name in ["clip", "reconstruct", "resolved-acceleration", "sns", "qp"] {
         assert!(list.contains(name), "{list}");
     }
     assert!(!list.contains("nolimit"), "{list}");

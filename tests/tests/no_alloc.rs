@@ -43,7 +43,10 @@ fn allocations_in(config: &str, window: std::ops::Range<u64>) {
     let model = cfg.model().unwrap();
     let n = model.dof();
     let hello = Header::for_run(&model, cfg.dt_ns());
-    for kind in ControllerKind::ALL {
+    for kind in ControllerKind::ALL
+        .into_iter()
+        .filter(|k| k.allocation_free())
+    {
         let mut plant = Plant::from_config(&cfg).unwrap();
         let mut ctrl = ControllerRuntime::new(&cfg, &model, kind).unwrap();
         let mut counted = 0;
@@ -73,4 +76,7 @@ fn lockstep_steps_allocate_nothing() {
     allocations_in("configs/paper.toml", 800..900);
     // The 7-DOF arm (r = 4, propagated null basis) while joint 2 saturates (t ≈ 1.4-1.65 s).
     allocations_in("configs/panda.toml", 1400..1500);
+    // Joint 2 weaker still: SNS searches its saturated sets (and the reconstruction falls
+    // back to least squares) on these steps.
+    allocations_in("configs/panda-infeasible.toml", 1400..1500);
 }

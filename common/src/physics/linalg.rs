@@ -488,6 +488,35 @@ pub fn solve_lse(
         ws.ez.set_product(e, &ws.z);
         pinv_mut(&ws.ez, tol, &mut ws.svd, &mut ws.ez_pinv)
     };
+    let constraint_residual = apply_lse(c, d, e, f, ws, x);
+    LseReport {
+        rank_c,
+        rank_ez,
+        constraint_residual,
+        // rank [C; E] = rank C + rank(E Z).
+        unique: rank_c + rank_ez == nx,
+    }
+}
+
+/// [`solve_lse`] for another right-hand side `d`, `f` of the C and E the last `solve_lse` on
+/// `ws` factorised: the same C⁺, Z and (EZ)⁺, so only products (no SVD). The solution is
+/// linear in (d, f), and this gives what `solve_lse` would give, bit for bit. Returns
+/// |C x − d|.
+pub fn resolve_lse(
+    c: &Mat,
+    d: &[f64],
+    e: &Mat,
+    f: &[f64],
+    ws: &mut LseWorkspace,
+    x: &mut [f64],
+) -> f64 {
+    ws.c_pinv.mul_vec(d, &mut ws.x0);
+    apply_lse(c, d, e, f, ws, x)
+}
+
+/// x = x₀ + Z (EZ)⁺ (f − E x₀) with x₀ = C⁺d already in `ws.x0`; returns |C x − d|.
+fn apply_lse(c: &Mat, d: &[f64], e: &Mat, f: &[f64], ws: &mut LseWorkspace, x: &mut [f64]) -> f64 {
+    let nx = c.cols();
     e.mul_vec(&ws.x0, &mut ws.tmp);
     for i in 0..e.rows() {
         ws.rhs[i] = f[i] - ws.tmp[i];
@@ -504,18 +533,50 @@ pub fn solve_lse(
     for i in 0..c.rows() {
         res2 += (ws.tmp[i] - d[i]).powi(2);
     }
-    LseReport {
-        rank_c,
-        rank_ez,
-        constraint_residual: res2.sqrt(),
-        // rank [C; E] = rank C + rank(E Z).
-        unique: rank_c + rank_ez == nx,
-    }
+    res2.sqrt()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A second right-hand side through the factorisations of the first gives what a solve
+    /// from scratch gives, bit for bit, for full and deficient ranks.
+    #[test]
+    fn resolving_with_the_last_factorisations_equals_solving_again() {
+        let mut rng = 7u64;
+        let mut next = || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((rng >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        for (m, r, nx) in [(2, 1, 3), (3, 4, 5), (3, 2, 3), (2, 3, 7)] {
+            let (mut c, mut e) = (Mat::with_capacity(m, nx), Mat::with_capacity(r, nx));
+            c.reshape_zeroed(m, nx);
+            e.reshape_zeroed(r, nx);
+            for i in 0..m {
+                for j in 0..nx {
+                    c[(i, j)] = next();
+                }
+            }
+            for i in 0..r {
+                for j in 0..nx {
+                    e[(i, j)] = next();
+                }
+            }
+            let d1: Vec<f64> = (0..m).map(|_| next()).collect();
+            let d2: Vec<f64> = (0..m).map(|_| next()).collect();
+            let f: Vec<f64> = (0..r).map(|_| next()).collect();
+            let mut ws = LseWorkspace::new(nx.max(m).max(r));
+            let (mut x1, mut x2, mut x3) = (vec![0.0; nx], vec![0.0; nx], vec![0.0; nx]);
+            solve_lse(&c, &d1, &e, &f, RANK_TOL, &mut ws, &mut x1);
+            let res = resolve_lse(&c, &d2, &e, &f, &mut ws, &mut x2);
+            let report = solve_lse(&c, &d2, &e, &f, RANK_TOL, &mut ws, &mut x3);
+            assert_eq!(x2, x3, "m {m} r {r} n {nx}");
+            assert_eq!(res, report.constraint_residual);
+        }
+    }
 
     /// The row-wise textbook Cholesky and substitutions the column-oriented code replaced.
     fn cholesky_textbook(a: &mut DMatrix<f64>) -> bool {

@@ -1,0 +1,321 @@
+//! Tests every allocator must pass, run for each [`AllocatorKind`], and the properties that
+//! single out SNS and the QP; the QP's result is checked against its own KKT conditions.
+
+use super::qp::{solve, Qp};
+use super::*;
+use cosim_common::formats::urdf::{load, UrdfChain};
+use cosim_common::physics::dynamics::{
+    crba_from_kinematics, nonlinear_effects_from_kinematics, task_kinematics,
+};
+use cosim_common::physics::model::{TaskSpace, TorqueLimit};
+use cosim_common::physics::null_space::NullSpace;
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn panda() -> RobotModel {
+    load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/panda_like.urdf"),
+        &UrdfChain {
+            base: "panda_link0",
+            tip: "panda_hand_tcp",
+            task: TaskSpace::Position,
+            gravity: Vector3::new(0.0, 0.0, -9.81),
+        },
+    )
+    .unwrap()
+}
+
+/// A random state of `model` with M, h, J, J̇q̇ and N in its data, a random nominal torque
+/// and limits at a random fraction of it on some joints (so that some, or all, saturate).
+struct Case {
+    model: RobotModel,
+    data: RobotData,
+    tau_kdc: DVector<f64>,
+}
+
+fn case(base: &RobotModel, rng: &mut ChaCha8Rng) -> Case {
+    let n = base.dof();
+    let q = DVector::from_fn(n, |_, _| rng.random_range(-1.5..1.5));
+    let qd = DVector::from_fn(n, |_, _| rng.random_range(-1.0..1.0));
+    let tau_kdc: DVector<f64> = DVector::from_fn(n, |_, _| rng.random_range(-80.0..80.0));
+    let limits = (0..n)
+        .map(|k| {
+            (rng.random_bool(0.6)).then(|| {
+                let hi = tau_kdc[k].abs() * rng.random_range(0.2..1.3) + 0.5;
+                let lo = -tau_kdc[k].abs() * rng.random_range(0.2..1.3) - 0.5;
+                TorqueLimit {
+                    lower: lo,
+                    upper: hi,
+                }
+            })
+        })
+        .collect();
+    let model = base.with_torque_limits(limits).unwrap();
+    let mut data = RobotData::new(&model);
+    task_kinematics(&model, &mut data, &q, &qd);
+    crba_from_kinematics(&model, &mut data);
+    nonlinear_effects_from_kinematics(&model, &mut data, &qd);
+    NullSpace::new(&model).update(&model, &mut data).unwrap();
+    Case {
+        model,
+        data,
+        tau_kdc,
+    }
+}
+
+fn models() -> [RobotModel; 2] {
+    [RobotModel::paper_3r(), panda()]
+}
+
+/// |J M⁻¹ (τ − τ_kdc)| relative to |J M⁻¹ τ_kdc|-ish scale, and the null degradation.
+fn residuals(c: &Case, tau: &DVector<f64>) -> (f64, f64) {
+    let mut a = Allocation::untouched();
+    measure(&c.data, &c.tau_kdc, tau, &mut a).unwrap();
+    (a.task_residual, a.null_degradation)
+}
+
+#[test]
+fn no_allocator_ever_returns_a_torque_outside_the_limits() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    for base in models() {
+        for kind in AllocatorKind::ALL {
+            let mut alloc = kind.build(&base);
+            for _ in 0..300 {
+                let c = case(&base, &mut rng);
+                let mut tau = DVector::zeros(base.dof());
+                let a = alloc
+                    .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+                    .unwrap();
+                assert_eq!(
+                    c.model.limit_violations(tau.as_slice()),
+                    0,
+                    "{} on {}: {tau} outside the limits",
+                    kind.name(),
+                    base.name()
+                );
+                assert!(tau.iter().all(|x| x.is_finite()));
+                assert!((0.0..=1.0).contains(&a.task_scale), "{}", a.task_scale);
+            }
+        }
+    }
+}
+
+#[test]
+fn sns_equals_the_reconstruction_bit_for_bit_where_the_one_shot_result_is_within_the_limits() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut compared = 0;
+    for base in models() {
+        let (mut sns, mut rec) = (sns::Sns::new(&base), Reconstruction::new(&base));
+        for _ in 0..400 {
+            let c = case(&base, &mut rng);
+            let n = base.dof();
+            let (mut a, mut b) = (DVector::zeros(n), DVector::zeros(n));
+            let r = rec
+                .reconstruct_torque(&c.model, &c.data, &c.tau_kdc, &mut b)
+                .unwrap();
+            if r.passes > 1 || !r.task_held || c.model.limit_violations(b.as_slice()) != 0 {
+                continue;
+            }
+            let s = sns.allocate(&c.model, &c.data, &c.tau_kdc, &mut a).unwrap();
+            assert_eq!(s.task_scale, 1.0);
+            assert!(s.task_held);
+            assert_eq!(
+                a.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                b.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared > 100, "only {compared} one-shot cases");
+}
+
+/// Feasible: the QP meets the task identity (its slack is zero to its tolerance).
+fn qp_feasible(c: &Case) -> Option<(DVector<f64>, f64)> {
+    let mut qp = Qp::new(&c.model);
+    let mut tau = DVector::zeros(c.model.dof());
+    let a = qp
+        .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+        .unwrap();
+    let (t, nd) = residuals(c, &tau);
+    let scale = residuals(c, &DVector::zeros(c.model.dof())).0.max(1.0);
+    (a.task_held && t <= 1e-7 * scale).then_some((tau, nd))
+}
+
+#[test]
+fn where_the_task_is_feasible_sns_mostly_holds_it_to_1e_9_with_s_1_and_often_at_the_qps_null_optimum(
+) {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (mut feasible, mut held, mut excess, mut least_s) = (0, 0, Vec::new(), 1.0f64);
+    for base in models() {
+        let mut sns = sns::Sns::new(&base);
+        for _ in 0..400 {
+            let c = case(&base, &mut rng);
+            if c.model.limit_violations(c.tau_kdc.as_slice()) == 0 {
+                continue;
+            }
+            let Some((_, qp_null)) = qp_feasible(&c) else {
+                continue;
+            };
+            feasible += 1;
+            let mut tau = DVector::zeros(base.dof());
+            let a = sns
+                .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+                .unwrap();
+            if a.task_scale < 1.0 {
+                least_s = least_s.min(a.task_scale);
+                continue;
+            }
+            held += 1;
+            let (t, nd) = residuals(&c, &tau);
+            let scale = residuals(&c, &DVector::zeros(base.dof())).0.max(1.0);
+            assert!(a.task_held);
+            assert!(t <= 1e-9 * scale, "{}: task residual {t:e}", base.name());
+            // The QP is the optimum: SNS cannot beat it by more than the QP's tolerance
+            // (relative to the null acceleration the nominal torque commands).
+            let null_scale = residuals(&c, &DVector::zeros(base.dof())).1.max(1e-9);
+            assert!(nd >= qp_null - 1e-7 * null_scale, "{nd} < QP {qp_null}");
+            excess.push((nd - qp_null) / null_scale);
+        }
+    }
+    excess.sort_by(f64::total_cmp);
+    let at_optimum = excess.iter().filter(|&&e| e <= 1e-9).count();
+    eprintln!(
+        "SNS on {feasible} feasible saturated states: s = 1 in {held}, least s {least_s}; \
+         at the QP's null optimum (1e-9) in {at_optimum}; excess p90 {:e}, max {:e}",
+        excess[excess.len() * 9 / 10],
+        excess[excess.len() - 1]
+    );
+    assert!(feasible > 300, "only {feasible} feasible saturated cases");
+    // docs/allocation.md: measured 445 of 447, the other two at s ≥ 0.96.
+    assert!(
+        held * 100 >= feasible * 99,
+        "s = 1 in only {held} of {feasible}"
+    );
+    assert!(least_s >= 0.9, "a feasible task scaled to {least_s}");
+    assert!(
+        at_optimum * 2 >= held,
+        "at the optimum in only {at_optimum} of {held}"
+    );
+}
+
+/// Stationarity, primal feasibility, cone membership and complementarity of a solution, each
+/// to 1e-8 (relative to the problem's scale).
+fn check_kkt(p: &super::qp::QpProblem, s: &super::qp::QpSolution) {
+    let x = DVector::from_column_slice(&s.x);
+    let z = DVector::from_column_slice(&s.z);
+    let sl = DVector::from_column_slice(&s.s);
+    let b = DVector::from_column_slice(&p.b);
+    let scale = |v: f64| 1.0 + v.abs();
+    // Stationarity: P x + Aᵀ z = 0 (q = 0).
+    let stat = &p.p * &x + p.a.transpose() * &z;
+    let norm = (p.p.abs().max() * x.amax()).max(p.a.abs().max() * z.amax());
+    assert!(
+        stat.amax() <= 1e-8 * scale(norm),
+        "stationarity {:e}",
+        stat.amax()
+    );
+    // Primal feasibility: A x + s = b, s = 0 on the task rows, s ≥ 0 on the bounds.
+    let prim = &p.a * &x + &sl - &b;
+    assert!(
+        prim.amax() <= 1e-8 * scale(b.amax()),
+        "primal {:e}",
+        prim.amax()
+    );
+    for i in 0..p.equalities {
+        assert!(sl[i].abs() <= 1e-12, "zero cone slack {}", sl[i]);
+    }
+    for i in p.equalities..p.b.len() {
+        assert!(
+            sl[i] >= -1e-12 && z[i] >= -1e-12,
+            "cone: s {} z {}",
+            sl[i],
+            z[i]
+        );
+        // Complementarity.
+        assert!(
+            (sl[i] * z[i]).abs() <= 1e-8 * scale(z.amax()),
+            "s·z {:e}",
+            sl[i] * z[i]
+        );
+    }
+}
+
+#[test]
+fn the_qp_solution_satisfies_its_kkt_conditions_to_1e_8() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let mut solved = 0;
+    for base in models() {
+        let mut qp = Qp::new(&base);
+        for _ in 0..200 {
+            let c = case(&base, &mut rng);
+            if c.model.limit_violations(c.tau_kdc.as_slice()) == 0 {
+                continue;
+            }
+            // The identity program where it is feasible; otherwise the task-first stage, and
+            // the identity program at the task change that stage reached.
+            let zero = vec![0.0; base.task_dim()];
+            let hard = qp
+                .problem(&c.model, &c.data, &c.tau_kdc, Some(&zero))
+                .unwrap();
+            let (p, s) = match solve(&hard) {
+                Some(s) => (hard, s),
+                None => {
+                    let first = qp.problem(&c.model, &c.data, &c.tau_kdc, None).unwrap();
+                    let s =
+                        solve(&first).unwrap_or_else(|| panic!("{}: no first stage", base.name()));
+                    check_kkt(&first, &s);
+                    let x = DVector::from_column_slice(&s.x);
+                    let mut m_inv = c.data.m.clone();
+                    assert!(m_inv.try_inverse_mut());
+                    let reached: Vec<f64> = (&c.data.jac * (m_inv * x)).iter().copied().collect();
+                    let second = qp
+                        .problem(&c.model, &c.data, &c.tau_kdc, Some(&reached))
+                        .unwrap();
+                    match solve(&second) {
+                        Some(s2) => (second, s2),
+                        None => (first, s),
+                    }
+                }
+            };
+            check_kkt(&p, &s);
+            solved += 1;
+        }
+    }
+    assert!(solved > 50, "only {solved}");
+}
+
+#[test]
+fn the_clamp_and_the_reconstruction_keep_their_meaning_as_allocators() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let base = RobotModel::paper_3r();
+    let mut rec = Reconstruction::new(&base);
+    let (mut clamp, mut recon) = (
+        AllocatorKind::Clip.build(&base),
+        AllocatorKind::Reconstruct.build(&base),
+    );
+    for _ in 0..100 {
+        let c = case(&base, &mut rng);
+        let mut tau = DVector::zeros(3);
+        clamp
+            .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+            .unwrap();
+        let mut clamped = c.tau_kdc.clone();
+        c.model.clamp_torque_mut(clamped.as_mut_slice());
+        assert_eq!(tau, clamped);
+        let r = recon
+            .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+            .unwrap();
+        let mut direct = DVector::zeros(3);
+        let d = rec
+            .reconstruct_torque(&c.model, &c.data, &c.tau_kdc, &mut direct)
+            .unwrap();
+        if d.task_held && c.model.limit_violations(direct.as_slice()) == 0 {
+            assert_eq!(
+                tau, direct,
+                "the paper's result where it is within the limits"
+            );
+            assert!(r.task_held);
+        }
+    }
+}
