@@ -52,6 +52,10 @@ pub enum Cmd {
     /// resumable; writes a table (CSV, Markdown) and figures of the metrics against the
     /// varied parameters. See docs/sweeps.md.
     Sweep(SweepArgs),
+    /// Several controllers on one configuration, side by side: a table (errors, saturation,
+    /// steps not held, steps commanded outside the limits) and comparison.png. A sweep over
+    /// the controllers, resumable like one. See docs/allocation.md.
+    Compare(CompareArgs),
     /// Print the robot model of a configuration as JSON (model.json: joints, bodies, limits,
     /// gravity, task, dt and the identity both sides compare; docs/protocol.md, section 3.1).
     Model(ModelArgs),
@@ -320,6 +324,83 @@ impl SweepArgs {
             parallel,
             transport: self.transport,
             wait: self.wait,
+            redo: self.redo,
+            quiet: self.quiet,
+        })
+    }
+}
+
+/// Arguments of `cosim compare`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CompareArgs {
+    /// Run configuration (TOML).
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// The built-in controllers to compare, comma-separated.
+    #[arg(
+        long,
+        value_name = "LIST",
+        value_delimiter = ',',
+        default_value = "clip,reconstruct,sns,qp"
+    )]
+    pub controllers: Vec<String>,
+    /// A controller program of your own, as NAME=COMMAND. Repeatable; added to the list.
+    #[arg(long, value_name = "NAME=COMMAND")]
+    pub controller_cmd: Vec<String>,
+    /// Output directory [default: out/compare-STEM].
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Runs at a time [default: one per CPU].
+    #[arg(long, value_name = "N")]
+    pub parallel: Option<usize>,
+    /// Transport of every run: ipc (two processes), a transport's name, or in-process.
+    #[arg(long, value_name = "NAME", default_value = "ipc")]
+    pub transport: RunTransport,
+    /// Run every controller again, also those done by an earlier invocation.
+    #[arg(long)]
+    pub redo: bool,
+    /// No progress on stderr.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl CompareArgs {
+    /// The options of [`crate::compare::run_compare`].
+    pub fn options(&self) -> anyhow::Result<crate::compare::CompareOptions> {
+        use cosim_common::formats::sweep::SweepController;
+        let mut controllers: Vec<SweepController> = self
+            .controllers
+            .iter()
+            .filter(|n| !n.trim().is_empty())
+            .map(|n| SweepController::Builtin(n.trim().to_string()))
+            .collect();
+        for c in &self.controller_cmd {
+            let (name, command) = c
+                .split_once('=')
+                .with_context(|| format!("--controller-cmd {c:?}: write NAME=COMMAND"))?;
+            controllers.push(SweepController::Command {
+                name: name.trim().to_string(),
+                command: command.to_string(),
+            });
+        }
+        let stem = self
+            .config
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "config".into());
+        let parallel = self.parallel.unwrap_or_else(crate::sweep::default_parallel);
+        if parallel == 0 {
+            bail!("--parallel must be ≥ 1");
+        }
+        Ok(crate::compare::CompareOptions {
+            config: self.config.clone(),
+            controllers,
+            out: self
+                .out
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("out").join(format!("compare-{stem}"))),
+            parallel,
+            transport: self.transport,
             redo: self.redo,
             quiet: self.quiet,
         })

@@ -8,12 +8,14 @@
 //! child processes are `cosim bench --child …` again.
 //!
 //! [`cli`] parses the arguments into the plain types of [`supervisor`] (one run), [`paper`]
-//! (the paper's three scenarios), [`sweep`] (a family of runs) and `cosim_bench`; it is the
+//! (the paper's three scenarios), [`sweep`] (a family of runs), [`compare`] (controllers side
+//! by side) and `cosim_bench`; it is the
 //! only module that knows clap.
 #![warn(missing_docs)]
 
 pub mod check;
 pub mod cli;
+pub mod compare;
 pub mod paper;
 pub mod replay;
 pub mod supervisor;

@@ -11,7 +11,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(
         cli.cmd,
-        Cmd::Run(_) | Cmd::Paper(_) | Cmd::Check(_) | Cmd::Replay(_) | Cmd::Sweep(_)
+        Cmd::Run(_)
+            | Cmd::Paper(_)
+            | Cmd::Check(_)
+            | Cmd::Replay(_)
+            | Cmd::Sweep(_)
+            | Cmd::Compare(_)
     ) {
         // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
         cosim_plant_cli::install_stop_handler();
@@ -29,6 +34,7 @@ fn main() -> ExitCode {
         Cmd::Check(a) => ("cosim check", check(a)),
         Cmd::Replay(a) => ("cosim replay", replay(a)),
         Cmd::Sweep(a) => ("cosim sweep", sweep(a)),
+        Cmd::Compare(a) => ("cosim compare", compare(a)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -101,6 +107,28 @@ fn sweep(a: &cosim_launch::cli::SweepArgs) -> anyhow::Result<()> {
     if failed > 0 {
         anyhow::bail!(
             "{failed} of {} runs failed (their errors are in {out}/sweep.csv); the same command runs them again",
+            report.rows.len()
+        );
+    }
+    Ok(())
+}
+
+fn compare(a: &cosim_launch::cli::CompareArgs) -> anyhow::Result<()> {
+    let opts = a.options()?;
+    let report = cosim_launch::compare::run_compare(&opts)?;
+    print!("{}", report.table);
+    for e in &report.figure_errors {
+        eprintln!("cosim compare: warning: figure not written: {e}");
+    }
+    let out = opts.out.display();
+    println!("table: {out}/compare.md; figure: {out}/comparison.png; runs: {out}/runs/");
+    if report.interrupted {
+        anyhow::bail!("interrupted; the same command goes on from there");
+    }
+    let failed = report.rows.iter().filter(|r| r.error.is_some()).count();
+    if failed > 0 {
+        anyhow::bail!(
+            "{failed} of {} controllers failed (see above)",
             report.rows.len()
         );
     }

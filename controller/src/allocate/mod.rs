@@ -8,7 +8,7 @@
 //! | `clip` | τ_kdc clamped to the limits | within the limits; nothing else |
 //! | `reconstruct` | the paper's reconstruction (eqs. 14–21), extended to joints it pushes past a limit ([`crate::Reconstruction`]) | task identity J M⁻¹ τ = J M⁻¹ τ_kdc where n − s ≥ m and the constraint is consistent; null degradation minimal for the saturated set it ends with |
 //! | `sns` | saturation in the null space: saturate the most critical joint, repeat; scale the task acceleration when it cannot be met ([`sns::Sns`]) | within the limits; the task direction kept, scaled by the largest s ∈ [0, 1] it finds; s = 1 and the reconstruction's result where the one-shot reconstruction is within the limits |
-//! | `qp` | the quadratic program over τ: least null degradation subject to the task identity (relaxed by a heavily weighted slack) and the limits ([`qp::Qp`], clarabel) | the optimum of that program, to the solver's tolerance; the reference the others are measured against |
+//! | `qp` | the quadratic program over τ: least null degradation subject to the task identity and the limits; where the identity is infeasible, the least task change first ([`qp::Qp`], clarabel) | the optimum of that program, to the solver's tolerance; the reference the others are measured against |
 //!
 //! Every allocator reports per cycle ([`Allocation`]): the joints left at a limit, its
 //! iterations and the task scale s; [`measure`] adds what the result costs, computed the same
@@ -33,9 +33,11 @@ pub struct Allocation {
     /// Iterations of the method (active-set passes, SNS iterations, solver iterations; 0 when
     /// τ_kdc was within the limits).
     pub iterations: u32,
-    /// Task scale s ∈ [0, 1]: the share of the commanded task acceleration kept (1: all).
+    /// Task scale s ∈ [0, 1]: the share of the commanded task acceleration kept (1: all; 1
+    /// for the allocators that do not scale the task).
     pub task_scale: f64,
-    /// The method met the task identity (to 1e-9 relative) at s = 1.
+    /// The method met the task identity at s = 1 (to its own tolerance: 1e-9 relative for the
+    /// reconstruction and SNS, the solver's for the QP).
     pub task_held: bool,
     /// |J M⁻¹ (τ − τ_kdc)|, m/s² (rad/s² for orientation rows): the task acceleration lost.
     pub task_residual: f64,

@@ -19,8 +19,8 @@
 //! trades task acceleration for null motion.
 //!
 //! Solved by clarabel's interior-point method (tolerances 10⁻¹⁰; a result is accepted when
-//! the solver says solved, or stops early (almost solved, insufficient progress) with a primal
-//! residual within 10⁻⁸). τ_kdc within
+//! the solver says solved, or stops early (almost solved, insufficient progress) with its
+//! primal and dual residuals within 10⁻⁸). τ_kdc within
 //! the limits is returned as it is, without a solve. A torque within 10⁻⁷ (relative) of a
 //! bound is put on it (the interior point stops a hair inside an active bound), and the
 //! result is clamped to the limits. Unlike the other allocators this one
@@ -45,7 +45,7 @@ pub const REGULARISATION: f64 = 1e-10;
 /// cone for the m task rows, then the non-negative cone for the bounds).
 #[derive(Debug, Clone)]
 pub struct QpProblem {
-    /// The Hessian, dense, (n + m) × (n + m).
+    /// The Hessian, dense, n × n.
     pub p: DMatrix<f64>,
     /// The constraint matrix, dense.
     pub a: DMatrix<f64>,
@@ -58,7 +58,7 @@ pub struct QpProblem {
 /// A solved [`QpProblem`].
 #[derive(Debug, Clone)]
 pub struct QpSolution {
-    /// x = [δ; σ].
+    /// x = δ.
     pub x: Vec<f64>,
     /// The constraints' multipliers.
     pub z: Vec<f64>,
@@ -202,8 +202,9 @@ pub fn solve(problem: &QpProblem) -> Option<QpSolution> {
     let primal = (&problem.a * &x + DVector::from_column_slice(&sol.s) - &b).amax();
     let accepted = match sol.status {
         SolverStatus::Solved => true,
+        // Stopped early: accepted only when the solver's own residuals say it is there.
         SolverStatus::AlmostSolved | SolverStatus::InsufficientProgress => {
-            primal <= 1e-8 * (1.0 + b.amax())
+            primal <= 1e-8 * (1.0 + b.amax()) && sol.r_prim <= 1e-8 && sol.r_dual <= 1e-8
         }
         _ => false,
     };
@@ -274,10 +275,16 @@ impl Allocator for Qp {
                 }
             }
         }
+        if tau.iter().any(|x| !x.is_finite()) {
+            // Never hand NaN on: the clamped nominal torque.
+            tau.copy_from(tau_kdc);
+            held = false;
+        }
         model.clamp_torque_mut(tau.as_mut_slice());
         Ok(Allocation {
             saturated: model.at_limit(tau.as_slice()),
             iterations: sol.iterations,
+            // The QP does not scale the task.
             task_scale: 1.0,
             task_held: held,
             task_residual: 0.0,

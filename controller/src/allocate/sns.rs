@@ -7,7 +7,8 @@
 //! J M⁻¹ δ = −(1 − s) u. The algorithm:
 //!
 //! 1. The one-shot reconstruction ([`crate::Reconstruction`]) first: if it holds the task
-//!    with every joint within its limits (one pass), that is the result, bit for bit, s = 1.
+//!    (consistent constraint, n − s ≥ m) with every joint within its limits in one pass, that
+//!    is the result, bit for bit, s = 1.
 //! 2. Otherwise S, the set of joints held at a bound, starts empty. With S fixed, the free joints' δ that meets J M⁻¹ δ = −(1 − s) u with the least
 //!    null degradation |Nᵀ M⁻¹ δ| is the LSE problem of eqs. 18–19 with its right-hand side
 //!    moved by −(1 − s) u; being linear in that right-hand side, it is δ(s) = δ₀ + s (δ₁ − δ₀)
@@ -22,7 +23,7 @@
 //!    cannot move the task in every direction. The search visits **at most n² saturated sets**
 //!    (one LSE solve and one re-solve with its factorisations each); the first path is plain SNS, at most n sets. The result is
 //!    the first s = 1 torque found, else the best scaled one, or, if no set gave a feasible
-//!    s, τ_kdc clamped (reported as s = 0).
+//!    s, the one-shot reconstruction's own result clamped (reported as s = 0).
 //!
 //! The result is clamped to the limits at the end (the bound a joint is scaled onto is met up
 //! to rounding), so no torque outside them is ever returned. Allocates nothing per cycle.
@@ -58,8 +59,8 @@ pub struct Sns {
     ws: LseWorkspace,
     /// Search nodes still to visit: a saturated set and its bounds.
     stack: Vec<(u32, [f64; MAX_DOF])>,
-    visited: Vec<u32>,
-    candidates: Vec<(f64, usize, f64)>,
+    visited: Vec<u64>,
+    candidates: Vec<(u8, f64, usize, f64)>,
 }
 
 impl Sns {
@@ -145,10 +146,15 @@ impl Allocator for Sns {
             if iterations as usize >= budget {
                 break;
             }
-            if self.visited.contains(&sat) {
+            // A set is the joints held and, for each, which bound: bit 32 + k for an upper one.
+            let upper = (0..n)
+                .filter(|&k| sat & (1 << k) != 0 && limits[k].is_some_and(|l| hat[k] == l.upper))
+                .fold(0u64, |acc, k| acc | 1 << k);
+            let key = u64::from(sat) | upper << 32;
+            if self.visited.contains(&key) {
                 continue;
             }
-            self.visited.push(sat);
+            self.visited.push(key);
             iterations += 1;
             self.free.clear();
             self.free.extend((0..n).filter(|k| sat & (1 << k) == 0));
@@ -224,9 +230,14 @@ impl Allocator for Sns {
                 hi_s = hi_s.min(b);
                 let past = (t1 - l.upper).max(l.lower - t1);
                 if past > 0.0 {
-                    // Smaller allowed s first; without any, further past first.
-                    let key = if b.is_finite() { b } else { -past };
-                    self.candidates.push((key, k, l.clamp(t1).0));
+                    // A joint no s in [0, 1] brings within its limits comes first, furthest
+                    // past first; then the others, the one allowing the smallest s first.
+                    let (class, key) = if a.max(0.0) > b.min(1.0) {
+                        (0, -past)
+                    } else {
+                        (1, b)
+                    };
+                    self.candidates.push((class, key, k, l.clamp(t1).0));
                 }
             }
             let feasible = lo_s <= hi_s;
@@ -258,24 +269,30 @@ impl Allocator for Sns {
             // Next, each joint past a limit joins S at the bound it crosses: the most
             // critical first (the SNS choice), the others after it.
             if nf > m {
-                self.candidates
-                    .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                for &(_, k, bound) in self.candidates.iter().rev() {
+                // Unstable sort: it never allocates.
+                self.candidates.sort_unstable_by(|a, b| {
+                    a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2))
+                });
+                for &(_, _, k, bound) in self.candidates.iter().rev() {
                     let mut child = hat;
                     child[k] = bound;
                     self.stack.push((sat | 1 << k, child));
                 }
             }
         }
-        // 4. The best scaled torque found, or τ_kdc clamped.
+        // 4. The best scaled torque found, or the one-shot reconstruction's own result (still
+        //    in `tau`: its least-squares torque where the task cannot be held), clamped.
         let task_scale = if best_s >= 0.0 {
             tau.copy_from(&self.best);
             best_s
         } else {
-            tau.copy_from(tau_kdc);
             best_sat = 0;
             0.0
         };
+        if tau.iter().any(|x| !x.is_finite()) {
+            // Never hand NaN on: the clamped nominal torque.
+            tau.copy_from(tau_kdc);
+        }
         model.clamp_torque_mut(tau.as_mut_slice());
         Ok(Allocation {
             saturated: best_sat | model.at_limit(tau.as_slice()),

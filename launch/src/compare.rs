@@ -1,0 +1,223 @@
+//! `cosim compare`: several controllers on one configuration, side by side. It is a sweep
+//! whose only axis is the controller ([`crate::sweep`]: the same run directories, resuming and
+//! placement), plus what a comparison of torque-limit handling needs: how often each
+//! controller commanded a torque outside the limits (the plant clamps it; the applied torque
+//! never is), and the runs' figures side by side in `comparison.png`, as `cosim paper` draws.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use cosim_common::formats::config::RunConfig;
+use cosim_common::formats::sweep::{SweepController, SweepFile};
+use cosim_plant::out_dir;
+use cosim_plant::output::read_log;
+
+use crate::supervisor::RunTransport;
+use crate::sweep::{run_sweep, Outcome, SweepOptions};
+
+/// The metrics of the comparison table (fields of `summary.json`).
+pub const COMPARE_METRICS: [&str; 6] = [
+    "position_error.rms",
+    "position_error.max",
+    "velocity_error.rms",
+    "null_velocity_error.rms",
+    "saturated_fraction",
+    "task_not_held_steps",
+];
+
+/// What `cosim compare` is asked to do.
+#[derive(Debug, Clone)]
+pub struct CompareOptions {
+    /// The configuration.
+    pub config: PathBuf,
+    /// The controllers, in the table's order.
+    pub controllers: Vec<SweepController>,
+    /// Output directory.
+    pub out: PathBuf,
+    /// Runs at a time.
+    pub parallel: usize,
+    /// One process or two, and the transport.
+    pub transport: RunTransport,
+    /// Run everything again.
+    pub redo: bool,
+    /// No progress display.
+    pub quiet: bool,
+}
+
+/// One controller's row.
+#[derive(Debug, Clone)]
+pub struct CompareRow {
+    /// The controller's name.
+    pub controller: String,
+    /// `ok`, `failed` or `not run`.
+    pub status: &'static str,
+    /// The metrics, in [`COMPARE_METRICS`]' order (NaN where there is none).
+    pub metrics: Vec<f64>,
+    /// Logged steps whose commanded torque was outside a limit (the plant clamped it).
+    pub commanded_outside: Option<u64>,
+    /// The run's error, if it failed.
+    pub error: Option<String>,
+}
+
+/// What `cosim compare` did.
+#[derive(Debug, Clone)]
+pub struct CompareReport {
+    /// One row per controller.
+    pub rows: Vec<CompareRow>,
+    /// The Markdown table (also `compare.md`).
+    pub table: String,
+    /// Figures that could not be drawn, and why.
+    pub figure_errors: Vec<String>,
+    /// Stopped by Ctrl-C or SIGTERM.
+    pub interrupted: bool,
+}
+
+/// Logged steps of `log` whose commanded torque (`tau_cmd`) is outside the limits of `cfg`'s
+/// model.
+fn commanded_outside(log: &Path, cfg: &RunConfig) -> Result<u64, String> {
+    let model = cfg.model().map_err(|e| e.to_string())?;
+    let table = read_log(log)?;
+    let cols: Vec<usize> = (1..=model.dof())
+        .map(|j| {
+            table
+                .column(&format!("tau_cmd{j}"))
+                .ok_or_else(|| format!("{}: no column tau_cmd{j}", log.display()))
+        })
+        .collect::<Result<_, _>>()?;
+    let mut tau = vec![0.0; model.dof()];
+    let mut count = 0;
+    for row in &table.rows {
+        for (t, &c) in tau.iter_mut().zip(&cols) {
+            *t = row.get(c).copied().unwrap_or(f64::NAN);
+        }
+        // A step without a valid command (NaN) commanded nothing.
+        if tau.iter().all(|x| x.is_finite()) && model.limit_violations(&tau) != 0 {
+            count += 1;
+        }
+    }
+    Ok(count)
+}
+
+/// Runs the comparison (see the module documentation).
+pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
+    let mut sweep = SweepFile::from_toml_str(
+        &format!("config = {:?}", opts.config.display().to_string()),
+        Path::new("cosim compare"),
+    )?;
+    sweep.controllers = opts.controllers.clone();
+    sweep.metrics = Some(COMPARE_METRICS.iter().map(|s| s.to_string()).collect());
+    sweep.check()?;
+    let report = run_sweep(&SweepOptions {
+        sweep,
+        out: opts.out.clone(),
+        parallel: opts.parallel,
+        transport: opts.transport,
+        wait: None,
+        redo: opts.redo,
+        quiet: opts.quiet,
+    })?;
+    let cfg = RunConfig::from_file(&opts.config)?;
+    let model = cfg.model()?;
+    let limits = cosim_plant_cli::torque_limits(&model);
+    let mut rows = Vec::new();
+    let mut figs = Vec::new();
+    let mut figure_errors = report.figure_errors.clone();
+    for r in &report.rows {
+        let dir = opts.out.join("runs").join(&r.run.name);
+        let name = opts.controllers[r.run.controller].name().to_string();
+        let ok = matches!(r.outcome, Outcome::Ran | Outcome::Done);
+        let log = dir.join("log.csv");
+        let commanded = if ok {
+            let run_cfg = RunConfig::from_file(&dir.join("config.toml"))?;
+            Some(commanded_outside(&log, &run_cfg).map_err(anyhow::Error::msg)?)
+        } else {
+            None
+        };
+        if ok {
+            match cosim_plant_cli::figure_data_from_log(&log, &name, &limits) {
+                Ok(f) => figs.push(f),
+                Err(e) => figure_errors.push(format!("{name}: {e}")),
+            }
+        }
+        rows.push(CompareRow {
+            controller: name,
+            status: r.outcome.status(),
+            metrics: r.metrics.clone(),
+            commanded_outside: commanded,
+            error: match &r.outcome {
+                Outcome::Failed(e) => Some(e.clone()),
+                _ => None,
+            },
+        });
+    }
+    let png = opts.out.join("comparison.png");
+    let _ = std::fs::remove_file(&png);
+    if !figs.is_empty() {
+        let refs: Vec<_> = figs.iter().collect();
+        if let Err(e) = cosim_figures::plot_comparison(&png, &refs) {
+            figure_errors.push(format!("comparison.png: {e}"));
+        }
+    }
+    let table = table(&opts.config, &rows);
+    let md = opts.out.join("compare.md");
+    let _ = std::fs::remove_file(&md);
+    out_dir::create_file(&md)
+        .and_then(|mut f| f.write_all(table.as_bytes()))
+        .with_context(|| format!("cannot write {}", md.display()))?;
+    Ok(CompareReport {
+        rows,
+        table,
+        figure_errors,
+        interrupted: report.interrupted,
+    })
+}
+
+fn cell(x: f64) -> String {
+    if !x.is_finite() {
+        "–".into()
+    } else if x == 0.0 || (1e-3..1e4).contains(&x.abs()) {
+        format!("{}", (x * 1e4).round() / 1e4)
+    } else {
+        format!("{x:.3e}")
+    }
+}
+
+/// `compare.md`: one row per controller.
+pub fn table(config: &Path, rows: &[CompareRow]) -> String {
+    let mut out = format!(
+        "# Controllers on {}\n\n\
+         | controller | status | position error RMS, m | position error max, m | velocity error RMS, m/s | null velocity error RMS, rad/s | saturated fraction (most saturated joint) | steps not held | steps commanded outside the limits |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|\n",
+        config.display()
+    );
+    for r in rows {
+        let m = |i: usize| cell(r.metrics.get(i).copied().unwrap_or(f64::NAN));
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r.controller,
+            r.status,
+            m(0),
+            m(1),
+            m(2),
+            m(3),
+            m(4),
+            m(5),
+            r.commanded_outside.map_or("–".into(), |c| c.to_string())
+        ));
+    }
+    out.push_str(
+        "\nThe applied torque is always within the limits: the plant's actuators clamp what is \
+         commanded outside them.\n",
+    );
+    for r in rows {
+        if let Some(e) = &r.error {
+            out.push_str(&format!(
+                "\n{} failed: {}\n",
+                r.controller,
+                e.replace('\n', " ")
+            ));
+        }
+    }
+    out
+}
