@@ -196,11 +196,14 @@ fn a_sweep_shows_a_bar_of_runs_on_a_terminal_a_line_per_run_through_a_pipe_and_n
         terminal.contains("cosim sweep") && terminal.contains("/2 runs"),
         "{terminal}"
     );
-    // Each finished run is also printed, above the bar.
-    assert!(
-        terminal.contains("[2/2] clip__controller.kappa=30: ok"),
-        "{terminal}"
-    );
+    // Each finished run is also printed, above the bar (in the order they finish).
+    for line in [
+        "clip__controller.kappa=10: ok",
+        "clip__controller.kappa=30: ok",
+        "[2/2] ",
+    ] {
+        assert!(terminal.contains(line), "{line}: {terminal}");
+    }
     let a = args(&out("pipe"));
     let piped = cosim(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(piped.status.success(), "{}", stderr(&piped));
