@@ -60,7 +60,15 @@ fn a_handover_from_one_builtin_law_to_another_switches_at_the_step() {
 fn a_handover_works_in_real_time() {
     let _alone = wall_clock_alone();
     let (dir, id) = scratch("ho-rt");
-    let text = std::fs::read_to_string(paper_toml()).unwrap();
+    // A controller counts as lost only after half a second without commands: the test is
+    // about the hand-over, and a stall of this shared machine (several ms, seen in CI) must
+    // not turn into a loss and a third controller span.
+    let text = std::fs::read_to_string(paper_toml()).unwrap().replacen(
+        "lost_after = 20 ",
+        "lost_after = 500 ",
+        1,
+    );
+    assert!(text.contains("lost_after = 500 "));
     let cfg = dir.join("handed.toml");
     std::fs::write(
         &cfg,
