@@ -407,14 +407,20 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         let known = self.peer_id;
         let mut alive: Option<UniqueNodeId> = None;
         let mut alive_pid: Option<i32> = None;
+        // Live nodes under the peer's name that could be the peer: more than one while a
+        // controller that handed over is still leaving and its successor has arrived.
+        let mut candidates = 0usize;
         let mut dead: Vec<DeadNodeView<S>> = Vec::new();
         let listed = Node::<S>::list(self.node.config(), |state| {
             match state {
                 NodeState::Alive(view)
-                    if alive.is_none()
-                        && node_is_named(&view, &peer_name)
+                    if node_is_named(&view, &peer_name)
                         && known.is_none_or(|id| id == *view.id()) =>
                 {
+                    candidates += 1;
+                    if alive.is_some() {
+                        return CallbackProgression::Continue;
+                    }
                     alive = Some(*view.id());
                     alive_pid = view.details().as_ref().and_then(|d| {
                         let pid = d.process_id().value();
@@ -436,6 +442,13 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         // be matched to the node's executable (another PID namespace) leaves every check to
         // the node list.
         self.peer_process = alive_pid.and_then(|pid| Some((pid, process_start_time(pid)?)));
+        if known.is_none() && candidates > 1 {
+            // Which of them sent the Hello cannot be told from the list: bind none yet, and
+            // look again at the next check (the one leaving will be gone by then). Binding
+            // the leaving one would report the new peer gone when the old one's node goes.
+            self.peer_process = None;
+            alive = None;
+        }
         let known_dead = known.is_some_and(|id| dead.iter().any(|v| *v.id() == id));
         let any_dead = !dead.is_empty();
         // A dead peer node whose resources could not be removed stays listed; once reported,
