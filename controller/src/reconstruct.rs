@@ -2,9 +2,7 @@
 
 use cosim_common::msg::MAX_DOF;
 use cosim_common::physics::dynamics::{DynamicsError, RobotData};
-use cosim_common::physics::linalg::{
-    cholesky_mut, cholesky_solve_mut, solve_lse, LseWorkspace, Mat, RANK_TOL,
-};
+use cosim_common::physics::linalg::{solve_lse, LseWorkspace, Mat, RANK_TOL};
 use cosim_common::physics::model::RobotModel;
 use nalgebra::{DMatrix, DVector};
 
@@ -105,16 +103,7 @@ impl Reconstruction {
             return Ok(report);
         }
         // M⁻¹ by Cholesky, then J M⁻¹ and Nᵀ M⁻¹.
-        self.chol.copy_from(&data.m);
-        if !cholesky_mut(&mut self.chol) {
-            return Err(DynamicsError::InertiaNotPositiveDefinite);
-        }
-        for j in 0..n {
-            self.col.fill(0.0);
-            self.col[j] = 1.0;
-            cholesky_solve_mut(&self.chol, &mut self.col);
-            self.m_inv.set_column(j, &self.col);
-        }
+        crate::allocate::inverse_inertia(data, &mut self.chol, &mut self.col, &mut self.m_inv)?;
         self.jm.gemm(1.0, &data.jac, &self.m_inv, 0.0);
         if r > 0 {
             self.nm.gemm_tr(1.0, &data.null, &self.m_inv, 0.0);

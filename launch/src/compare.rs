@@ -14,7 +14,7 @@ use cosim_plant::out_dir;
 use cosim_plant::output::read_log;
 
 use crate::supervisor::RunTransport;
-use crate::sweep::{run_sweep, Outcome, SweepOptions};
+use crate::sweep::{run_sweep, short as cell, Outcome, SweepOptions};
 
 /// The metrics of the comparison table (fields of `summary.json`).
 pub const COMPARE_METRICS: [&str; 6] = [
@@ -171,16 +171,6 @@ pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
         figure_errors,
         interrupted: report.interrupted,
     })
-}
-
-fn cell(x: f64) -> String {
-    if !x.is_finite() {
-        "–".into()
-    } else if x == 0.0 || (1e-3..1e4).contains(&x.abs()) {
-        format!("{}", (x * 1e4).round() / 1e4)
-    } else {
-        format!("{x:.3e}")
-    }
 }
 
 /// `compare.md`: one row per controller.

@@ -483,7 +483,9 @@ pub fn table_csv(sweep: &SweepFile, metrics: &[String], rows: &[SweepRow]) -> St
     String::from_utf8(w.into_inner().unwrap_or_default()).unwrap_or_default()
 }
 
-fn short(x: f64) -> String {
+/// A number as the Markdown tables show it: four decimals in 10⁻³..10⁴, else three-digit
+/// scientific, `–` for none.
+pub fn short(x: f64) -> String {
     if !x.is_finite() {
         "–".into()
     } else if x == 0.0 || (1e-3..1e4).contains(&x.abs()) {

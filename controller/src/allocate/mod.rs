@@ -204,7 +204,10 @@ pub struct Measure {
 impl Measure {
     /// Buffers for `model`.
     pub fn new(model: &RobotModel) -> Self {
-        let n = model.dof();
+        Self::for_dof(model.dof())
+    }
+
+    fn for_dof(n: usize) -> Self {
         Self {
             chol: DMatrix::zeros(n, n),
             m_inv: DMatrix::zeros(n, n),
@@ -247,26 +250,14 @@ impl Measure {
     }
 }
 
-/// See [`Measure::measure`].
+/// [`Measure::measure`] with buffers of its own (allocates; for one-off use).
 pub fn measure(
     data: &RobotData,
     tau_kdc: &DVector<f64>,
     tau: &DVector<f64>,
     a: &mut Allocation,
 ) -> Result<(), DynamicsError> {
-    Measure::new_for(data).measure(data, tau_kdc, tau, a)
-}
-
-impl Measure {
-    fn new_for(data: &RobotData) -> Self {
-        let n = data.m.nrows();
-        Self {
-            chol: DMatrix::zeros(n, n),
-            m_inv: DMatrix::zeros(n, n),
-            col: DVector::zeros(n),
-            qdd: DVector::zeros(n),
-        }
-    }
+    Measure::for_dof(data.m.nrows()).measure(data, tau_kdc, tau, a)
 }
 
 #[cfg(test)]
