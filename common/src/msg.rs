@@ -18,7 +18,7 @@ pub const HEADER_TYPE_NAME: &str = "CosimHeaderV3";
 pub const PLANT_STATE_TYPE_NAME: &str = "CosimPlantStateV3";
 /// The name under which [`JointCommand`] is registered with a transport (see
 /// [`HEADER_TYPE_NAME`]).
-pub const JOINT_COMMAND_TYPE_NAME: &str = "CosimJointCommandV3";
+pub const JOINT_COMMAND_TYPE_NAME: &str = "CosimJointCommandV4";
 
 /// Largest number of joints a message can carry.
 pub const MAX_DOF: usize = 16;
@@ -27,7 +27,7 @@ pub const MAX_TASK: usize = 6;
 /// Size of [`Header`] on the wire, bytes.
 pub const HEADER_SIZE: usize = 56;
 /// Version of the wire protocol; both sides must agree at the handshake.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// What a [`PlantState`] or [`JointCommand`] message means.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -340,6 +340,16 @@ pub struct JointCommand {
     /// With [`FLAG_TASK_NOT_HELD`]: the task acceleration the reconstruction could not deliver,
     /// |J M⁻¹ τ̃ − d| (m/s², rad/s² for orientation rows); 0 otherwise.
     pub task_residual: f64,
+    /// Task scale s ∈ [0, 1]: the share of the commanded task acceleration the controller's
+    /// torque allocation kept (1: all of it; what a controller that does not scale its task
+    /// sends). The plant refuses a command with s outside [0, 1] or NaN.
+    pub task_scale: f64,
+    /// Iterations of the controller's torque allocation at this step (active-set passes,
+    /// solver iterations; 0 when none were needed or the controller does not say).
+    pub iterations: u32,
+    /// The controller's time to compute this command from the state, ns (0: not measured;
+    /// saturates at `u32::MAX`, 4.29 s). Goes to `summary.json`, never to the log.
+    pub compute_ns: u32,
 }
 
 /// Longest reason text an `Abort` carries, bytes of UTF-8 (see [`pack_reason`]).
@@ -517,7 +527,8 @@ impl JointCommand {
         unpack_text(&[&self.p_d[..], &self.v_d[..]])
     }
 
-    /// An all-zero command with the given header.
+    /// A command with the given header, zero torques and diagnostics, and the task kept
+    /// whole (`task_scale` 1).
     pub fn zeroed(header: Header) -> Self {
         Self {
             header,
@@ -529,6 +540,9 @@ impl JointCommand {
             v_d: [0.0; MAX_TASK],
             vnull_d: [0.0; MAX_DOF],
             task_residual: 0.0,
+            task_scale: 1.0,
+            iterations: 0,
+            compute_ns: 0,
         }
     }
 }
@@ -562,11 +576,12 @@ mod tests {
             offset_of!(JointCommand, task_residual),
             64 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK
         );
-        assert_eq!(
-            size_of::<JointCommand>(),
-            64 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK + 8
-        );
-        assert_eq!(size_of::<JointCommand>(), 552);
+        let task_scale = 64 + 3 * 8 * MAX_DOF + 2 * 8 * MAX_TASK + 8;
+        assert_eq!(offset_of!(JointCommand, task_scale), task_scale);
+        assert_eq!(offset_of!(JointCommand, iterations), task_scale + 8);
+        assert_eq!(offset_of!(JointCommand, compute_ns), task_scale + 12);
+        assert_eq!(size_of::<JointCommand>(), task_scale + 16);
+        assert_eq!(size_of::<JointCommand>(), 568);
         assert_eq!(align_of::<JointCommand>(), 8);
     }
 

@@ -651,7 +651,7 @@ fn wire_layout_matches_protocol_doc() {
 
     assert_eq!(
         (size_of::<JointCommand>(), align_of::<JointCommand>()),
-        (552, 8)
+        (568, 8)
     );
     let command = [
         offset_of!(JointCommand, header),
@@ -663,8 +663,14 @@ fn wire_layout_matches_protocol_doc() {
         offset_of!(JointCommand, v_d),
         offset_of!(JointCommand, vnull_d),
         offset_of!(JointCommand, task_residual),
+        offset_of!(JointCommand, task_scale),
+        offset_of!(JointCommand, iterations),
+        offset_of!(JointCommand, compute_ns),
     ];
-    assert_eq!(command, [0, 56, 60, 64, 192, 320, 368, 416, 544]);
+    assert_eq!(
+        command,
+        [0, 56, 60, 64, 192, 320, 368, 416, 544, 552, 560, 564]
+    );
     assert_eq!(
         [
             MsgKind::Hello as u32,

@@ -381,6 +381,8 @@ impl Controller for KdcController {
         self.kdc.nominal_torque(input, out)?;
         out.task_not_held = false;
         out.task_residual = 0.0;
+        out.task_scale = 1.0;
+        out.iterations = 0;
         match self.handling {
             TorqueHandling::Clip => {
                 out.tau.copy_from(&out.tau_raw);
@@ -397,6 +399,7 @@ impl Controller for KdcController {
                 out.saturated = report.saturated;
                 out.task_not_held = !report.task_held;
                 out.task_residual = report.task_residual;
+                out.iterations = report.passes;
             }
             TorqueHandling::Sns | TorqueHandling::Qp => {
                 let err = |source| ControlError::Dynamics {
@@ -416,6 +419,8 @@ impl Controller for KdcController {
                 out.saturated = a.saturated;
                 out.task_not_held = !a.task_held;
                 out.task_residual = a.task_residual;
+                out.task_scale = a.task_scale;
+                out.iterations = a.iterations;
             }
         }
         Ok(())

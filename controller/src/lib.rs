@@ -65,6 +65,11 @@ pub struct ControlOutput {
     /// |J M⁻¹ τ − J M⁻¹ τ_cmd|-type residual of the reconstruction: the task acceleration it
     /// could not deliver, m/s² (0 when held or not reconstructing).
     pub task_residual: f64,
+    /// Task scale s ∈ [0, 1] of the torque allocation: the share of the task acceleration kept
+    /// (1 for every law that does not scale its task).
+    pub task_scale: f64,
+    /// Iterations of the torque allocation (0 when none were needed).
+    pub iterations: u32,
 }
 
 impl ControlOutput {
@@ -79,6 +84,8 @@ impl ControlOutput {
             saturated: 0,
             task_not_held: false,
             task_residual: 0.0,
+            task_scale: 1.0,
+            iterations: 0,
         }
     }
 }

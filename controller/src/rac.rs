@@ -110,6 +110,8 @@ impl Controller for ResolvedAcceleration {
         out.saturated = 0;
         out.task_not_held = false;
         out.task_residual = 0.0;
+        out.task_scale = 1.0;
+        out.iterations = 0;
         if out.tau.iter().any(|x| !x.is_finite()) {
             return Err(ControlError::NonFinite {
                 step: input.step,

@@ -219,7 +219,9 @@ impl ControllerRuntime {
             q: &self.q,
             qd: &self.qd,
         };
+        let started = std::time::Instant::now();
         self.controller.compute(&input, &mut self.out)?;
+        let compute_ns = u32::try_from(started.elapsed().as_nanos()).unwrap_or(u32::MAX);
         let mut cmd = JointCommand::zeroed(Header::with(&self.hello, MsgKind::Step, step));
         let o = &self.out;
         cmd.tau[..n].copy_from_slice(o.tau.as_slice());
@@ -227,6 +229,9 @@ impl ControllerRuntime {
         cmd.p_d = o.p_d;
         cmd.v_d = o.v_d;
         cmd.task_residual = o.task_residual;
+        cmd.task_scale = o.task_scale;
+        cmd.iterations = o.iterations;
+        cmd.compute_ns = compute_ns;
         let r = o.vnull_d.len().min(MAX_DOF);
         cmd.vnull_d[..r].copy_from_slice(&o.vnull_d.as_slice()[..r]);
         cmd.saturated = o.saturated;

@@ -92,8 +92,11 @@ class Identity(unittest.TestCase):
 class Wire(unittest.TestCase):
     def test_layout_is_the_docs(self):
         self.assertEqual(ctypes.sizeof(wire.PlantState), 440)
-        self.assertEqual(ctypes.sizeof(wire.JointCommand), 552)
+        self.assertEqual(ctypes.sizeof(wire.JointCommand), 568)
         self.assertEqual(wire.JointCommand.task_residual.offset, 544)
+        self.assertEqual(wire.JointCommand.task_scale.offset, 552)
+        self.assertEqual(wire.JointCommand.iterations.offset, 560)
+        self.assertEqual(wire.JointCommand.compute_ns.offset, 564)
         self.assertEqual(wire.JointCommand.vnull_d.offset, 416)
 
     def test_tag_is_the_sha1_prefix(self):
@@ -221,7 +224,7 @@ class Loop(unittest.TestCase):
     def state(self, kind, step, run_token=None, tag=None, q0=0.0):
         s = wire.PlantState()
         h = s.header
-        h.protocol, h.kind, h.step, h.dof, h.task_dim = 3, kind, step, 3, 2
+        h.protocol, h.kind, h.step, h.dof, h.task_dim = wire.PROTOCOL_VERSION, kind, step, 3, 2
         h.dt_ns, h.model_hash = 1_000_000, self.model.identity
         h.run_token = self.P if run_token is None else run_token
         h.controller_token = wire.tag(self.rt.token) if tag is None else tag
@@ -279,6 +282,33 @@ class Loop(unittest.TestCase):
         with self.assertRaisesRegex(Timeout, r"no message from the plant \(cosim/r/plant\) within 1\.[2-9]"):
             run(self.rt, Silent([]), 1.2, 1.0, lambda: notices.append(1))
         self.assertEqual(notices, [1])
+
+    def test_a_laws_allocation_report_and_compute_time_reach_the_command(self):
+        from cosim_controller import Command, ControllerError, Runtime, run
+
+        def law(k, t, q, qd):
+            time.sleep(0.002)
+            return Command(tau=[1.0, 2.0, 3.0], task_scale=0.25, iterations=3)
+
+        rt = Runtime(self.model, law, "allocating", 1_000_000)
+        self.rt = rt
+        link = FakeLink([[self.state(wire.HELLO, 0, tag=0)], [self.state(wire.STEP, 0)], [self.state(wire.END, 1)]])
+        self.assertEqual(run(rt, link, 1.0, 1.0), 1)
+        c = link.sent[1]
+        self.assertEqual((c.header.kind, c.task_scale, c.iterations), (wire.STEP, 0.25, 3))
+        self.assertGreaterEqual(c.compute_ns, 2_000_000)
+        # A plain torque keeps the whole task.
+        self.rt = Runtime(self.model, lambda k, t, q, qd: [0.0, 0.0, 0.0], "plain", 1_000_000)
+        link = FakeLink([[self.state(wire.HELLO, 0, tag=0)], [self.state(wire.STEP, 0)], [self.state(wire.END, 1)]])
+        run(self.rt, link, 1.0, 1.0)
+        self.assertEqual((link.sent[1].task_scale, link.sent[1].iterations), (1.0, 0))
+        # A scale outside [0, 1] is the law's error, named before anything is sent.
+        for bad in (1.5, -0.1, float("nan")):
+            self.rt = Runtime(self.model, lambda k, t, q, qd, s=bad: Command(tau=[0.0] * 3, task_scale=s), "bad", 1_000_000)
+            link = FakeLink([[self.state(wire.HELLO, 0, tag=0)], [self.state(wire.STEP, 0)]])
+            with self.assertRaisesRegex(ControllerError, "task scale"):
+                run(self.rt, link, 1.0, 1.0)
+            self.assertTrue(all(c.header.kind != wire.STEP for c in link.sent))
 
     def test_a_state_for_another_controller_ends_the_run(self):
         from cosim_controller import ControllerError, run

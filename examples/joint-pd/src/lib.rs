@@ -138,6 +138,8 @@ impl Controller for JointPd {
         out.saturated = self.model.limit_violations(out.tau.as_slice());
         out.task_not_held = false;
         out.task_residual = 0.0;
+        out.task_scale = 1.0;
+        out.iterations = 0;
         if out.tau.iter().all(|x| x.is_finite()) {
             Ok(())
         } else {

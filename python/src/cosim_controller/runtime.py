@@ -40,6 +40,10 @@ class Command:
     saturated: int = 0
     task_not_held: bool = False
     task_residual: float = 0.0
+    #: Share s of the task acceleration a torque allocation kept, within [0, 1].
+    task_scale: float = 1.0
+    #: Iterations of the law's torque allocation at this step.
+    iterations: int = 0
 
 
 #: A law: ``compute(step, t, q, qd)`` returns the torque (one float per joint) or a Command.
@@ -120,7 +124,9 @@ class Runtime:
         for i in range(n):
             if not (math.isfinite(q[i]) and math.isfinite(qd[i])):
                 raise ControllerError(f"step {k}: non-finite joint {i + 1} state q = {q[i]}, qd = {qd[i]}")
+        started = time.perf_counter_ns()
         out = self.law(k, step_time(k, self.dt_ns), q, qd)
+        compute_ns = time.perf_counter_ns() - started
         if not isinstance(out, Command):
             out = Command(tau=out)
         tau = [float(x) for x in out.tau]
@@ -144,6 +150,15 @@ class Runtime:
         c.saturated = int(out.saturated)
         c.flags = wire.FLAG_TASK_NOT_HELD if out.task_not_held else 0
         c.task_residual = float(out.task_residual)
+        s = float(out.task_scale)
+        if not 0.0 <= s <= 1.0:
+            raise ControllerError(f"step {k}: task scale {s} outside [0, 1]")
+        c.task_scale = s
+        iterations = int(out.iterations)
+        if not 0 <= iterations < 2**32:
+            raise ControllerError(f"step {k}: {iterations} iterations do not fit the message")
+        c.iterations = iterations
+        c.compute_ns = min(compute_ns, 2**32 - 1)
         self.answered += 1
         return c
 

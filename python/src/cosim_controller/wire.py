@@ -11,7 +11,7 @@ import struct
 
 MAX_DOF = 16
 MAX_TASK = 6
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 
 HELLO, STEP, END, ABORT = 1, 2, 3, 4
 KIND_NAMES = {HELLO: "Hello", STEP: "Step", END: "End", ABORT: "Abort"}
@@ -55,7 +55,7 @@ class PlantState(ctypes.Structure):
 
 
 class JointCommand(ctypes.Structure):
-    """What the controller publishes (552 bytes)."""
+    """What the controller publishes (568 bytes)."""
 
     _fields_ = [
         ("header", Header),
@@ -67,16 +67,19 @@ class JointCommand(ctypes.Structure):
         ("v_d", ctypes.c_double * MAX_TASK),
         ("vnull_d", ctypes.c_double * MAX_DOF),
         ("task_residual", ctypes.c_double),
+        ("task_scale", ctypes.c_double),
+        ("iterations", ctypes.c_uint32),
+        ("compute_ns", ctypes.c_uint32),
     ]
 
     @staticmethod
     def type_name() -> str:
-        return "CosimJointCommandV3"
+        return "CosimJointCommandV4"
 
 
 assert ctypes.sizeof(Header) == 56
 assert ctypes.sizeof(PlantState) == 440
-assert ctypes.sizeof(JointCommand) == 552
+assert ctypes.sizeof(JointCommand) == 568
 assert ctypes.alignment(JointCommand) == 8
 
 
