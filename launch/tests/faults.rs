@@ -529,7 +529,8 @@ fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
                     link.send_command(&old).unwrap();
                 }
             }
-            8 => cmd.tau[1] = f64::NEG_INFINITY,
+            8 if k % 20 == 8 => cmd.tau[1] = f64::NEG_INFINITY,
+            8 => cmd.task_scale = 1.5,
             _ => cmd.header.dt_ns = 2_000_000,
         }
         link.send_command(&cmd).unwrap();
@@ -540,7 +541,8 @@ fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
     assert_eq!(answered, 50);
     let s = summary(&out);
     let r = &s["rejected"];
-    assert_eq!(r["non_finite_torque"], 15, "{r}");
+    assert_eq!(r["non_finite_torque"], 13, "{r}");
+    assert_eq!(r["bad_task_scale"], 2, "{r}");
     assert_eq!(r["wrong_dof"], 5, "{r}");
     assert_eq!(r["wrong_header"], 15, "{r}");
     assert_eq!(r["future_step"], 5, "{r}");
@@ -555,7 +557,13 @@ fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
             assert!(c.parse::<f64>().unwrap().is_finite(), "{line}");
         }
     }
-    assert!(events(&out).contains("rejected command (non_finite_torque): torque NaN on joint 1"));
+    let events = events(&out);
+    assert!(events.contains("rejected command (non_finite_torque): torque NaN on joint 1"));
+    assert!(
+        events
+            .contains("rejected command (bad_task_scale): task scale 1.5 (must be within [0, 1])"),
+        "{events}"
+    );
 }
 
 /// Soak: a long two-process lockstep run keeps a flat memory footprint. 10⁷ steps by default

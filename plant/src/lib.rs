@@ -20,6 +20,7 @@ use cosim_common::physics::dynamics::{
     crba, forward_dynamics, forward_dynamics_prepare, forward_dynamics_solve, rotation_log,
     task_kinematics, task_pinv, DynamicsError, RobotData,
 };
+use cosim_common::physics::linalg::cholesky_solve_mut;
 use cosim_common::physics::model::{RobotModel, TaskSpace};
 use cosim_common::physics::null_space::NullSpace;
 use cosim_common::transport::TransportError;
@@ -254,6 +255,10 @@ pub struct Plant {
     q: DVector<f64>,
     qd: DVector<f64>,
     tau: DVector<f64>,
+    /// Scratch of [`Plant::allocation_effect`], (n).
+    effect: DVector<f64>,
+    /// `kin.null` holds N at the state of the last [`Plant::task_state`].
+    null_valid: bool,
     step: u64,
     dt_ns: u64,
     substeps: u32,
@@ -279,6 +284,8 @@ impl Plant {
             q: q0,
             qd: qd0,
             tau: DVector::zeros(n),
+            effect: DVector::zeros(n),
+            null_valid: false,
             step: 0,
             dt_ns,
             substeps: substeps.max(1),
@@ -421,6 +428,51 @@ impl Plant {
         }
     }
 
+    /// What limit handling costs at the current state, from the plant's own model: with
+    /// Δ = clamp(τ_cmd) − τ_raw (the torque the actuators will apply against the nominal
+    /// one), the task-acceleration residual |J M⁻¹ Δ| (m/s², rad/s² for orientation rows) and
+    /// the null-space degradation |Nᵀ M⁻¹ Δ| (rad/s²), with J and N of the last
+    /// [`Plant::task_state`] (call that first, at this state). NaN where τ_raw is not finite,
+    /// M is not positive definite or N is undefined.
+    ///
+    /// M's factor is the one the next [`Plant::advance`] integrates with (computed here when
+    /// [`Plant::prepare_step`] has not), so this costs one O(n²) solve and the two products.
+    /// Allocates nothing.
+    pub fn allocation_effect(&mut self, tau_raw: &[f64], tau_cmd: &[f64]) -> (f64, f64) {
+        let n = self.model.dof();
+        if tau_raw[..n].iter().any(|x| !x.is_finite()) {
+            return (f64::NAN, f64::NAN);
+        }
+        if !self.rk4.prepared {
+            self.prepare_step();
+            if !self.rk4.prepared {
+                return (f64::NAN, f64::NAN);
+            }
+        }
+        self.effect.copy_from_slice(&tau_cmd[..n]);
+        self.model.clamp_torque_mut(self.effect.as_mut_slice());
+        for (e, r) in self.effect.iter_mut().zip(tau_raw) {
+            *e -= r;
+        }
+        cholesky_solve_mut(&self.data.m_chol, &mut self.effect);
+        let a = &self.effect;
+        let dot =
+            |x: &mut dyn Iterator<Item = &f64>| x.zip(a.iter()).map(|(x, y)| x * y).sum::<f64>();
+        let task = (0..self.kin.jac.nrows())
+            .map(|i| dot(&mut self.kin.jac.row(i).iter()).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let null = if self.null_valid {
+            (0..self.kin.null.ncols())
+                .map(|k| dot(&mut self.kin.null.column(k).iter()).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        } else {
+            f64::NAN
+        };
+        (task, null)
+    }
+
     /// Torque the actuators applied during the last step (after limits), N·m.
     pub fn applied_torque(&self) -> &[f64] {
         self.tau.as_slice()
@@ -438,6 +490,7 @@ impl Plant {
         let r = self.model.redundancy();
         let ok = task_pinv(&self.model, &mut self.kin).is_ok()
             && self.null.update(&self.model, &mut self.kin).is_ok();
+        self.null_valid = ok;
         if ok {
             for (k, v) in vnull.iter_mut().enumerate().take(r) {
                 *v = self.kin.null.column(k).dot(&self.qd);

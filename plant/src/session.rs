@@ -86,17 +86,20 @@ pub enum Rejection {
     UnknownKind,
     /// `End` is the plant's to send.
     UnexpectedEnd,
+    /// A task scale outside [0, 1] or NaN.
+    BadTaskScale,
 }
 
 impl Rejection {
     /// All reasons, in the order of the summary.
-    pub const ALL: [Rejection; 6] = [
+    pub const ALL: [Rejection; 7] = [
         Self::NonFinite,
         Self::WrongDof,
         Self::WrongHeader,
         Self::FutureStep,
         Self::UnknownKind,
         Self::UnexpectedEnd,
+        Self::BadTaskScale,
     ];
 
     /// Short name used in the summary and events.log.
@@ -108,6 +111,7 @@ impl Rejection {
             Self::FutureStep => "future_step",
             Self::UnknownKind => "unknown_kind",
             Self::UnexpectedEnd => "unexpected_end",
+            Self::BadTaskScale => "bad_task_scale",
         }
     }
 }
@@ -186,6 +190,13 @@ pub fn classify(cmd: &JointCommand, k: u64, hello: &Header, controller: u64) -> 
             format!("torque {} on joint {}", cmd.tau[i], i + 1),
         );
     }
+    // NaN fails the comparison too.
+    if !(0.0..=1.0).contains(&cmd.task_scale) {
+        return Verdict::Reject(
+            Rejection::BadTaskScale,
+            format!("task scale {} (must be within [0, 1])", cmd.task_scale),
+        );
+    }
     Verdict::Apply
 }
 
@@ -228,6 +239,9 @@ pub(crate) struct Session {
     pub controller: u64,
     /// Whether `record` holds a completed step the recorder has not had yet.
     unrecorded: bool,
+    /// The compute time the command of `record`'s step reported, ns (0: none); not part of
+    /// the record, which is deterministic.
+    compute_ns: u32,
     parent: Option<u32>,
 }
 
@@ -247,6 +261,7 @@ impl Session {
             parts: ModelDigests::of(model),
             controller: 0,
             unrecorded: false,
+            compute_ns: 0,
             record: StepRecord::new(n, model.task_dim(), r),
             stats: RunStats::default(),
             fallback: [0.0; MAX_DOF],
@@ -483,7 +498,13 @@ impl Session {
     /// `Apply`) and integrates the step; the row waits for [`Session::flush`].
     pub fn complete(&mut self, cmd: &JointCommand) -> Result<(), PlantError> {
         self.record.fill_command(cmd);
-        let at_limit = self.plant.advance(&cmd.tau[..self.n])?;
+        let n = self.n;
+        let effect = self
+            .plant
+            .allocation_effect(&cmd.tau_raw[..n], &cmd.tau[..n]);
+        self.record.set_allocation_effect(effect);
+        self.compute_ns = cmd.compute_ns;
+        let at_limit = self.plant.advance(&cmd.tau[..n])?;
         self.settle(at_limit);
         Ok(())
     }
@@ -513,8 +534,11 @@ impl Session {
         cmd.p_d = [f64::NAN; cosim_common::msg::MAX_TASK];
         cmd.v_d = [f64::NAN; cosim_common::msg::MAX_TASK];
         cmd.vnull_d = [f64::NAN; MAX_DOF];
+        cmd.task_scale = f64::NAN;
         self.record.fill_command(&cmd);
         self.record.tau_cmd[..n].fill(f64::NAN);
+        self.record.set_allocation_effect((f64::NAN, f64::NAN));
+        self.compute_ns = 0;
         let at_limit = self.plant.advance(&self.fallback[..n])?;
         self.stats.fallback_steps += 1;
         rec.event(&Event::Fallback { step: k, policy })?;
@@ -538,6 +562,9 @@ impl Session {
         }
         let k = self.record.step;
         rec.record(&self.record, k.is_multiple_of(self.log_every))?;
+        if self.compute_ns > 0 {
+            rec.controller_compute(f64::from(self.compute_ns) * 1e-9);
+        }
         self.stats.steps = k + 1;
         Ok(())
     }
@@ -745,6 +772,20 @@ mod tests {
         let mut c = good(3);
         c.tau[5] = f64::NAN;
         assert_eq!(classify(&c, 3, &hello(), C), Verdict::Apply);
+    }
+
+    #[test]
+    fn a_task_scale_outside_zero_to_one_is_rejected_and_its_ends_are_not() {
+        for bad in [f64::NAN, -1e-12, 1.0 + 1e-12, f64::INFINITY, -3.0] {
+            let mut c = good(3);
+            c.task_scale = bad;
+            assert_eq!(rejected(&c, 3), Rejection::BadTaskScale, "s = {bad}");
+        }
+        for fine in [0.0, 0.5, 1.0] {
+            let mut c = good(3);
+            c.task_scale = fine;
+            assert_eq!(classify(&c, 3, &hello(), C), Verdict::Apply, "s = {fine}");
+        }
     }
 
     #[test]

@@ -187,3 +187,87 @@ fn panda_like_cosim_and_dynibo_against_pinocchio() {
         "{e_dynibo:?}"
     );
 }
+
+/// The plant's `applied_task_residual` and `applied_null_degradation` (log.csv), recomputed
+/// at logged states with dynibo's M, a central-difference Jacobian of the tip position and the
+/// basis-free null projector I − J⁺J: with a = M⁻¹ (τ − τ_raw), |J a| and |(I − J⁺J) a|.
+/// On the Panda-like arm with two weak joints, under `clip` (the plant clamps what the
+/// controller commands) and `sns` (the controller allocates within the limits itself).
+#[test]
+fn the_plant_measures_what_limit_handling_costs_as_a_second_library_does() {
+    use cosim_common::physics::dynamics::forward_kinematics;
+    use cosim_controller::inprocess::InProcessLink;
+    use cosim_controller::runtime::ControllerRuntime;
+    use cosim_controller::ControllerKind;
+    use cosim_plant::output::StepRecord;
+    use cosim_plant::{run, PlantSpec};
+
+    let cfg = cosim_common::formats::config::RunConfig::from_file(&workspace_file(
+        "configs/panda-two-limited.toml",
+    ))
+    .unwrap();
+    let model = cfg.model().unwrap();
+    let mut robot = dynibo::Robot::from_urdf(workspace_file("models/panda_like.urdf")).unwrap();
+    assert_same_joints(&model, &robot);
+    let n = model.dof();
+    let mut data = RobotData::new(&model);
+    let mut tip = |q: &DVector<f64>| *forward_kinematics(&model, &mut data, q);
+    for kind in [ControllerKind::Clip, ControllerKind::Sns] {
+        let runtime = ControllerRuntime::new(&cfg, &model, kind).unwrap();
+        let mut link = InProcessLink::new(runtime, "allocation-effect");
+        let mut records: Vec<StepRecord> = Vec::new();
+        run(
+            &PlantSpec::new("allocation-effect", cfg.clone()),
+            &mut link,
+            &mut records,
+        )
+        .unwrap();
+        let (mut checked, mut nonzero, mut worst) = (0, 0, 0.0f64);
+        for rec in records.iter().step_by(7) {
+            let q = DVector::from_column_slice(&rec.q[..n]);
+            let delta: DVector<f64> =
+                DVector::from_iterator(n, (0..n).map(|i| rec.tau[i] - rec.tau_raw[i]));
+            let mut m = vec![0.0; n * n];
+            robot.mass_matrix(q.as_slice(), &mut m).unwrap();
+            let m = DMatrix::from_row_slice(n, n, &m);
+            let a = m.cholesky().unwrap().solve(&delta);
+            let h = 1e-6;
+            let mut jac = DMatrix::zeros(3, n);
+            for j in 0..n {
+                let (mut qp, mut qm) = (q.clone(), q.clone());
+                qp[j] += h;
+                qm[j] -= h;
+                let d = (tip(&qp) - tip(&qm)) / (2.0 * h);
+                jac.set_column(j, &d);
+            }
+            let task = (&jac * &a).norm();
+            let pinv = jac.clone().pseudo_inverse(1e-12).unwrap();
+            let null = (&a - &pinv * (&jac * &a)).norm();
+            for (got, want, what) in [
+                (rec.applied_task_residual, task, "task residual"),
+                (rec.applied_null_degradation, null, "null degradation"),
+            ] {
+                let err = (got - want).abs() / (1.0 + want);
+                worst = worst.max(err);
+                assert!(
+                    err < 1e-6,
+                    "{}, step {}: {what} {got} logged, {want} recomputed",
+                    kind.name(),
+                    rec.step
+                );
+            }
+            checked += 1;
+            nonzero += usize::from(rec.applied_null_degradation > 1e-6);
+        }
+        println!(
+            "{}: {checked} steps checked ({nonzero} with limit handling), largest relative \
+             difference {worst:e}",
+            kind.name()
+        );
+        assert!(
+            nonzero > 10,
+            "{}: too few steps with limit handling",
+            kind.name()
+        );
+    }
+}

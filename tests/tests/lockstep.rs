@@ -62,6 +62,52 @@ fn repeated_runs_are_bit_identical_and_replay_reproduces_commands() {
     }
 }
 
+/// What the SNS allocator reports (task scale, iterations) reaches the log unchanged, on the
+/// Panda-like arm whose task is infeasible for part of the run; and the plant's own measure
+/// of the task acceleration the command gives up, from its model, agrees with the
+/// controller's, computed by other code on the controller's side.
+#[test]
+fn the_log_carries_the_allocators_task_scale_and_the_plant_measures_the_same_residual() {
+    let c = RunConfig::from_file(&cosim_tests::workspace_file(
+        "configs/panda-infeasible.toml",
+    ))
+    .unwrap();
+    let recs = lockstep(&c, ControllerKind::Sns);
+    let model = c.model().unwrap();
+    let mut fresh = ControllerRuntime::new(&c, &model, ControllerKind::Sns).unwrap();
+    let hello = Header::for_run(&model, c.dt_ns());
+    let (mut scaled, mut iterated) = (0, 0);
+    for r in &recs {
+        let mut s = PlantState::zeroed(Header::with(&hello, MsgKind::Step, r.step));
+        s.q = r.q;
+        s.qd = r.qd;
+        let cmd = fresh.respond(&s).unwrap();
+        assert_eq!(
+            cmd.task_scale.to_bits(),
+            r.task_scale.to_bits(),
+            "step {}",
+            r.step
+        );
+        assert_eq!(cmd.iterations, r.iterations, "step {}", r.step);
+        assert!((0.0..=1.0).contains(&r.task_scale), "step {}", r.step);
+        scaled += usize::from(r.task_scale < 1.0);
+        iterated += usize::from(r.iterations > 0);
+        let err = (r.applied_task_residual - cmd.task_residual).abs();
+        assert!(
+            err <= 1e-9 * (1.0 + cmd.task_residual),
+            "step {}: the plant measures {}, the controller {}",
+            r.step,
+            r.applied_task_residual,
+            cmd.task_residual
+        );
+    }
+    assert!(
+        scaled > 10 && scaled < recs.len() / 2,
+        "{scaled} scaled steps"
+    );
+    assert!(iterated > scaled, "{iterated} steps with iterations");
+}
+
 /// The plant enforces the limit whatever the controller sends, and reports what it applied.
 #[test]
 fn plant_clamps_to_the_actuator_limit_and_reports_it() {

@@ -15,7 +15,9 @@ pub const LOG_FILE: &str = "log.csv";
 
 /// The `log.csv` column names for n joints, m task coordinates and r null coordinates:
 /// `step,t`, then `q1..qn`, `qd`, `tau_raw`, `tau_cmd`, `tau` (n each), `p`, `p_d`, `v`, `v_d`
-/// (m each), `vnull`, `vnull_d` (r each), `saturated,task_not_held,task_residual`.
+/// (m each), `vnull`, `vnull_d` (r each), `saturated,task_not_held,task_residual`, then the
+/// allocation columns `task_scale,allocation_iterations,applied_task_residual,
+/// applied_null_degradation` (added after the others so that readers by position keep working).
 pub fn csv_header(n: usize, m: usize, r: usize) -> String {
     let mut cols = vec!["step".to_string(), "t".to_string()];
     for prefix in [
@@ -33,6 +35,7 @@ pub fn csv_header(n: usize, m: usize, r: usize) -> String {
     cols.push("saturated".into());
     cols.push("task_not_held".into());
     cols.push("task_residual".into());
+    cols.extend(ALLOCATION_COLUMNS.map(String::from));
     cols.join(",")
 }
 
@@ -64,7 +67,21 @@ pub fn format_row(line: &mut String, rec: &StepRecord) {
         u8::from(rec.task_not_held),
         rec.task_residual
     );
+    let _ = write!(
+        line,
+        ",{},{},{},{}",
+        rec.task_scale, rec.iterations, rec.applied_task_residual, rec.applied_null_degradation
+    );
 }
+
+/// The last columns of `log.csv`: what the controller's torque allocation reported (task scale,
+/// iterations) and what the applied torque cost, from the plant's model.
+pub const ALLOCATION_COLUMNS: [&str; 4] = [
+    "task_scale",
+    "allocation_iterations",
+    "applied_task_residual",
+    "applied_null_degradation",
+];
 
 /// Writes `log.csv`: the header when created, then the row of every step recorded with
 /// `write_row`.
@@ -152,6 +169,20 @@ impl LogTable {
             .collect()
     }
 
+    /// The columns `names`, in that order, decimated uniformly to at most `max_points`
+    /// samples each. An error names the first column that is missing.
+    pub fn named_series(&self, names: &[&str], max_points: usize) -> Result<Vec<Vec<f64>>, String> {
+        let stride = self.rows.len().div_ceil(max_points.max(1)).max(1);
+        names
+            .iter()
+            .map(|name| {
+                self.column(name)
+                    .map(|i| self.series(i, stride))
+                    .ok_or(format!("no column {name}"))
+            })
+            .collect()
+    }
+
     /// The figure's series (time, applied torques, task and null velocities, actual and
     /// desired), decimated uniformly to at most `max_points` samples each. An error names the
     /// first column that is missing.
@@ -214,12 +245,14 @@ mod tests {
             csv_header(2, 2, 1),
             "step,t,q1,q2,qd1,qd2,tau_raw1,tau_raw2,tau_cmd1,tau_cmd2,tau1,tau2,\
              p1,p2,p_d1,p_d2,v1,v2,v_d1,v_d2,vnull1,vnull_d1,saturated,task_not_held,\
-             task_residual"
+             task_residual,task_scale,allocation_iterations,applied_task_residual,\
+             applied_null_degradation"
         );
         assert_eq!(
             csv_header(1, 1, 0),
             "step,t,q1,qd1,tau_raw1,tau_cmd1,tau1,p1,p_d1,v1,v_d1,saturated,task_not_held,\
-             task_residual"
+             task_residual,task_scale,allocation_iterations,applied_task_residual,\
+             applied_null_degradation"
         );
     }
 
@@ -268,6 +301,10 @@ mod tests {
         r.saturated = 0b10;
         r.task_not_held = k % 2 == 1;
         r.task_residual = take();
+        r.task_scale = take();
+        r.iterations = 7 * k as u32;
+        r.applied_task_residual = take();
+        r.applied_null_degradation = take();
         r
     }
 
@@ -282,6 +319,8 @@ mod tests {
         }
         v.extend([r.vnull[0], r.vnull_d[0], f64::from(r.saturated)]);
         v.extend([f64::from(u8::from(r.task_not_held)), r.task_residual]);
+        v.extend([r.task_scale, f64::from(r.iterations)]);
+        v.extend([r.applied_task_residual, r.applied_null_degradation]);
         v
     }
 

@@ -9,7 +9,7 @@
 //! |---|---|---|
 //! | `/joint_states` | `cosim.JointState` | `step`, `t`, `q`, `qd`, `tau_raw`, `tau_cmd`, `tau`, `saturated` (the mask) and `at_limit` (per joint) |
 //! | `/task` | `cosim.Task` | `p`, `p_d`, `v`, `v_d`, `vnull`, `vnull_d` |
-//! | `/controller` | `cosim.ControllerDiagnostics` | `task_not_held`, `task_residual` |
+//! | `/controller` | `cosim.ControllerDiagnostics` | `task_not_held`, `task_residual`, `task_scale`, `allocation_iterations`, `applied_task_residual`, `applied_null_degradation` |
 //! | `/tf` | `foxglove.FrameTransforms` | link i−1 → link i for every joint at q(t_k), and linkn → tip |
 //! | `/scene` | `foxglove.SceneUpdate` | spheres at the tip and its target; the desired and actual tip paths, drawn as they are travelled |
 //!
@@ -292,6 +292,10 @@ struct ControllerMsg {
     t: f64,
     task_not_held: bool,
     task_residual: f64,
+    task_scale: f64,
+    allocation_iterations: u32,
+    applied_task_residual: f64,
+    applied_null_degradation: f64,
 }
 
 #[derive(Serialize, Clone, Copy)]
@@ -572,7 +576,11 @@ fn schemas() -> Vec<(&'static str, serde_json::Value)> {
                 json!({
             "timestamp": time, "step": step, "t": t,
             "task_not_held": {"type": "boolean", "description": "the controller could not hold the task within the limits"},
-            "task_residual": {"type": ["number", "null"], "description": "task acceleration it could not deliver"}}),
+            "task_residual": {"type": ["number", "null"], "description": "task acceleration it could not deliver"},
+            "task_scale": {"type": ["number", "null"], "description": "share s of the task acceleration its torque allocation kept"},
+            "allocation_iterations": {"type": "integer", "description": "iterations of its torque allocation"},
+            "applied_task_residual": {"type": ["number", "null"], "description": "|J M^-1 (tau - tau_raw)| of the applied torque, from the plant's model"},
+            "applied_null_degradation": {"type": ["number", "null"], "description": "|N^T M^-1 (tau - tau_raw)| of the applied torque, from the plant's model"}}),
             ),
         ),
         (
@@ -782,6 +790,10 @@ impl Writer {
             t: rec.t,
             task_not_held: rec.task_not_held,
             task_residual: rec.task_residual,
+            task_scale: rec.task_scale,
+            allocation_iterations: rec.iterations,
+            applied_task_residual: rec.applied_task_residual,
+            applied_null_degradation: rec.applied_null_degradation,
         })?;
         self.emit(2, ns)?;
         self.transforms(ts, &rec.q[..n])?;

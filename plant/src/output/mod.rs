@@ -88,6 +88,15 @@ pub struct StepRecord {
     pub task_not_held: bool,
     /// The task acceleration it could not deliver (0 when held).
     pub task_residual: f64,
+    /// The task scale s the controller's allocation kept (NaN without a valid command).
+    pub task_scale: f64,
+    /// Iterations of the controller's allocation.
+    pub iterations: u32,
+    /// |J M⁻¹ (τ − τ_raw)| of the applied torque τ, from the plant's model, m/s² (NaN without
+    /// a valid command): the task acceleration limit handling cost.
+    pub applied_task_residual: f64,
+    /// |Nᵀ M⁻¹ (τ − τ_raw)| of the applied torque, rad/s²: the null acceleration it changed.
+    pub applied_null_degradation: f64,
 }
 
 impl StepRecord {
@@ -113,6 +122,10 @@ impl StepRecord {
             saturated: 0,
             task_not_held: false,
             task_residual: 0.0,
+            task_scale: 1.0,
+            iterations: 0,
+            applied_task_residual: 0.0,
+            applied_null_degradation: 0.0,
         }
     }
 
@@ -162,6 +175,14 @@ impl StepRecord {
         self.vnull_d = cmd.vnull_d;
         self.task_not_held = cmd.flags & cosim_common::msg::FLAG_TASK_NOT_HELD != 0;
         self.task_residual = cmd.task_residual;
+        self.task_scale = cmd.task_scale;
+        self.iterations = cmd.iterations;
+    }
+
+    /// Sets what limit handling cost, from [`crate::Plant::allocation_effect`].
+    pub fn set_allocation_effect(&mut self, (task, null): (f64, f64)) {
+        self.applied_task_residual = task;
+        self.applied_null_degradation = null;
     }
 
     /// Sets the applied torque and the at-limit mask.
@@ -286,6 +307,10 @@ pub trait Recorder {
     fn timing(&mut self, _timing: &Timing) -> std::io::Result<()> {
         Ok(())
     }
+    /// The controller's compute time for the step just recorded, as its command reported it,
+    /// s (called only for commands that report one; not deterministic, so not part of
+    /// [`StepRecord`]).
+    fn controller_compute(&mut self, _seconds: f64) {}
     /// The plant has waited [`cosim_common::transport::WAIT_NOTICE_AFTER`] for a controller
     /// to drive the run from step `step` and goes on waiting (not an event of the run: nothing
     /// is logged).
@@ -417,6 +442,10 @@ impl Recorder for RunOutputs {
     fn timing(&mut self, timing: &Timing) -> std::io::Result<()> {
         self.summary.timing(timing)?;
         self.timing.timing(timing)
+    }
+
+    fn controller_compute(&mut self, seconds: f64) {
+        self.summary.controller_compute(seconds);
     }
 
     /// Flushes every file, even after one of them failed; returns the first error.

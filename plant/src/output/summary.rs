@@ -10,7 +10,7 @@ use cosim_common::physics::model::RobotModel;
 use cosim_common::placement::Placement;
 use serde::{Deserialize, Serialize};
 
-use super::timing::{QuantileStats, TimingHistograms};
+use super::timing::{Histogram, QuantileStats, TimingHistograms};
 use super::{Event, Recorder, StepRecord, Timing};
 use crate::out_dir::create_file;
 
@@ -125,6 +125,9 @@ pub struct Summary {
     pub velocity_limit_steps: Vec<u64>,
     /// Null velocity error |q̇_null,d − q̇_null|, rad/s.
     pub null_velocity_error: ErrorStats,
+    /// What the torque allocation did and cost (docs/allocation.md).
+    #[serde(default)]
+    pub allocation: AllocationSummary,
     /// Rejected commands by reason (see docs/robustness.md).
     pub rejected: BTreeMap<String, u64>,
     /// Commands for an earlier step that were skipped.
@@ -218,6 +221,104 @@ fn norm(a: &[f64], b: &[f64]) -> f64 {
         .sqrt()
 }
 
+/// The torque allocation over a run: what the controller reported (task scale, iterations,
+/// its compute time) and what the applied torque cost against the nominal one, from the
+/// plant's model (the `applied_*` columns of `log.csv`). Steps without a valid command count
+/// in none of these.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AllocationSummary {
+    /// Smallest task scale s (1 when the task was never scaled).
+    pub task_scale_min: f64,
+    /// Mean task scale.
+    pub task_scale_mean: f64,
+    /// Steps whose task scale was below 1.
+    pub scaled_steps: u64,
+    /// Mean iterations per step.
+    pub iterations_mean: f64,
+    /// Most iterations at one step.
+    pub iterations_max: u32,
+    /// |J M⁻¹ (τ − τ_raw)| of the applied torque, m/s²: the task acceleration limit handling
+    /// cost.
+    pub applied_task_residual: ErrorStats,
+    /// |Nᵀ M⁻¹ (τ − τ_raw)| of the applied torque, rad/s².
+    pub applied_null_degradation: ErrorStats,
+    /// The controller's compute time per command as it reported it, s (`None`: it reported
+    /// none). Not deterministic, like `wall_time_s`.
+    pub compute: Option<QuantileStats>,
+}
+
+impl Default for AllocationSummary {
+    fn default() -> Self {
+        Self {
+            task_scale_min: 1.0,
+            task_scale_mean: 1.0,
+            scaled_steps: 0,
+            iterations_mean: 0.0,
+            iterations_max: 0,
+            applied_task_residual: ErrorStats::default(),
+            applied_null_degradation: ErrorStats::default(),
+            compute: None,
+        }
+    }
+}
+
+/// Accumulates [`AllocationSummary`].
+#[derive(Debug, Default)]
+struct AllocAcc {
+    steps: u64,
+    scale_min: Option<f64>,
+    scale_sum: f64,
+    scaled: u64,
+    iterations_sum: u64,
+    iterations_max: u32,
+    task: ErrAcc,
+    null: ErrAcc,
+    /// Sized at the first reported compute time, so that later steps allocate nothing.
+    compute: Option<Box<Histogram>>,
+}
+
+impl AllocAcc {
+    fn add(&mut self, rec: &StepRecord) {
+        self.task.add(rec.applied_task_residual);
+        self.null.add(rec.applied_null_degradation);
+        // A step without a valid command has a NaN scale.
+        if rec.task_scale.is_nan() {
+            return;
+        }
+        self.steps += 1;
+        let s = rec.task_scale;
+        self.scale_min = Some(self.scale_min.map_or(s, |m| m.min(s)));
+        self.scale_sum += s;
+        self.scaled += u64::from(s < 1.0);
+        self.iterations_sum += u64::from(rec.iterations);
+        self.iterations_max = self.iterations_max.max(rec.iterations);
+    }
+
+    fn summary(&self) -> AllocationSummary {
+        let per_step = |x: f64| {
+            if self.steps == 0 {
+                0.0
+            } else {
+                x / self.steps as f64
+            }
+        };
+        AllocationSummary {
+            task_scale_min: self.scale_min.unwrap_or(1.0),
+            task_scale_mean: if self.steps == 0 {
+                1.0
+            } else {
+                per_step(self.scale_sum)
+            },
+            scaled_steps: self.scaled,
+            iterations_mean: per_step(self.iterations_sum as f64),
+            iterations_max: self.iterations_max,
+            applied_task_residual: self.task.stats(),
+            applied_null_degradation: self.null.stats(),
+            compute: self.compute.as_ref().map(|h| h.stats()),
+        }
+    }
+}
+
 /// Real-time figures of a run, in `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct RealtimeSummary {
@@ -287,6 +388,7 @@ pub struct SummaryRecorder {
     foreign: u64,
     fallback: u64,
     realtime: Option<RealtimeCounts>,
+    allocation: AllocAcc,
     rss_start: u64,
 }
 
@@ -320,6 +422,7 @@ impl SummaryRecorder {
             foreign: 0,
             fallback: 0,
             realtime: None,
+            allocation: AllocAcc::default(),
             rss_start: 0,
         }
     }
@@ -393,6 +496,7 @@ impl SummaryRecorder {
             position_limit_steps: self.pos_limit.clone(),
             velocity_limit_steps: self.vel_limit.clone(),
             null_velocity_error: self.null.stats(),
+            allocation: self.allocation.summary(),
             rejected: self.rejected.clone(),
             stale_commands: self.stale,
             foreign_messages: self.foreign,
@@ -445,7 +549,15 @@ impl Recorder for SummaryRecorder {
             }
         }
         self.null.add(norm(&rec.vnull[..r], &rec.vnull_d[..r]));
+        self.allocation.add(rec);
         Ok(())
+    }
+
+    fn controller_compute(&mut self, seconds: f64) {
+        self.allocation
+            .compute
+            .get_or_insert_with(Default::default)
+            .add(seconds);
     }
 
     fn event(&mut self, event: &Event<'_>) -> std::io::Result<()> {

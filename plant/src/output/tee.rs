@@ -60,6 +60,12 @@ impl Recorder for Tee {
         }
     }
 
+    fn controller_compute(&mut self, seconds: f64) {
+        for p in &mut self.parts {
+            p.controller_compute(seconds);
+        }
+    }
+
     /// Flushes every recorder, also those after one that failed; returns the first error.
     fn flush(&mut self) -> std::io::Result<()> {
         let mut first = Ok(());
