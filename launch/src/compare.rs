@@ -17,13 +17,32 @@ use crate::supervisor::RunTransport;
 use crate::sweep::{run_sweep, short as cell, Outcome, SweepOptions};
 
 /// The metrics of the comparison table (fields of `summary.json`).
-pub const COMPARE_METRICS: [&str; 6] = [
+pub const COMPARE_METRICS: [&str; 14] = [
     "position_error.rms",
     "position_error.max",
     "velocity_error.rms",
     "null_velocity_error.rms",
     "saturated_fraction",
     "task_not_held_steps",
+    // The allocation table, from index ALLOCATION_FROM on.
+    "allocation.task_scale_min",
+    "allocation.task_scale_mean",
+    "allocation.scaled_steps",
+    "allocation.applied_task_residual.max",
+    "allocation.applied_null_degradation.rms",
+    "allocation.iterations_max",
+    "allocation.compute.median",
+    "allocation.compute.p99",
+];
+
+/// Where the allocation metrics start in [`COMPARE_METRICS`].
+const ALLOCATION_FROM: usize = 6;
+
+/// The per-step allocation columns `allocation.png` shows, with their axis labels.
+const ALLOCATION_TRACES: [(&str, &str); 3] = [
+    ("task_scale", "task scale s"),
+    ("applied_task_residual", "|J M⁻¹(τ − τ_raw)|, m/s²"),
+    ("applied_null_degradation", "|Nᵀ M⁻¹(τ − τ_raw)|, rad/s²"),
 ];
 
 /// What `cosim compare` is asked to do.
@@ -71,6 +90,22 @@ pub struct CompareReport {
     pub figure_errors: Vec<String>,
     /// Stopped by Ctrl-C or SIGTERM.
     pub interrupted: bool,
+}
+
+/// The traces of `allocation.png` from a run's log.
+fn allocation_traces(log: &Path, name: &str) -> Result<cosim_figures::TraceRun, String> {
+    let table = read_log(log)?;
+    let mut names = vec!["t"];
+    names.extend(ALLOCATION_TRACES.iter().map(|(c, _)| *c));
+    let mut series = table
+        .named_series(&names, cosim_plant_cli::FIGURE_POINTS)
+        .map_err(|e| format!("{}: {e}", log.display()))?;
+    let t = series.remove(0);
+    Ok(cosim_figures::TraceRun {
+        name: name.into(),
+        t,
+        values: series,
+    })
 }
 
 /// Logged steps of `log` whose commanded torque (`tau_cmd`) is outside the limits of `cfg`'s
@@ -122,6 +157,7 @@ pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
     let limits = cosim_plant_cli::torque_limits(&model);
     let mut rows = Vec::new();
     let mut figs = Vec::new();
+    let mut traces = Vec::new();
     let mut figure_errors = report.figure_errors.clone();
     for r in &report.rows {
         let dir = opts.out.join("runs").join(&r.run.name);
@@ -138,6 +174,10 @@ pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
             match cosim_plant_cli::figure_data_from_log(&log, &name, &limits) {
                 Ok(f) => figs.push(f),
                 Err(e) => figure_errors.push(format!("{name}: {e}")),
+            }
+            match allocation_traces(&log, &name) {
+                Ok(t) => traces.push(t),
+                Err(e) => figure_errors.push(format!("allocation.png, {name}: {e}")),
             }
         }
         rows.push(CompareRow {
@@ -159,6 +199,21 @@ pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
             figure_errors.push(format!("comparison.png: {e}"));
         }
     }
+    let png = opts.out.join("allocation.png");
+    let _ = std::fs::remove_file(&png);
+    if !traces.is_empty() {
+        let fig = cosim_figures::TraceFigure {
+            title: format!("Torque allocation on {}", opts.config.display()),
+            panels: ALLOCATION_TRACES
+                .iter()
+                .map(|(_, l)| l.to_string())
+                .collect(),
+            runs: traces,
+        };
+        if let Err(e) = cosim_figures::plot_traces(&png, &fig) {
+            figure_errors.push(format!("allocation.png: {e}"));
+        }
+    }
     let table = table(&opts.config, &rows);
     let md = opts.out.join("compare.md");
     let _ = std::fs::remove_file(&md);
@@ -173,7 +228,7 @@ pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
     })
 }
 
-/// `compare.md`: one row per controller.
+/// `compare.md`: the tracking table and the allocation table, one row per controller each.
 pub fn table(config: &Path, rows: &[CompareRow]) -> String {
     let mut out = format!(
         "# Controllers on {}\n\n\
@@ -199,6 +254,39 @@ pub fn table(config: &Path, rows: &[CompareRow]) -> String {
     out.push_str(
         "\nThe applied torque is always within the limits: the plant's actuators clamp what is \
          commanded outside them.\n",
+    );
+    out.push_str(
+        "\n## Torque allocation\n\n\
+         | controller | task scale s, min | s, mean | steps with s < 1 | task acceleration lost, max, m/s² | null degradation RMS, rad/s² | iterations, max | compute per cycle, median µs | p99 µs |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        let m = |i: usize| {
+            r.metrics
+                .get(ALLOCATION_FROM + i)
+                .copied()
+                .unwrap_or(f64::NAN)
+        };
+        let us = |i: usize| cell(m(i) * 1e6);
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r.controller,
+            cell(m(0)),
+            cell(m(1)),
+            cell(m(2)),
+            cell(m(3)),
+            cell(m(4)),
+            cell(m(5)),
+            us(6),
+            us(7)
+        ));
+    }
+    out.push_str(
+        "\nThe task acceleration lost and the null degradation are those of the applied torque \
+         against the nominal one, |J M⁻¹(τ − τ_raw)| and |Nᵀ M⁻¹(τ − τ_raw)|, computed by the \
+         plant from its model. The compute time is the controller's own, as it reports it per \
+         command (– when it reports none); runs of a comparison share the machine, so compare \
+         medians rather than tails.\n",
     );
     for r in rows {
         if let Some(e) = &r.error {

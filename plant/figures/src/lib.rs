@@ -13,7 +13,7 @@
 //!
 //! [`animate_arm`] writes an animated GIF of the arm moving over its tip paths.
 //! [`plot_latency`] draws timing histograms, [`plot_sweep`] a metric of a sweep against its
-//! varied parameters. The crate takes plain data ([`FigureData`], [`HistogramSeries`],
+//! varied parameters, [`plot_traces`] quantities of several runs over time. The crate takes plain data ([`FigureData`], [`HistogramSeries`],
 //! [`SweepFigure`]) and knows nothing of how a run produced it.
 //!
 //! (About 1,000 lines of drawing and 250 of tests in one file on purpose: the panels, legends,
@@ -27,6 +27,8 @@ use std::sync::OnceLock;
 
 mod sweep;
 pub use sweep::{plot_sweep, SweepAxis, SweepFigure, SweepPoint};
+mod traces;
+pub use traces::{plot_traces, TraceFigure, TraceRun};
 
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
