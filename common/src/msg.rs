@@ -324,7 +324,9 @@ pub struct JointCommand {
     pub header: Header,
     /// Bit i set: the controller predicted joint i+1 to be at its torque limit.
     pub saturated: u32,
-    /// Bit 0: the reconstruction could not hold the task exactly (least-squares fallback).
+    /// Bit 0 ([`FLAG_TASK_NOT_HELD`]): the reconstruction could not hold the task exactly
+    /// (least-squares fallback). Bit 1 ([`FLAG_ALLOCATION_REPORTED`]): `task_scale` and
+    /// `iterations` are set.
     pub flags: u32,
     /// Commanded joint torque τ, N·m.
     pub tau: [f64; MAX_DOF],
@@ -342,7 +344,8 @@ pub struct JointCommand {
     pub task_residual: f64,
     /// Task scale s ∈ [0, 1]: the share of the commanded task acceleration the controller's
     /// torque allocation kept (1: all of it; what a controller that does not scale its task
-    /// sends). The plant refuses a command with s outside [0, 1] or NaN.
+    /// sends). Read only with [`FLAG_ALLOCATION_REPORTED`]; the plant then refuses a command
+    /// with s outside [0, 1] or NaN.
     pub task_scale: f64,
     /// Iterations of the controller's torque allocation at this step (active-set passes,
     /// solver iterations; 0 when none were needed or the controller does not say).
@@ -487,6 +490,10 @@ impl ModelDigests {
 
 /// `JointCommand::flags` bit: the task constraint could not be met (n − s < m or inconsistent).
 pub const FLAG_TASK_NOT_HELD: u32 = 1;
+/// `JointCommand::flags` bit: `task_scale` and `iterations` are the controller's report. A
+/// command without it (e.g. a zero-filled one of a controller that knows nothing of torque
+/// allocation) has its task scale recorded as not reported (NaN) and is not judged by it.
+pub const FLAG_ALLOCATION_REPORTED: u32 = 2;
 
 impl JointCommand {
     /// An `Abort` with `header` (kind set to `Abort`) carrying `reason` in `tau` and `tau_raw`.

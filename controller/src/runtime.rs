@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{
     controller_tag, new_token, HandshakeMismatch, Header, JointCommand, ModelDigests, MsgKind,
-    PlantState, FLAG_TASK_NOT_HELD, MAX_DOF,
+    PlantState, FLAG_ALLOCATION_REPORTED, FLAG_TASK_NOT_HELD, MAX_DOF,
 };
 use cosim_common::physics::model::RobotModel;
 use cosim_common::transport::{ControllerLink, TransportError};
@@ -41,6 +41,14 @@ pub enum ControllerError {
         step: u64,
         /// The reason its `Abort` carried, if any.
         reason: Option<String>,
+    },
+    /// The controller produced a command that cannot be sent.
+    #[error("step {step}: the controller's output cannot be sent: {reason}")]
+    BadOutput {
+        /// Its step.
+        step: u64,
+        /// What is wrong with it.
+        reason: String,
     },
     /// A state that cannot be acted on.
     #[error("step {step}: bad state from the plant: {reason}")]
@@ -235,11 +243,17 @@ impl ControllerRuntime {
         let r = o.vnull_d.len().min(MAX_DOF);
         cmd.vnull_d[..r].copy_from_slice(&o.vnull_d.as_slice()[..r]);
         cmd.saturated = o.saturated;
-        cmd.flags = if o.task_not_held {
-            FLAG_TASK_NOT_HELD
-        } else {
-            0
-        };
+        cmd.flags = FLAG_ALLOCATION_REPORTED;
+        if o.task_not_held {
+            cmd.flags |= FLAG_TASK_NOT_HELD;
+        }
+        // NaN fails the comparison too.
+        if !(0.0..=1.0).contains(&o.task_scale) {
+            return Err(ControllerError::BadOutput {
+                step,
+                reason: format!("task scale {} outside [0, 1]", o.task_scale),
+            });
+        }
         self.answered += 1;
         Ok(cmd)
     }

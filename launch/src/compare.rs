@@ -17,14 +17,18 @@ use crate::supervisor::RunTransport;
 use crate::sweep::{run_sweep, short as cell, Outcome, SweepOptions};
 
 /// The metrics of the comparison table (fields of `summary.json`).
-pub const COMPARE_METRICS: [&str; 14] = [
+pub const COMPARE_METRICS: [&str; 6] = [
     "position_error.rms",
     "position_error.max",
     "velocity_error.rms",
     "null_velocity_error.rms",
     "saturated_fraction",
     "task_not_held_steps",
-    // The allocation table, from index ALLOCATION_FROM on.
+];
+
+/// The metrics of the allocation table (fields of `summary.json`, read from each run's
+/// summary rather than passed to the sweep, whose figures they would crowd).
+pub const ALLOCATION_METRICS: [&str; 8] = [
     "allocation.task_scale_min",
     "allocation.task_scale_mean",
     "allocation.scaled_steps",
@@ -34,9 +38,6 @@ pub const COMPARE_METRICS: [&str; 14] = [
     "allocation.compute.median",
     "allocation.compute.p99",
 ];
-
-/// Where the allocation metrics start in [`COMPARE_METRICS`].
-const ALLOCATION_FROM: usize = 6;
 
 /// The per-step allocation columns `allocation.png` shows, with their axis labels.
 const ALLOCATION_TRACES: [(&str, &str); 3] = [
@@ -73,6 +74,8 @@ pub struct CompareRow {
     pub status: &'static str,
     /// The metrics, in [`COMPARE_METRICS`]' order (NaN where there is none).
     pub metrics: Vec<f64>,
+    /// The allocation metrics, in [`ALLOCATION_METRICS`]' order (NaN where there is none).
+    pub allocation: Vec<f64>,
     /// Logged steps whose commanded torque was outside a limit (the plant clamped it).
     pub commanded_outside: Option<u64>,
     /// The run's error, if it failed.
@@ -184,6 +187,18 @@ pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
             controller: name,
             status: r.outcome.status(),
             metrics: r.metrics.clone(),
+            allocation: if ok {
+                let summary = std::fs::read_to_string(dir.join("summary.json"))
+                    .ok()
+                    .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                    .unwrap_or_default();
+                ALLOCATION_METRICS
+                    .iter()
+                    .map(|m| crate::sweep::metric(&summary, m))
+                    .collect()
+            } else {
+                vec![f64::NAN; ALLOCATION_METRICS.len()]
+            },
             commanded_outside: commanded,
             error: match &r.outcome {
                 Outcome::Failed(e) => Some(e.clone()),
@@ -261,12 +276,7 @@ pub fn table(config: &Path, rows: &[CompareRow]) -> String {
          |---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
-        let m = |i: usize| {
-            r.metrics
-                .get(ALLOCATION_FROM + i)
-                .copied()
-                .unwrap_or(f64::NAN)
-        };
+        let m = |i: usize| r.allocation.get(i).copied().unwrap_or(f64::NAN);
         let us = |i: usize| cell(m(i) * 1e6);
         out.push_str(&format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",

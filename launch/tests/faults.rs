@@ -530,7 +530,10 @@ fn bad_commands_are_rejected_counted_and_replaced_by_the_fallback() {
                 }
             }
             8 if k % 20 == 8 => cmd.tau[1] = f64::NEG_INFINITY,
-            8 => cmd.task_scale = 1.5,
+            8 => {
+                cmd.flags |= cosim_common::msg::FLAG_ALLOCATION_REPORTED;
+                cmd.task_scale = 1.5;
+            }
             _ => cmd.header.dt_ns = 2_000_000,
         }
         link.send_command(&cmd).unwrap();

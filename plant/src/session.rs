@@ -8,8 +8,8 @@ use std::collections::VecDeque;
 
 use cosim_common::formats::config::{EffectsConfig, MissPolicy, RunConfig};
 use cosim_common::msg::{
-    controller_tag, new_token, Header, JointCommand, ModelDigests, MsgKind, PlantState, MAX_DOF,
-    PROTOCOL_VERSION,
+    controller_tag, new_token, Header, JointCommand, ModelDigests, MsgKind, PlantState,
+    FLAG_ALLOCATION_REPORTED, MAX_DOF, PROTOCOL_VERSION,
 };
 use cosim_common::transport::{PlantLink, TransportError};
 use rand::{Rng, SeedableRng};
@@ -190,8 +190,10 @@ pub fn classify(cmd: &JointCommand, k: u64, hello: &Header, controller: u64) -> 
             format!("torque {} on joint {}", cmd.tau[i], i + 1),
         );
     }
-    // NaN fails the comparison too.
-    if !(0.0..=1.0).contains(&cmd.task_scale) {
+    // NaN fails the comparison too. A command that does not report a scale is not judged by
+    // what its field holds.
+    let reported = cmd.flags & FLAG_ALLOCATION_REPORTED != 0;
+    if reported && !(0.0..=1.0).contains(&cmd.task_scale) {
         return Verdict::Reject(
             Rejection::BadTaskScale,
             format!("task scale {} (must be within [0, 1])", cmd.task_scale),
@@ -775,14 +777,19 @@ mod tests {
     }
 
     #[test]
-    fn a_task_scale_outside_zero_to_one_is_rejected_and_its_ends_are_not() {
+    fn a_reported_task_scale_outside_zero_to_one_is_rejected_and_its_ends_are_not() {
         for bad in [f64::NAN, -1e-12, 1.0 + 1e-12, f64::INFINITY, -3.0] {
             let mut c = good(3);
+            c.flags |= FLAG_ALLOCATION_REPORTED;
             c.task_scale = bad;
             assert_eq!(rejected(&c, 3), Rejection::BadTaskScale, "s = {bad}");
+            // Not reported: the field is not the controller's word.
+            c.flags &= !FLAG_ALLOCATION_REPORTED;
+            assert_eq!(classify(&c, 3, &hello(), C), Verdict::Apply, "s = {bad}");
         }
         for fine in [0.0, 0.5, 1.0] {
             let mut c = good(3);
+            c.flags |= FLAG_ALLOCATION_REPORTED;
             c.task_scale = fine;
             assert_eq!(classify(&c, 3, &hello(), C), Verdict::Apply, "s = {fine}");
         }
@@ -866,20 +873,25 @@ mod tests {
             prop::array::uniform16(any::<f64>()),
             any::<bool>(),
             prop_oneof![Just(C), any::<u64>()],
+            (any::<u32>(), prop_oneof![0.0..=1.0, any::<f64>()]),
         )
-            .prop_map(|(protocol, kind, step, dof, tau, keep_header, token)| {
-                let h = own(MsgKind::Step, 0);
-                let mut c = JointCommand::zeroed(Header {
-                    protocol: if keep_header { h.protocol } else { protocol },
-                    kind,
-                    step,
-                    dof,
-                    controller_token: token,
-                    ..h
-                });
-                c.tau = tau;
-                c
-            })
+            .prop_map(
+                |(protocol, kind, step, dof, tau, keep_header, token, (flags, scale))| {
+                    let h = own(MsgKind::Step, 0);
+                    let mut c = JointCommand::zeroed(Header {
+                        protocol: if keep_header { h.protocol } else { protocol },
+                        kind,
+                        step,
+                        dof,
+                        controller_token: token,
+                        ..h
+                    });
+                    c.tau = tau;
+                    c.flags = flags;
+                    c.task_scale = scale;
+                    c
+                },
+            )
     }
 
     proptest! {
@@ -896,6 +908,9 @@ mod tests {
                 prop_assert_eq!(c.header.protocol, PROTOCOL_VERSION);
                 prop_assert_eq!(c.header.dof, 3);
                 prop_assert!(c.tau[..3].iter().all(|x| x.is_finite()));
+                prop_assert!(
+                    c.flags & FLAG_ALLOCATION_REPORTED == 0 || (0.0..=1.0).contains(&c.task_scale)
+                );
             }
         }
     }

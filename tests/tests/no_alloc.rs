@@ -55,6 +55,7 @@ fn allocations_in(config: &str, window: std::ops::Range<u64>) {
             let state = plant.observe(&hello);
             let cmd = ctrl.respond(&state).unwrap();
             let _ = plant.task_state();
+            let _ = plant.allocation_effect(&cmd.tau_raw[..n], &cmd.tau[..n]);
             plant.advance(&cmd.tau[..n]).unwrap();
             if window.contains(&k) {
                 counted += ALLOCS.load(Ordering::Relaxed) - before;

@@ -137,6 +137,10 @@ impl Recorder for Watch {
         self.inner.event(event)
     }
 
+    fn controller_compute(&mut self, seconds: f64) {
+        self.inner.controller_compute(seconds);
+    }
+
     fn timing(&mut self, timing: &Timing) -> std::io::Result<()> {
         self.inner.timing(timing)?;
         let now = allocations();

@@ -251,12 +251,13 @@ impl Allocator for Qp {
             });
         }
         let Some(sol) = sol else {
-            // No solution to tolerance: the clamped nominal torque, said to lose the task.
+            // No solution to tolerance: the clamped nominal torque, said to lose the task (the
+            // QP does not scale the task; what is lost shows in the residual).
             model.clamp_torque_mut(tau.as_mut_slice());
             return Ok(Allocation {
                 saturated: model.at_limit(tau.as_slice()),
                 iterations: 0,
-                task_scale: 0.0,
+                task_scale: 1.0,
                 task_held: false,
                 task_residual: 0.0,
                 null_degradation: 0.0,

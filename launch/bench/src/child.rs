@@ -103,7 +103,10 @@ fn measure(spec: &ChildSpec) -> anyhow::Result<ChildResult> {
         .parse()
         .map_err(|e| anyhow::anyhow!("bench child: {e}"))?;
     // The links the product opens: the transport factory's, over iceoryx2 between processes.
-    let opts = LinkOptions { wait };
+    let opts = LinkOptions {
+        wait,
+        ..LinkOptions::default()
+    };
     let transport = TransportKind::Iceoryx2;
     let id = spec.run.clone();
     let mut result = ChildResult::default();
@@ -211,6 +214,12 @@ impl Recorder for TimingRecorder {
         match &mut self.inner {
             Some(o) => o.event(event),
             None => Ok(()),
+        }
+    }
+
+    fn controller_compute(&mut self, seconds: f64) {
+        if let Some(o) = &mut self.inner {
+            o.controller_compute(seconds);
         }
     }
 }

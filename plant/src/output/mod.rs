@@ -88,7 +88,8 @@ pub struct StepRecord {
     pub task_not_held: bool,
     /// The task acceleration it could not deliver (0 when held).
     pub task_residual: f64,
-    /// The task scale s the controller's allocation kept (NaN without a valid command).
+    /// The task scale s the controller's allocation kept (NaN without a valid command, or
+    /// from a controller that does not report it).
     pub task_scale: f64,
     /// Iterations of the controller's allocation.
     pub iterations: u32,
@@ -175,8 +176,9 @@ impl StepRecord {
         self.vnull_d = cmd.vnull_d;
         self.task_not_held = cmd.flags & cosim_common::msg::FLAG_TASK_NOT_HELD != 0;
         self.task_residual = cmd.task_residual;
-        self.task_scale = cmd.task_scale;
-        self.iterations = cmd.iterations;
+        let reported = cmd.flags & cosim_common::msg::FLAG_ALLOCATION_REPORTED != 0;
+        self.task_scale = if reported { cmd.task_scale } else { f64::NAN };
+        self.iterations = if reported { cmd.iterations } else { 0 };
     }
 
     /// Sets what limit handling cost, from [`crate::Plant::allocation_effect`].

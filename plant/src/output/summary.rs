@@ -227,10 +227,10 @@ fn norm(a: &[f64], b: &[f64]) -> f64 {
 /// in none of these.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AllocationSummary {
-    /// Smallest task scale s (1 when the task was never scaled).
-    pub task_scale_min: f64,
-    /// Mean task scale.
-    pub task_scale_mean: f64,
+    /// Smallest task scale s (`None`: no command reported one).
+    pub task_scale_min: Option<f64>,
+    /// Mean task scale over the commands that reported one.
+    pub task_scale_mean: Option<f64>,
     /// Steps whose task scale was below 1.
     pub scaled_steps: u64,
     /// Mean iterations per step.
@@ -250,8 +250,8 @@ pub struct AllocationSummary {
 impl Default for AllocationSummary {
     fn default() -> Self {
         Self {
-            task_scale_min: 1.0,
-            task_scale_mean: 1.0,
+            task_scale_min: None,
+            task_scale_mean: None,
             scaled_steps: 0,
             iterations_mean: 0.0,
             iterations_max: 0,
@@ -273,15 +273,16 @@ struct AllocAcc {
     iterations_max: u32,
     task: ErrAcc,
     null: ErrAcc,
-    /// Sized at the first reported compute time, so that later steps allocate nothing.
-    compute: Option<Box<Histogram>>,
+    /// Sized when the recorder is made, so that no step allocates.
+    compute: Box<Histogram>,
 }
 
 impl AllocAcc {
     fn add(&mut self, rec: &StepRecord) {
         self.task.add(rec.applied_task_residual);
         self.null.add(rec.applied_null_degradation);
-        // A step without a valid command has a NaN scale.
+        // A step without a valid command, or whose controller does not report a scale, has
+        // a NaN scale.
         if rec.task_scale.is_nan() {
             return;
         }
@@ -303,18 +304,14 @@ impl AllocAcc {
             }
         };
         AllocationSummary {
-            task_scale_min: self.scale_min.unwrap_or(1.0),
-            task_scale_mean: if self.steps == 0 {
-                1.0
-            } else {
-                per_step(self.scale_sum)
-            },
+            task_scale_min: self.scale_min,
+            task_scale_mean: (self.steps > 0).then(|| per_step(self.scale_sum)),
             scaled_steps: self.scaled,
             iterations_mean: per_step(self.iterations_sum as f64),
             iterations_max: self.iterations_max,
             applied_task_residual: self.task.stats(),
             applied_null_degradation: self.null.stats(),
-            compute: self.compute.as_ref().map(|h| h.stats()),
+            compute: (self.compute.count() > 0).then(|| self.compute.stats()),
         }
     }
 }
@@ -554,10 +551,7 @@ impl Recorder for SummaryRecorder {
     }
 
     fn controller_compute(&mut self, seconds: f64) {
-        self.allocation
-            .compute
-            .get_or_insert_with(Default::default)
-            .add(seconds);
+        self.allocation.compute.add(seconds);
     }
 
     fn event(&mut self, event: &Event<'_>) -> std::io::Result<()> {

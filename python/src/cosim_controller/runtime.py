@@ -148,7 +148,7 @@ class Runtime:
             for i, x in enumerate(list(src)[:cap]):
                 dst[i] = float(x)
         c.saturated = int(out.saturated)
-        c.flags = wire.FLAG_TASK_NOT_HELD if out.task_not_held else 0
+        c.flags = wire.FLAG_ALLOCATION_REPORTED | (wire.FLAG_TASK_NOT_HELD if out.task_not_held else 0)
         c.task_residual = float(out.task_residual)
         s = float(out.task_scale)
         if not 0.0 <= s <= 1.0:

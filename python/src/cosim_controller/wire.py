@@ -17,6 +17,7 @@ HELLO, STEP, END, ABORT = 1, 2, 3, 4
 KIND_NAMES = {HELLO: "Hello", STEP: "Step", END: "End", ABORT: "Abort"}
 
 FLAG_TASK_NOT_HELD = 1
+FLAG_ALLOCATION_REPORTED = 2
 
 
 class Header(ctypes.Structure):
