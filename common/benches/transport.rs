@@ -8,7 +8,7 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use cosim_common::msg::{Header, JointCommand, MsgKind, PlantState};
-use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2Options, Iox2PlantLink};
+use cosim_common::transport::iox2::{Iox2ControllerLink, Iox2PlantLink, Tuning};
 use cosim_common::transport::{ControllerLink, PlantLink};
 use cosim_common::wait::WaitStrategy;
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -17,7 +17,7 @@ use iceoryx2::service::Service;
 
 fn round_trips<S: Service>(c: &mut Criterion, flavour: &str) {
     let run = format!("bench-{flavour}-{}", std::process::id());
-    let opts = Iox2Options::with_wait(WaitStrategy::Spin);
+    let opts = Tuning::with_wait(WaitStrategy::Spin);
     let mut plant = Iox2PlantLink::<S>::open_with(&run, &opts).expect("plant link");
     let mut ctrl = Iox2ControllerLink::<S>::open_with(&run, &opts).expect("controller link");
     let hello = Header::default();

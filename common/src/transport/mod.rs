@@ -15,6 +15,7 @@
 //! loops, so every link behaves the same.
 
 pub mod iox2;
+pub mod port;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -274,7 +275,7 @@ pub fn open_plant_link(
         TransportKind::Iceoryx2 => Box::new(
             iox2::Iox2PlantLink::<iceoryx2::prelude::ipc::Service>::open_with(
                 run_id,
-                &iox2::Iox2Options::with_wait(opts.wait),
+                &port::Tuning::with_wait(opts.wait),
             )?,
         ),
     })
@@ -290,7 +291,7 @@ pub fn open_controller_link(
         TransportKind::Iceoryx2 => Box::new(iox2::Iox2ControllerLink::<
             iceoryx2::prelude::ipc::Service,
         >::open_with(
-            run_id, &iox2::Iox2Options::with_wait(opts.wait)
+            run_id, &port::Tuning::with_wait(opts.wait)
         )?),
     })
 }

@@ -1,9 +1,10 @@
-//! One side's ports of a run (publisher and notifier out, subscriber and listener in) and the
-//! waiting that every [`WaitStrategy`] implies: spinning, blocking in slices, looking the peer
-//! up in the node list, and ending a wait on [`crate::transport::STOP`].
+//! One side's ports of a run (publisher and notifier out, subscriber and listener in), what
+//! [`crate::transport::port`]'s waiting needs of them ([`Port`]): a blocking wait on the
+//! listener, and the peer looked up in the node list.
 
 use super::setup::*;
 use super::*;
+use crate::transport::port::{Port, Tuning};
 
 /// One side of a run: a node, the publisher + notifier it writes with and the subscriber +
 /// listener it reads with. Tx/Rx are the payload types sent and received.
@@ -20,7 +21,7 @@ pub(super) struct Endpoint<S: Service, Tx: Wire, Rx: Wire> {
     rx_service: String,
     tx_event: String,
     rx_event: String,
-    pub(super) opts: Iox2Options,
+    pub(super) opts: Tuning,
     /// Unique id of the peer's node once it has been seen alive.
     peer_id: Option<UniqueNodeId>,
     /// Set when the peer was found dead or gone; reported once no message is left.
@@ -79,13 +80,10 @@ pub(super) fn process_start_time(pid: i32) -> Option<u64> {
 }
 
 impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
-    pub(super) fn open(run: &str, role: Role, opts: &Iox2Options) -> Result<Self, TransportError> {
+    pub(super) fn open(run: &str, role: Role, opts: &Tuning) -> Result<Self, TransportError> {
         let names = Iox2Names::new(run)?;
         let config = iox2_config();
-        let mut opts = opts.clone();
-        opts.wait_slice = opts
-            .wait_slice
-            .clamp(Duration::from_millis(1), MAX_WAIT_SLICE);
+        let opts = opts.clone().clamped();
 
         // A run id reused after a crash: remove what killed processes left behind before
         // opening the services (they may still count as participants otherwise).
@@ -229,155 +227,7 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         )
     }
 
-    /// Returns the next message, or `None` once `until` has passed, waiting as
-    /// `opts.wait` says: spinning, spinning then blocking on the listener in slices, or
-    /// blocking at once. A slice that ends without a message (or, when spinning, every
-    /// `wait_slice`) may trigger a liveness check of the peer.
-    pub(super) fn wait_for(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
-        if Instant::now() >= until {
-            // Already late (a real-time plant behind the clock): no spinning past the deadline.
-            return self.give_up();
-        }
-        let spin_tries = match self.opts.wait {
-            WaitStrategy::Spin => return self.spin_until(until),
-            WaitStrategy::Hybrid => self.opts.spin_tries,
-            WaitStrategy::Block => 0,
-        };
-        for i in 0..spin_tries {
-            if let Some(m) = self.try_recv()? {
-                return Ok(Some(m));
-            }
-            if i % HYBRID_CLOCK_EVERY == HYBRID_CLOCK_EVERY - 1 {
-                // The spinning phase ends at the deadline too.
-                if Instant::now() >= until {
-                    return self.give_up();
-                }
-            }
-            if i % HYBRID_YIELD_EVERY == HYBRID_YIELD_EVERY - 1 {
-                std::thread::yield_now();
-            } else {
-                std::hint::spin_loop();
-            }
-        }
-        self.block_until(until)
-    }
-
-    /// [`WaitStrategy::Spin`]: polls until a message arrives or `until` passes, never
-    /// sleeping; every [`SPIN_YIELD_EVERY`] attempts it yields, looks at the clock and, once
-    /// per `wait_slice`, checks that the peer is alive.
-    pub(super) fn spin_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
-        loop {
-            for _ in 0..SPIN_YIELD_EVERY {
-                if let Some(m) = self.try_recv()? {
-                    return Ok(Some(m));
-                }
-                std::hint::spin_loop();
-            }
-            std::thread::yield_now();
-            if crate::transport::stop_requested() {
-                return Err(TransportError::Interrupted { run: self.run() });
-            }
-            if let Some(detail) = &self.peer_gone {
-                // A message sent just before the peer left is still delivered first.
-                if let Some(m) = self.try_recv()? {
-                    return Ok(Some(m));
-                }
-                return Err(TransportError::PeerGone {
-                    run: self.run(),
-                    peer: self.role.peer(),
-                    detail: detail.clone(),
-                });
-            }
-            let now = Instant::now();
-            if now >= until {
-                return self.give_up();
-            }
-            if now.duration_since(self.last_liveness_check) >= self.opts.wait_slice {
-                self.check_peer();
-            }
-        }
-    }
-
-    /// Polls without blocking until a message arrives or `until` passes; used for the tail of
-    /// a wait shorter than [`MIN_BLOCKING_WAIT`].
-    pub(super) fn poll_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
-        loop {
-            for _ in 0..HYBRID_YIELD_EVERY {
-                if let Some(m) = self.try_recv()? {
-                    return Ok(Some(m));
-                }
-                std::hint::spin_loop();
-            }
-            if Instant::now() >= until {
-                return self.give_up();
-            }
-            std::thread::yield_now();
-        }
-    }
-
-    /// The end of a wait whose deadline passed: a last look for a message, and the peer's
-    /// liveness check if one is due, so that a receiver that is always late (a real-time plant
-    /// behind the clock) still notices a dead peer within a wait slice.
-    pub(super) fn give_up(&mut self) -> Result<Option<Rx>, TransportError> {
-        if let Some(m) = self.try_recv()? {
-            return Ok(Some(m));
-        }
-        if self.peer_gone.is_none() && self.last_liveness_check.elapsed() >= self.opts.wait_slice {
-            self.check_peer();
-        }
-        Ok(None)
-    }
-
-    /// Blocks on the listener in slices of at most `wait_slice` until a message arrives or
-    /// `until` passes. A slice is never shorter than [`MIN_BLOCKING_WAIT`]; a stop request
-    /// ([`super::STOP`]) ends the wait within one slice.
-    pub(super) fn block_until(&mut self, until: Instant) -> Result<Option<Rx>, TransportError> {
-        loop {
-            // No draining of wake-ups before the look: a wake-up left by a message already
-            // taken (while spinning, or in the round before) only ends the wait below at once,
-            // and the loop comes round to block again. Draining first would cost two more
-            // system calls on every receive of `Block`, where no such wake-up is left.
-            if let Some(m) = self.try_recv()? {
-                return Ok(Some(m));
-            }
-            if let Some(detail) = &self.peer_gone {
-                return Err(TransportError::PeerGone {
-                    run: self.run(),
-                    peer: self.role.peer(),
-                    detail: detail.clone(),
-                });
-            }
-            if crate::transport::stop_requested() {
-                return Err(TransportError::Interrupted { run: self.run() });
-            }
-            let now = Instant::now();
-            if now >= until {
-                return self.give_up();
-            }
-            let slice = (until - now).min(self.opts.wait_slice);
-            if slice < MIN_BLOCKING_WAIT {
-                // Too short to block on: iceoryx2 turns a timeout below the socket timeout's
-                // resolution into SO_RCVTIMEO {0, 0}, which waits forever. Poll out the rest.
-                return self.poll_until(until);
-            }
-            match self.listener.timed_wait(|_| {}, slice) {
-                Ok(_) => {}
-                // A signal (e.g. SIGCHLD) cut the wait short; just go round again.
-                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
-                Err(e) => return Err(self.listener_err("timed_wait", e)),
-            }
-            if let Some(m) = self.try_recv()? {
-                return Ok(Some(m));
-            }
-            if self.last_liveness_check.elapsed() >= self.opts.wait_slice {
-                self.check_peer();
-            }
-        }
-    }
-
-    /// Forgets the peer seen so far: the next controller (or plant) under the node name is
-    /// a new peer, and the old one leaving is no longer an error.
-    pub(super) fn forget_peer(&mut self) {
+    fn forget(&mut self) {
         self.peer_id = None;
         self.peer_gone = None;
         self.peer_process = None;
@@ -492,30 +342,59 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
             _ => {}
         }
     }
+}
 
-    /// Waits for a message until `deadline`; `Timeout` names the peer and the time waited
-    /// since `start` (`None`: since this call found nothing waiting). A message that is
-    /// already there is returned without reading the clock.
-    pub(super) fn recv(
-        &mut self,
-        deadline: Instant,
-        start: Option<Instant>,
-    ) -> Result<Rx, TransportError> {
-        if let Some(m) = self.try_recv()? {
-            return Ok(m);
-        }
-        let start = start.unwrap_or_else(Instant::now);
-        match self.wait_for(deadline)? {
-            Some(m) => Ok(m),
-            None => Err(self.timeout(start)),
+impl<S: Service, Tx: Wire, Rx: Wire> Port for Endpoint<S, Tx, Rx> {
+    type Tx = Tx;
+    type Rx = Rx;
+
+    fn send(&mut self, msg: &Tx) -> Result<(), TransportError> {
+        Endpoint::send(self, msg)
+    }
+
+    fn try_recv(&mut self) -> Result<Option<Rx>, TransportError> {
+        Endpoint::try_recv(self)
+    }
+
+    /// Blocks on the listener. No draining of wake-ups before: a wake-up left by a message
+    /// already taken (while spinning, or in the round before) only ends this wait at once,
+    /// and the caller comes round to block again. Draining first would cost two more system
+    /// calls on every receive of `Block`, where no such wake-up is left.
+    fn block(&mut self, slice: Duration) -> Result<Option<Rx>, TransportError> {
+        match self.listener.timed_wait(|_| {}, slice) {
+            Ok(_) => Ok(None),
+            // A signal (e.g. SIGCHLD) cut the wait short; the caller goes round again.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(None),
+            Err(e) => Err(self.listener_err("timed_wait", e)),
         }
     }
 
-    pub(super) fn timeout(&self, start: Instant) -> TransportError {
-        TransportError::Timeout {
-            run: self.run(),
-            peer: self.role.peer(),
-            waited_ms: u64::try_from(start.elapsed().as_millis()).unwrap_or(u64::MAX),
-        }
+    fn check_peer(&mut self) {
+        Endpoint::check_peer(self);
+    }
+
+    /// The next controller (or plant) under the node name is a new peer.
+    fn forget_peer(&mut self) {
+        self.forget();
+    }
+
+    fn peer_gone(&self) -> Option<&str> {
+        self.peer_gone.as_deref()
+    }
+
+    fn last_liveness_check(&self) -> Instant {
+        self.last_liveness_check
+    }
+
+    fn run(&self) -> &str {
+        &self.names.run
+    }
+
+    fn role(&self) -> Role {
+        self.role
+    }
+
+    fn tuning(&self) -> &Tuning {
+        &self.opts
     }
 }

@@ -1,5 +1,8 @@
 use super::setup::*;
 use super::*;
+use crate::msg::{Header, MsgKind};
+use crate::wait::WaitStrategy;
+
 #[test]
 fn run_id_rules() {
     assert!(validate_run_id("run_1-A").is_ok());
@@ -32,10 +35,10 @@ fn wait_strategies_parse_and_print() {
     }
     assert_eq!(" SPIN ".parse::<WaitStrategy>(), Ok(WaitStrategy::Spin));
     assert!("poll".parse::<WaitStrategy>().is_err());
-    assert_eq!(Iox2Options::default().wait, WaitStrategy::Hybrid);
+    assert_eq!(Tuning::default().wait, WaitStrategy::Hybrid);
     assert_eq!(
-        Iox2Options::with_wait(WaitStrategy::Block).spin_tries,
-        Iox2Options::default().spin_tries
+        Tuning::with_wait(WaitStrategy::Block).spin_tries,
+        Tuning::default().spin_tries
     );
 }
 
@@ -78,7 +81,7 @@ fn lockstep_with(plant_wait: WaitStrategy, controller_wait: WaitStrategy, steps:
     let controller = {
         let run = run.clone();
         std::thread::spawn(move || -> Result<u64, TransportError> {
-            let opts = Iox2Options::with_wait(controller_wait);
+            let opts = Tuning::with_wait(controller_wait);
             let mut link = Iox2ControllerLink::<local::Service>::open_with(&run, &opts)?;
             let hello = unit_controller_hello();
             link.connect(&JointCommand::zeroed(hello), deadline)?;
@@ -102,7 +105,7 @@ fn lockstep_with(plant_wait: WaitStrategy, controller_wait: WaitStrategy, steps:
             }
         })
     };
-    let opts = Iox2Options::with_wait(plant_wait);
+    let opts = Tuning::with_wait(plant_wait);
     let mut link = Iox2PlantLink::<local::Service>::open_with(&run, &opts).unwrap();
     let hello = unit_hello();
     link.connect(&PlantState::zeroed(hello), deadline).unwrap();
@@ -142,9 +145,9 @@ fn every_wait_strategy_keeps_lockstep() {
 #[test]
 fn spinning_receiver_detects_a_gone_peer_and_times_out() {
     use iceoryx2::prelude::local;
-    let opts = Iox2Options {
+    let opts = Tuning {
         wait_slice: Duration::from_millis(5),
-        ..Iox2Options::with_wait(WaitStrategy::Spin)
+        ..Tuning::with_wait(WaitStrategy::Spin)
     };
     // Timeout with no peer at all.
     let run = unit_run("spin-timeout");
