@@ -3,7 +3,9 @@
 //! Every payload is a plain `#[repr(C)]` struct of fixed-size arrays with explicit padding, so that
 //! it can live in shared memory, be read by processes written in other languages (the layout is
 //! documented in `docs/protocol.md`), and be compared byte for byte. Nothing here holds a
-//! pointer, a `Vec` or a nalgebra type; conversion happens at the edges. Which transport
+//! pointer, a `Vec` or a nalgebra type; conversion happens at the edges. `bytemuck::Pod`
+//! (derived, so the compiler checks that no padding is implicit) gives a transport that
+//! sends bytes the message's bytes, without `unsafe`. Which transport
 //! carries the messages is not this module's concern: each transport declares for itself that
 //! these types may be sent as they are (see [`crate::transport`]).
 
@@ -57,7 +59,7 @@ impl MsgKind {
 }
 
 /// Fields every message starts with; the handshake compares them.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Header {
     /// [`PROTOCOL_VERSION`] of the sender.
@@ -257,7 +259,7 @@ impl Header {
 }
 
 /// State published by the plant at the start of control step k.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct PlantState {
     /// Common header; `header.step` is k.
@@ -317,7 +319,7 @@ impl PlantState {
 ///
 /// Besides the torque it carries the controller's diagnostics so that the plant can record a
 /// complete log: the torque before any limit handling, and the desired task and null motion.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct JointCommand {
     /// Common header; `header.step` must equal the answered state's step.

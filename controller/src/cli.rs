@@ -4,7 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use cosim_common::formats::config::RunConfig;
-use cosim_common::transport::{open_controller_link, LinkOptions, TransportKind};
+use cosim_common::transport::args::TransportArgs;
+use cosim_common::transport::open_controller_link;
 use cosim_common::wait::WaitStrategy;
 
 use cosim_common::physics::model::RobotModel;
@@ -28,9 +29,9 @@ pub struct ProcessArgs {
     /// How the controller waits for each state: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value_t)]
     pub wait: WaitStrategy,
-    /// Transport to the plant; the plant must use the same.
-    #[arg(long, value_name = "NAME", default_value_t)]
-    pub transport: TransportKind,
+    /// The transport to the plant, and for Zenoh where it is.
+    #[command(flatten)]
+    pub link: TransportArgs,
 }
 
 /// Arguments of the built-in controller process (`cosim-controller`, `cosim controller`).
@@ -119,7 +120,11 @@ where
     let model = cfg.model()?;
     let controller = build(&cfg, &model).with_context(|| format!("controller of run {run_id}"))?;
     let mut runtime = ControllerRuntime::with_controller(&cfg, &model, controller);
-    let mut link = open_controller_link(args.transport, run_id, &LinkOptions { wait: args.wait })
+    let options = args
+        .link
+        .link_options(args.wait)
+        .map_err(anyhow::Error::msg)?;
+    let mut link = open_controller_link(args.link.transport, run_id, &options)
         .with_context(|| format!("controller of run {run_id}"))?;
     // The error's Display already tells the whole story; keep anyhow from repeating its sources.
     let name = runtime.controller_name();

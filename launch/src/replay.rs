@@ -225,8 +225,14 @@ fn open_loop(
         }
         ControllerChoice::Command(_) => {
             let wait = WaitStrategy::default();
-            let mut link =
-                open_plant_link(TransportKind::Iceoryx2, &run_id, &LinkOptions { wait })?;
+            let mut link = open_plant_link(
+                TransportKind::Iceoryx2,
+                &run_id,
+                &LinkOptions {
+                    wait,
+                    ..LinkOptions::default()
+                },
+            )?;
             let cosim = std::env::current_exe().context("cannot locate the cosim executable")?;
             let (program, args) = controller_process(
                 &opts.controller,
@@ -235,7 +241,7 @@ fn open_loop(
                 &opts.config,
                 opts.no_torque_limits,
                 wait,
-                TransportKind::Iceoryx2,
+                &cosim_common::transport::args::TransportArgs::default(),
             )?;
             let mut process = child(&program, &args, &cosim)?;
             let result = replay(&spec, link.as_mut(), steps);

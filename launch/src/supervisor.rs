@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use cosim_common::formats::config::RunConfig;
 use cosim_common::placement::{pin_process, place, CpuClaims, CpuRequest, Placement};
+use cosim_common::transport::args::TransportArgs;
 use cosim_common::transport::TransportKind;
 use cosim_common::wait::WaitStrategy;
 use cosim_controller::inprocess::InProcessLink;
@@ -194,7 +195,7 @@ pub fn controller_process(
     config: &Path,
     no_torque_limits: bool,
     wait: WaitStrategy,
-    transport: TransportKind,
+    link: &TransportArgs,
 ) -> anyhow::Result<(PathBuf, Vec<String>)> {
     let (program, mut args) = match choice {
         ControllerChoice::Builtin(kind) => (
@@ -222,8 +223,37 @@ pub fn controller_process(
         args.push("--no-torque-limits".into());
     }
     args.extend(["--wait".into(), wait.as_str().into()]);
-    args.extend(["--transport".into(), transport.as_str().into()]);
+    args.extend(link.to_args());
     Ok((program, args))
+}
+
+/// The transport flags of a plant and a controller that `cosim run` starts on this host: for
+/// Zenoh, the plant listens on a free port of 127.0.0.1 and the controllers connect to it.
+pub fn local_pair(transport: TransportKind) -> anyhow::Result<(TransportArgs, TransportArgs)> {
+    let plain = TransportArgs {
+        transport,
+        ..TransportArgs::default()
+    };
+    if transport != TransportKind::Zenoh {
+        return Ok((plain.clone(), plain));
+    }
+    // The port is free now; the plant binds it a moment later (another program taking it in
+    // between makes the plant fail, naming the endpoint).
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .context("cannot find a free TCP port on 127.0.0.1 for the Zenoh link")?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    Ok((
+        TransportArgs {
+            listen: vec![endpoint.clone()],
+            ..plain.clone()
+        },
+        TransportArgs {
+            connect: vec![endpoint],
+            ..plain
+        },
+    ))
 }
 
 /// Where the two processes of `spec` go and how they wait ([`cosim_common::placement`]).
@@ -346,7 +376,8 @@ fn run_processes(
     }
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
     plant_args.extend(["--wait".into(), placement.wait.as_str().into()]);
-    plant_args.extend(["--transport".into(), transport.as_str().into()]);
+    let (plant_link, controller_link) = local_pair(transport)?;
+    plant_args.extend(plant_link.to_args());
     plant_args.extend([
         "--placement".into(),
         serde_json::to_string(&placement).context("the placement as JSON")?,
@@ -359,7 +390,7 @@ fn run_processes(
             &spec.config,
             spec.no_torque_limits,
             placement.wait,
-            transport,
+            &controller_link,
         )
     };
     let (ctrl_exe, ctrl_args) = controller_command(&spec.controller)?;

@@ -2,8 +2,10 @@
 //!
 //! The plant and controller loops are written against the two small traits [`PlantLink`] and
 //! [`ControllerLink`]. [`iox2`] implements them over iceoryx2 publish/subscribe services (between
-//! processes with `ipc::Service`, between threads with `local::Service`); the in-process lockstep
-//! used by determinism tests implements [`PlantLink`] by calling the controller directly.
+//! processes with `ipc::Service`, between threads with `local::Service`), `zenoh` over Zenoh
+//! between hosts (cargo feature `zenoh`); both wait and shake hands with [`port`]'s code. The
+//! in-process lockstep used by determinism tests implements [`PlantLink`] by calling the
+//! controller directly.
 //!
 //! Processes open their link through one factory, [`open_plant_link`] and
 //! [`open_controller_link`], by [`TransportKind`]: a new transport is one new module here, one
@@ -14,8 +16,11 @@
 //! (protocol, dof, dt, model hash) and the step bookkeeping live in the plant and controller
 //! loops, so every link behaves the same.
 
+pub mod args;
 pub mod iox2;
 pub mod port;
+#[cfg(feature = "zenoh")]
+pub mod zenoh;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -229,16 +234,28 @@ pub enum TransportKind {
     /// iceoryx2 shared memory on one host ([`iox2`], `ipc::Service`).
     #[default]
     Iceoryx2,
+    /// Zenoh over the network, plant and controller on different hosts (`zenoh`, built with
+    /// the cargo feature of that name).
+    Zenoh,
 }
 
 impl TransportKind {
     /// Every transport, in the order of the help texts.
-    pub const ALL: [TransportKind; 1] = [Self::Iceoryx2];
+    pub const ALL: [TransportKind; 2] = [Self::Iceoryx2, Self::Zenoh];
 
     /// Lower-case name, as a command-line value.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::Iceoryx2 => "iceoryx2",
+            Self::Zenoh => "zenoh",
+        }
+    }
+
+    /// Whether this build has it (Zenoh is a cargo feature).
+    pub fn built_in(self) -> bool {
+        match self {
+            Self::Iceoryx2 => true,
+            Self::Zenoh => cfg!(feature = "zenoh"),
         }
     }
 }
@@ -259,10 +276,42 @@ impl std::str::FromStr for TransportKind {
 }
 
 /// What every transport's link is told besides the run id.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct LinkOptions {
     /// How the link waits for the peer's next message.
     pub wait: WaitStrategy,
+    /// Where a Zenoh link finds its peer (ignored by the other transports).
+    pub zenoh: ZenohOptions,
+}
+
+/// How a Zenoh link reaches its peer.
+///
+/// With neither endpoints nor a file, the session is a Zenoh peer that finds the other side by
+/// multicast scouting on the local network. With endpoints, it listens and connects where told
+/// and scouts no further; a `connect` endpoint that is not up yet is retried until it is. A
+/// configuration file is Zenoh's own (json5 or yaml), for routers, TLS or anything else;
+/// `listen` and `connect` are applied on top of it.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ZenohOptions {
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to: the peer's listening endpoint, or a router's.
+    pub connect: Vec<String>,
+    /// A Zenoh configuration file.
+    pub config: Option<std::path::PathBuf>,
+}
+
+/// The error of a transport this build does not have.
+#[cfg(not(feature = "zenoh"))]
+fn not_built(kind: TransportKind, run_id: &str) -> TransportError {
+    TransportError::Setup {
+        run: run_id.to_owned(),
+        what: format!("the {kind} transport"),
+        reason: format!(
+            "this cosim was built without it; build with the cargo feature `{kind}` (on by \
+             default: `cargo build --release`)"
+        ),
+    }
 }
 
 /// Opens the plant's end of run `run_id` over `kind`.
@@ -271,13 +320,17 @@ pub fn open_plant_link(
     run_id: &str,
     opts: &LinkOptions,
 ) -> Result<Box<dyn PlantLink>, TransportError> {
+    let tuning = port::Tuning::with_wait(opts.wait);
     Ok(match kind {
         TransportKind::Iceoryx2 => Box::new(
-            iox2::Iox2PlantLink::<iceoryx2::prelude::ipc::Service>::open_with(
-                run_id,
-                &port::Tuning::with_wait(opts.wait),
-            )?,
+            iox2::Iox2PlantLink::<iceoryx2::prelude::ipc::Service>::open_with(run_id, &tuning)?,
         ),
+        #[cfg(feature = "zenoh")]
+        TransportKind::Zenoh => {
+            Box::new(zenoh::ZenohPlantLink::open(run_id, &tuning, &opts.zenoh)?)
+        }
+        #[cfg(not(feature = "zenoh"))]
+        TransportKind::Zenoh => return Err(not_built(kind, run_id)),
     })
 }
 
@@ -287,12 +340,19 @@ pub fn open_controller_link(
     run_id: &str,
     opts: &LinkOptions,
 ) -> Result<Box<dyn ControllerLink>, TransportError> {
+    let tuning = port::Tuning::with_wait(opts.wait);
     Ok(match kind {
         TransportKind::Iceoryx2 => Box::new(iox2::Iox2ControllerLink::<
             iceoryx2::prelude::ipc::Service,
-        >::open_with(
-            run_id, &port::Tuning::with_wait(opts.wait)
+        >::open_with(run_id, &tuning)?),
+        #[cfg(feature = "zenoh")]
+        TransportKind::Zenoh => Box::new(zenoh::ZenohControllerLink::open(
+            run_id,
+            &tuning,
+            &opts.zenoh,
         )?),
+        #[cfg(not(feature = "zenoh"))]
+        TransportKind::Zenoh => return Err(not_built(kind, run_id)),
     })
 }
 

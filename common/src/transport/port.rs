@@ -1,5 +1,5 @@
 //! What every transport's links share: how a side waits for the peer's next message under each
-//! [`WaitStrategy`], and the handshake. A transport implements [`Port`] (send, a non-blocking
+//! [`WaitStrategy`], and the handshake. A transport implements `Port` (send, a non-blocking
 //! receive, a bounded blocking wait, the peer's liveness) and its links call the functions
 //! here, so that the iceoryx2 and the Zenoh links wait, time out, notice a dead peer and
 //! answer repeated `Hello`s the same way.

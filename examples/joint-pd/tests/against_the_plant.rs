@@ -52,7 +52,7 @@ fn plant_args(id: &str, cfg: &Path, out: &Path) -> PlantArgs {
         no_torque_limits: false,
         mode: Mode::Lockstep,
         wait: Default::default(),
-        transport: Default::default(),
+        link: Default::default(),
         force: false,
         exit_with_parent: None,
         placement: None,

@@ -11,7 +11,8 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use cosim_common::formats::config::RunConfig;
 use cosim_common::physics::model::RobotModel;
-use cosim_common::transport::{open_plant_link, LinkOptions, PlantLink, TransportKind};
+use cosim_common::transport::args::TransportArgs;
+use cosim_common::transport::{open_plant_link, PlantLink};
 use cosim_common::wait::WaitStrategy;
 use cosim_figures::{plot_latency, plot_run, FigureData, HistogramSeries};
 use cosim_plant::out_dir::{self, OutDirClaim};
@@ -45,9 +46,9 @@ pub struct PlantArgs {
     /// How the plant waits for each command: spin, hybrid (spin, then block) or block.
     #[arg(long, value_name = "STRATEGY", default_value_t)]
     pub wait: WaitStrategy,
-    /// Transport to the controller; the controller must use the same.
-    #[arg(long, value_name = "NAME", default_value_t)]
-    pub transport: TransportKind,
+    /// The transport to the controller, and for Zenoh where it is.
+    #[command(flatten)]
+    pub link: TransportArgs,
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]
     pub force: bool,
@@ -381,8 +382,11 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
     // The outputs first: a run whose outputs cannot be written never opens its link.
     let claim = claim_out(&args.out_dir(), args.force)
         .with_context(|| format!("plant of run {}", args.run))?;
-    let options = LinkOptions { wait: args.wait };
-    let open = || open_plant_link(args.transport, &run_id, &options);
+    let options = args
+        .link
+        .link_options(args.wait)
+        .map_err(anyhow::Error::msg)?;
+    let open = || open_plant_link(args.link.transport, &run_id, &options);
     match args.mode {
         Mode::Lockstep => {
             let mut link = open().with_context(|| format!("plant of run {}", args.run))?;

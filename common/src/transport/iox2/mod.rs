@@ -194,7 +194,7 @@ impl<S: Service> std::fmt::Debug for Iox2PlantLink<S> {
 }
 
 impl<S: Service> PlantLink for Iox2PlantLink<S> {
-    /// The handshake of [`port::plant_connect`]: the `Hello` again every `hello_period` until
+    /// The handshake of `transport::port::plant_connect`: the `Hello` again every `hello_period` until
     /// a controller of this run answers.
     fn connect(
         &mut self,
@@ -252,7 +252,7 @@ impl<S: Service> std::fmt::Debug for Iox2ControllerLink<S> {
 }
 
 impl<S: Service> ControllerLink for Iox2ControllerLink<S> {
-    /// The handshake of [`port::ControllerHandshake::connect`].
+    /// The handshake of `transport::port::ControllerHandshake::connect`.
     fn connect(
         &mut self,
         hello: &JointCommand,
