@@ -2,7 +2,7 @@
 //! [`PlantLink`] alone, so whatever carries the messages must behave the same: the in-process
 //! link (the controller called directly), and iceoryx2 between threads (`local::Service`) and
 //! with the inter-process service type (`ipc::Service`, both ends in this process, the
-//! controller on a thread of its own). `conformance!` instantiates every case for each link, as
+//! controller on a thread of its own), and Zenoh over TCP on 127.0.0.1. `conformance!` instantiates every case for each link, as
 //! iceoryx2 instantiates its own tests per service type; a new link is one more line at the
 //! bottom.
 
@@ -70,6 +70,43 @@ fn iceoryx2<S: Service + 'static>(cfg: &RunConfig, run: &str) -> Pair {
     let run = run.to_owned();
     let controller = std::thread::spawn(move || {
         let mut link = Iox2ControllerLink::<S>::open(&run).expect("controller link");
+        controller_run(&mut rt, &mut link, timeouts)
+    });
+    Pair {
+        link: Box::new(link),
+        controller: Some(controller),
+    }
+}
+/// Zenoh between threads of this process: the plant listens on a free port of 127.0.0.1, the
+/// controller connects to it.
+#[cfg(feature = "zenoh")]
+fn zenoh(cfg: &RunConfig, run: &str) -> Pair {
+    use cosim_common::transport::port::Tuning;
+    use cosim_common::transport::zenoh::{ZenohControllerLink, ZenohPlantLink};
+    use cosim_common::transport::ZenohOptions;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let plant = ZenohOptions {
+        listen: vec![endpoint.clone()],
+        ..ZenohOptions::default()
+    };
+    let link = ZenohPlantLink::open(run, &Tuning::default(), &plant).expect("plant link");
+    let mut rt = runtime(cfg);
+    let timeouts = Timeouts {
+        connect: Duration::from_secs(10),
+        step: Duration::from_secs(10),
+    };
+    let run = run.to_owned();
+    let controller = std::thread::spawn(move || {
+        let opts = ZenohOptions {
+            connect: vec![endpoint],
+            ..ZenohOptions::default()
+        };
+        let mut link =
+            ZenohControllerLink::open(&run, &Tuning::default(), &opts).expect("controller link");
         controller_run(&mut rt, &mut link, timeouts)
     });
     Pair {
@@ -182,3 +219,5 @@ macro_rules! conformance {
 conformance!(in_process_link, in_process);
 conformance!(iceoryx2_local, iceoryx2::<local::Service>);
 conformance!(iceoryx2_ipc, iceoryx2::<ipc::Service>);
+#[cfg(feature = "zenoh")]
+conformance!(zenoh_link, zenoh);

@@ -1,0 +1,332 @@
+//! The Zenoh transport: lockstep gives the log bytes of iceoryx2 and of one process; a second
+//! plant of a run is refused; and with plant and controller on two "hosts" (network
+//! namespaces made here, joined by a veth pair with addresses in 127.0.0.0/8), lockstep keeps
+//! its bytes, real time survives a killed remote controller and takes back a restarted one,
+//! and added delay or loss (`tc netem`, where the kernel has it) changes timing, not results.
+//!
+//! The namespace tests need root (CI runs as root); without it, or without `ip`, they say so
+//! on stderr and pass without running.
+#![cfg(feature = "zenoh")]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use common::*;
+
+fn cosim_exe() -> &'static str {
+    env!("CARGO_BIN_EXE_cosim")
+}
+
+/// A free TCP port on 127.0.0.1 (free now; the test binds it a moment later).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn short_paper(dir: &Path, seconds: f64) -> PathBuf {
+    config_with(
+        dir,
+        &[(
+            "duration = 2.0      # s, a",
+            &format!("duration = {seconds:?}      # s, a"),
+        )],
+    )
+}
+
+#[test]
+fn lockstep_over_zenoh_gives_the_log_bytes_of_iceoryx2_and_of_one_process() {
+    let (dir, id) = scratch("zenoh-bytes");
+    let cfg = paper_toml();
+    let mut outs = Vec::new();
+    for (i, transport) in ["zenoh", "ipc", "in-process"].iter().enumerate() {
+        let out = dir.join(format!("out-{transport}"));
+        let o = run_cmd(&cfg, "reconstruct", &out, transport, &format!("{id}-{i}"));
+        assert!(o.status.success(), "{transport}: {}", stderr(&o));
+        outs.push(out);
+    }
+    let s = summary(&outs[0]);
+    assert_eq!(s["status"], "ok");
+    assert_eq!(s["steps"], 2000);
+    for other in &outs[1..] {
+        assert_logs_equal(&outs[0].join("log.csv"), &other.join("log.csv"));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A plant started under a run id whose plant is alive and reachable is refused, naming the
+/// other, and the run in progress is not disturbed.
+#[test]
+fn a_second_zenoh_plant_of_a_run_is_refused_and_the_first_goes_on() {
+    let (dir, id) = scratch("zenoh-dup");
+    let cfg = short_paper(&dir, 1.0);
+    let cfgs = cfg.to_str().unwrap();
+    let port = free_port().to_string();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let out = dir.join("out");
+    let mut p = plant_args(&id, cfgs, out.to_str().unwrap());
+    p.extend(["--transport", "zenoh", "--listen", &listen]);
+    let plant = spawn(&p);
+    // Wait until the plant listens.
+    let t0 = Instant::now();
+    while std::net::TcpStream::connect(format!("127.0.0.1:{port}")).is_err() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the plant never listened"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out2 = dir.join("out2");
+    let mut p2 = plant_args(&id, cfgs, out2.to_str().unwrap());
+    p2.extend(["--transport", "zenoh", "--connect", &listen]);
+    let (o2, _) = wait_bounded(spawn(&p2), Duration::from_secs(20));
+    assert!(!o2.status.success());
+    let e = stderr(&o2);
+    assert!(e.contains("already has a plant"), "{e}");
+    let mut c = ctrl_args(&id, cfgs, "reconstruct");
+    c.extend(["--transport", "zenoh", "--connect", &listen]);
+    let (oc, _) = wait_bounded(spawn(&c), Duration::from_secs(30));
+    let (op, _) = wait_bounded(plant, Duration::from_secs(30));
+    assert!(op.status.success(), "{}", stderr(&op));
+    assert!(oc.status.success(), "{}", stderr(&oc));
+    assert_eq!(summary(&out)["steps"], 1000);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Two network namespaces joined by a veth pair: "host" A at 127.77.x.1, "host" B at
+/// 127.77.x.2, loopback addresses routed between them (`route_localnet`). Removed on drop.
+struct TwoHosts {
+    a: String,
+    b: String,
+    a_addr: String,
+    b_dev: String,
+}
+
+impl TwoHosts {
+    /// `None` (and a note on stderr) where namespaces cannot be made: not root, no `ip`.
+    fn new(tag: &str) -> Option<Self> {
+        if !is_root() {
+            eprintln!("skipped: network namespaces need root");
+            return None;
+        }
+        if Command::new("ip").arg("-V").output().is_err() {
+            eprintln!("skipped: no `ip` command (iproute2)");
+            return None;
+        }
+        let n = std::process::id() % 200 + 20;
+        let (a, b) = (format!("cz{tag}{n}a"), format!("cz{tag}{n}b"));
+        let (va, vb) = (format!("cz{tag}{n}x"), format!("cz{tag}{n}y"));
+        let (a_addr, b_addr) = (format!("127.77.{n}.1"), format!("127.77.{n}.2"));
+        let hosts = Self {
+            a: a.clone(),
+            b: b.clone(),
+            a_addr: a_addr.clone(),
+            b_dev: vb.clone(),
+        };
+        let ip = |args: &[&str]| {
+            let o = Command::new("ip").args(args).output().unwrap();
+            assert!(
+                o.status.success(),
+                "ip {}: {}",
+                args.join(" "),
+                String::from_utf8_lossy(&o.stderr)
+            );
+        };
+        ip(&["netns", "add", &a]);
+        ip(&["netns", "add", &b]);
+        ip(&["link", "add", &va, "type", "veth", "peer", "name", &vb]);
+        ip(&["link", "set", &va, "netns", &a]);
+        ip(&["link", "set", &vb, "netns", &b]);
+        for (ns, dev, addr) in [(&a, &va, &a_addr), (&b, &vb, &b_addr)] {
+            for key in [
+                "net.ipv4.conf.all.route_localnet=1".to_string(),
+                format!("net.ipv4.conf.{dev}.route_localnet=1"),
+            ] {
+                ip(&["netns", "exec", ns, "sysctl", "-qw", &key]);
+            }
+            ip(&["-n", ns, "addr", "add", &format!("{addr}/24"), "dev", dev]);
+            ip(&["-n", ns, "link", "set", dev, "up"]);
+        }
+        Some(hosts)
+    }
+
+    /// `cosim ARGS` started in namespace `ns`.
+    fn spawn(&self, ns: &str, args: &[&str]) -> Child {
+        Command::new("ip")
+            .args(["netns", "exec", ns, cosim_exe()])
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    }
+
+    /// Adds `tc netem` with `spec` (e.g. `delay 1ms`) on B's side; `false` (and a note) where
+    /// the kernel has no netem.
+    fn netem(&self, spec: &[&str]) -> bool {
+        let mut args = vec![
+            "-n",
+            &self.b,
+            "qdisc",
+            "add",
+            "dev",
+            &self.b_dev,
+            "root",
+            "netem",
+        ];
+        args.extend(spec);
+        let o = Command::new("tc").args(&args).output();
+        match o {
+            Ok(o) if o.status.success() => true,
+            Ok(o) => {
+                eprintln!(
+                    "skipped: tc netem {}: {}",
+                    spec.join(" "),
+                    String::from_utf8_lossy(&o.stderr).trim()
+                );
+                false
+            }
+            Err(e) => {
+                eprintln!("skipped: no tc: {e}");
+                false
+            }
+        }
+    }
+}
+
+impl Drop for TwoHosts {
+    fn drop(&mut self) {
+        for ns in [&self.a, &self.b] {
+            let _ = Command::new("ip").args(["netns", "del", ns]).output();
+        }
+    }
+}
+
+/// Whether this process runs as root (its effective uid, from /proc).
+fn is_root() -> bool {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("Uid:"))
+                .and_then(|l| l.split_whitespace().nth(2).map(|u| u == "0"))
+        })
+        .unwrap_or(false)
+}
+
+fn finish(c: Child, limit: Duration) -> Output {
+    wait_bounded(c, limit).0
+}
+
+/// The plant in namespace A listening on its address, the controller in B connecting to it:
+/// the log is byte for byte the one-process run's.
+#[test]
+fn lockstep_between_two_hosts_gives_the_log_bytes_of_one_process() {
+    let Some(h) = TwoHosts::new("l") else { return };
+    let (dir, id) = scratch("zenoh-2h");
+    let cfg = paper_toml();
+    let cfgs = cfg.to_str().unwrap();
+    let endpoint = format!("tcp/{}:7447", h.a_addr);
+    let out = dir.join("out");
+    let mut p = plant_args(&id, cfgs, out.to_str().unwrap());
+    p.extend(["--transport", "zenoh", "--listen", &endpoint]);
+    let plant = h.spawn(&h.a, &p);
+    let mut c = ctrl_args(&id, cfgs, "reconstruct");
+    c.extend(["--transport", "zenoh", "--connect", &endpoint]);
+    let ctrl = h.spawn(&h.b, &c);
+    let op = finish(plant, Duration::from_secs(60));
+    let oc = finish(ctrl, Duration::from_secs(60));
+    assert!(op.status.success(), "{}", stderr(&op));
+    assert!(oc.status.success(), "{}", stderr(&oc));
+    let reference = dir.join("ref");
+    let o = run_cmd(
+        &cfg,
+        "reconstruct",
+        &reference,
+        "in-process",
+        &format!("{id}-ref"),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_logs_equal(&out.join("log.csv"), &reference.join("log.csv"));
+    // With delay and loss on the link, lockstep waits longer and gives the same bytes.
+    if h.netem(&["delay", "1ms", "loss", "1%"]) {
+        let out2 = dir.join("out-netem");
+        let mut p = plant_args(&id, cfgs, out2.to_str().unwrap());
+        p.extend(["--transport", "zenoh", "--listen", &endpoint]);
+        let plant = h.spawn(&h.a, &p);
+        let ctrl = h.spawn(&h.b, &c);
+        let op = finish(plant, Duration::from_secs(120));
+        let oc = finish(ctrl, Duration::from_secs(120));
+        assert!(op.status.success(), "{}", stderr(&op));
+        assert!(oc.status.success(), "{}", stderr(&oc));
+        assert_logs_equal(&out2.join("log.csv"), &reference.join("log.csv"));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Real time across the two hosts: the controller in B is SIGKILLed; the plant in A notices,
+/// damps the arm (the lost-controller policy) and goes on stepping; a controller restarted in
+/// B is taken back, and the tip returns to its point.
+#[test]
+fn a_killed_remote_controller_is_damped_and_a_restarted_one_taken_back() {
+    let Some(h) = TwoHosts::new("r") else { return };
+    let _alone = wall_clock_alone();
+    let (dir, id) = scratch("zenoh-rt");
+    let cfg = config_with(
+        &dir,
+        &[
+            ("duration = 2.0      # s, a", "duration = 3.0      # s, a"),
+            (
+                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
+                "type = \"hold\"\npoint = [0.5, 0.0]",
+            ),
+        ],
+    );
+    let cfgs = cfg.to_str().unwrap();
+    let endpoint = format!("tcp/{}:7447", h.a_addr);
+    let out = dir.join("out");
+    let mut p = plant_args(&id, cfgs, out.to_str().unwrap());
+    p.extend([
+        "--mode",
+        "realtime",
+        "--transport",
+        "zenoh",
+        "--listen",
+        &endpoint,
+    ]);
+    let plant = h.spawn(&h.a, &p);
+    let mut c = ctrl_args(&id, cfgs, "reconstruct");
+    c.extend(["--transport", "zenoh", "--connect", &endpoint]);
+    let mut ctrl = h.spawn(&h.b, &c);
+    std::thread::sleep(Duration::from_millis(1200));
+    // `ip netns exec` execs the controller in its own process: this is the controller.
+    ctrl.kill().unwrap();
+    let _ = ctrl.wait();
+    std::thread::sleep(Duration::from_millis(400));
+    let ctrl2 = h.spawn(&h.b, &c);
+    let op = finish(plant, Duration::from_secs(60));
+    let oc = finish(ctrl2, Duration::from_secs(60));
+    assert!(op.status.success(), "{}", stderr(&op));
+    assert!(oc.status.success(), "{}", stderr(&oc));
+    let s = summary(&out);
+    let rt = &s["realtime"];
+    let lost = rt["controller_lost_at"][0].as_u64().expect("a loss");
+    let back = rt["controller_back_at"][0].as_u64().expect("a return");
+    assert!(back > lost, "{rt}");
+    let events = std::fs::read_to_string(out.join("events.log")).unwrap();
+    assert!(events.contains("fallback torque \"damp\""), "{events}");
+    // Back on its point by the end.
+    let px = column(&out.join("log.csv"), "p1");
+    let py = column(&out.join("log.csv"), "p2");
+    let (x, y) = (px[px.len() - 1], py[py.len() - 1]);
+    assert!(
+        ((x - 0.5).powi(2) + y * y).sqrt() < 1e-2,
+        "tip at ({x}, {y}) at the end"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
