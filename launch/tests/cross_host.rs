@@ -330,3 +330,74 @@ fn a_killed_remote_controller_is_damped_and_a_restarted_one_taken_back() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Real time across the two hosts when the controller's host falls silent (its interface goes
+/// down: no reset, no answer, as a cable pulled): the plant does not stall on its sends, counts
+/// the controller lost within `lost_after` steps, damps the arm, and ends the run on time with
+/// every step logged; it fails, as a run whose controller never came back does.
+#[test]
+fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
+    let Some(h) = TwoHosts::new("s") else { return };
+    let _alone = wall_clock_alone();
+    let (dir, id) = scratch("zenoh-silent");
+    let cfg = config_with(
+        &dir,
+        &[
+            ("duration = 2.0      # s, a", "duration = 4.0      # s, a"),
+            (
+                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
+                "type = \"hold\"\npoint = [0.5, 0.0]",
+            ),
+        ],
+    );
+    let cfgs = cfg.to_str().unwrap();
+    let endpoint = format!("tcp/{}:7447", h.a_addr);
+    let out = dir.join("out");
+    let mut p = plant_args(&id, cfgs, out.to_str().unwrap());
+    p.extend([
+        "--mode",
+        "realtime",
+        "--transport",
+        "zenoh",
+        "--listen",
+        &endpoint,
+    ]);
+    let started = Instant::now();
+    let plant = h.spawn(&h.a, &p);
+    let mut c = ctrl_args(&id, cfgs, "reconstruct");
+    c.extend(["--transport", "zenoh", "--connect", &endpoint]);
+    let mut ctrl = h.spawn(&h.b, &c);
+    std::thread::sleep(Duration::from_millis(1500));
+    let down = Command::new("ip")
+        .args(["-n", &h.b, "link", "set", &h.b_dev, "down"])
+        .output()
+        .unwrap();
+    assert!(
+        down.status.success(),
+        "{}",
+        String::from_utf8_lossy(&down.stderr)
+    );
+    let op = finish(plant, Duration::from_secs(30));
+    let took = started.elapsed();
+    let _ = ctrl.kill();
+    let _ = ctrl.wait();
+    assert!(!op.status.success(), "a run that lost its controller fails");
+    assert!(
+        took < Duration::from_secs(12),
+        "the plant took {took:?} for a 4 s run: it stalled"
+    );
+    let rows = std::fs::read_to_string(out.join("log.csv"))
+        .unwrap()
+        .lines()
+        .count()
+        - 1;
+    assert_eq!(rows, 4000, "every step logged");
+    let s = summary(&out);
+    let lost = s["realtime"]["controller_lost_at"][0]
+        .as_u64()
+        .expect("a loss");
+    assert!((1400..2500).contains(&lost), "lost at step {lost}");
+    let events = std::fs::read_to_string(out.join("events.log")).unwrap();
+    assert!(events.contains("fallback torque \"damp\""), "{events}");
+    std::fs::remove_dir_all(&dir).ok();
+}

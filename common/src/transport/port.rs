@@ -332,6 +332,11 @@ pub(crate) fn plant_connect<P: Port<Tx = PlantState, Rx = JointCommand>>(
                     && (is_kind(&cmd.header, MsgKind::Hello)
                         || is_kind(&cmd.header, MsgKind::Abort)) =>
             {
+                // A controller bound while this waited may be the one that left (at a
+                // hand-over): then whoever answered is a new peer.
+                if p.peer_gone().is_some() {
+                    p.forget_peer();
+                }
                 p.check_peer();
                 return Ok(cmd);
             }

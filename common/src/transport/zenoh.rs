@@ -25,8 +25,10 @@
 //! * **Bad samples.** A sample whose size is not the message's is not cosim's: it is skipped,
 //!   counted, and the first one reported on stderr.
 //!
-//! Publishers are express (no batching), of priority `RealTime` and block rather than drop
-//! when the network is congested; subscribers keep the newest [`SUBSCRIBER_BUFFER`] samples.
+//! Publishers are express (no batching), of priority `RealTime`, and drop rather than block
+//! when the transmit queue is full (a silent peer must not stall a real-time plant); Zenoh's
+//! low-latency mode, faster, writes from the sending thread and blocks it instead, so it is
+//! not used. Subscribers keep the newest [`SUBSCRIBER_BUFFER`] samples.
 
 use std::collections::BTreeSet;
 use std::sync::{Arc, Mutex};
@@ -76,8 +78,6 @@ pub fn zenoh_config(opts: &ZenohOptions, run: &str) -> Result<Config, TransportE
             for (key, value) in [
                 ("mode", "\"peer\""),
                 ("transport/link/tx/lease", lease.as_str()),
-                ("transport/unicast/lowlatency", "true"),
-                ("transport/unicast/qos/enabled", "false"),
                 (
                     "connect/retry",
                     "{period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2}",
@@ -148,9 +148,32 @@ impl ZenohNames {
     }
 }
 
+/// The peer's liveliness tokens as the watch has seen them. A token seen deleted stays gone:
+/// the watch's replay of known tokens can deliver a token's `Put` after its `Delete`.
+#[derive(Debug, Default)]
+struct PeerTokens {
+    alive: BTreeSet<String>,
+    gone: BTreeSet<String>,
+}
+
+impl PeerTokens {
+    fn seen(&mut self, key: String, kind: SampleKind) {
+        match kind {
+            SampleKind::Put if !self.gone.contains(&key) => {
+                self.alive.insert(key);
+            }
+            SampleKind::Put => {}
+            SampleKind::Delete => {
+                self.alive.remove(&key);
+                self.gone.insert(key);
+            }
+        }
+    }
+}
+
 /// One side of a run over Zenoh.
 struct Endpoint<Tx, Rx> {
-    // Declarations first, so that they are undeclared before the session closes.
+    // `Drop` closes the session, which undeclares all of these at once.
     publisher: Publisher<'static>,
     subscriber: Subscriber<RingChannelHandler<Sample>>,
     _token: LivelinessToken,
@@ -159,8 +182,8 @@ struct Endpoint<Tx, Rx> {
     names: ZenohNames,
     role: Role,
     tuning: Tuning,
-    /// The peer's live tokens, kept by the liveliness subscriber's callback.
-    live: Arc<Mutex<BTreeSet<String>>>,
+    /// The peer's tokens, kept by the liveliness subscriber's callback.
+    live: Arc<Mutex<PeerTokens>>,
     /// The token of the peer bound so far.
     bound: Option<String>,
     peer_gone: Option<String>,
@@ -215,13 +238,38 @@ impl<Tx: Pod, Rx: Pod> Endpoint<Tx, Rx> {
                 }
             }
         }
+        // The peer's tokens are watched before anything is received, so that the peer of the
+        // first message is already known when it is looked up.
+        let live = Arc::new(Mutex::new(PeerTokens::default()));
+        let seen = Arc::clone(&live);
+        let peer_keys = format!("{}/*", names.alive(role.peer()));
+        let watch = session
+            .liveliness()
+            .declare_subscriber(peer_keys.clone())
+            .history(true)
+            .callback(move |sample: Sample| {
+                let key = sample.key_expr().as_str().to_owned();
+                seen.lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .seen(key, sample.kind());
+            })
+            .wait()
+            .map_err(|e| {
+                setup(
+                    format!("liveliness subscriber on {peer_keys}"),
+                    e.to_string(),
+                )
+            })?;
         let (tx_key, rx_key) = match role {
             Role::Plant => (&names.state, &names.command),
             Role::Controller => (&names.command, &names.state),
         };
         let publisher = session
             .declare_publisher(tx_key.clone())
-            .congestion_control(CongestionControl::Block)
+            // Never block the sender: a real-time plant must go on stepping when its peer's host
+            // falls silent and TCP stops taking data. A sample is dropped only when the
+            // transmit queue is full, which one message in flight (lockstep) never fills.
+            .congestion_control(CongestionControl::Drop)
             .priority(Priority::RealTime)
             .express(true)
             .wait()
@@ -231,28 +279,6 @@ impl<Tx: Pod, Rx: Pod> Endpoint<Tx, Rx> {
             .with(RingChannel::new(SUBSCRIBER_BUFFER))
             .wait()
             .map_err(|e| setup(format!("subscriber on {rx_key}"), e.to_string()))?;
-        let live = Arc::new(Mutex::new(BTreeSet::new()));
-        let seen = Arc::clone(&live);
-        let peer_keys = format!("{}/*", names.alive(role.peer()));
-        let watch = session
-            .liveliness()
-            .declare_subscriber(peer_keys.clone())
-            .history(true)
-            .callback(move |sample: Sample| {
-                let key = sample.key_expr().as_str().to_owned();
-                let mut live = seen.lock().unwrap_or_else(|e| e.into_inner());
-                match sample.kind() {
-                    SampleKind::Put => live.insert(key),
-                    SampleKind::Delete => live.remove(&key),
-                };
-            })
-            .wait()
-            .map_err(|e| {
-                setup(
-                    format!("liveliness subscriber on {peer_keys}"),
-                    e.to_string(),
-                )
-            })?;
         Ok(Self {
             publisher,
             subscriber,
@@ -365,7 +391,8 @@ impl<Tx: Pod, Rx: Pod> Port for Endpoint<Tx, Rx> {
     /// bound token has disappeared.
     fn check_peer(&mut self) {
         self.last_liveness_check = Instant::now();
-        let live = self.live.lock().unwrap_or_else(|e| e.into_inner());
+        let tokens = self.live.lock().unwrap_or_else(|e| e.into_inner());
+        let live = &tokens.alive;
         match &self.bound {
             Some(token) if !live.contains(token) => {
                 self.peer_gone = Some(format!(
