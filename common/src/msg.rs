@@ -497,6 +497,11 @@ pub const FLAG_TASK_NOT_HELD: u32 = 1;
 /// allocation) has its task scale recorded as not reported (NaN) and is not judged by it.
 pub const FLAG_ALLOCATION_REPORTED: u32 = 2;
 
+/// Whether `s` is a task scale: within [0, 1] (NaN is not).
+pub fn is_task_scale(s: f64) -> bool {
+    (0.0..=1.0).contains(&s)
+}
+
 impl JointCommand {
     /// An `Abort` with `header` (kind set to `Abort`) carrying `reason` in `tau` and `tau_raw`.
     pub fn abort(header: Header, reason: &str) -> Self {
@@ -506,6 +511,12 @@ impl JointCommand {
         });
         pack_reason(reason, &mut c.tau, &mut c.tau_raw);
         c
+    }
+
+    /// The task scale and iterations the command reports; `None` without
+    /// [`FLAG_ALLOCATION_REPORTED`], whatever its fields hold.
+    pub fn reported_allocation(&self) -> Option<(f64, u32)> {
+        (self.flags & FLAG_ALLOCATION_REPORTED != 0).then_some((self.task_scale, self.iterations))
     }
 
     /// The reason an `Abort` command carries.

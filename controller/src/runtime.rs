@@ -5,8 +5,8 @@ use std::time::{Duration, Instant};
 
 use cosim_common::formats::config::RunConfig;
 use cosim_common::msg::{
-    controller_tag, new_token, HandshakeMismatch, Header, JointCommand, ModelDigests, MsgKind,
-    PlantState, FLAG_ALLOCATION_REPORTED, FLAG_TASK_NOT_HELD, MAX_DOF,
+    controller_tag, is_task_scale, new_token, HandshakeMismatch, Header, JointCommand,
+    ModelDigests, MsgKind, PlantState, FLAG_ALLOCATION_REPORTED, FLAG_TASK_NOT_HELD, MAX_DOF,
 };
 use cosim_common::physics::model::RobotModel;
 use cosim_common::transport::{ControllerLink, TransportError};
@@ -247,8 +247,7 @@ impl ControllerRuntime {
         if o.task_not_held {
             cmd.flags |= FLAG_TASK_NOT_HELD;
         }
-        // NaN fails the comparison too.
-        if !(0.0..=1.0).contains(&o.task_scale) {
+        if !is_task_scale(o.task_scale) {
             return Err(ControllerError::BadOutput {
                 step,
                 reason: format!("task scale {} outside [0, 1]", o.task_scale),

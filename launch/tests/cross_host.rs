@@ -29,6 +29,28 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// The paper configuration holding the tip at (0.5, 0) for `seconds`.
+fn hold_config(dir: &Path, seconds: f64) -> PathBuf {
+    config_with(
+        dir,
+        &[
+            (
+                "duration = 2.0      # s, a",
+                &format!("duration = {seconds:?}      # s, a"),
+            ),
+            (
+                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
+                "type = \"hold\"\npoint = [0.5, 0.0]",
+            ),
+        ],
+    )
+}
+
+/// `--transport zenoh` and one endpoint flag (`--listen` or `--connect`).
+fn zenoh_flags<'a>(flag: &'a str, endpoint: &'a str) -> [&'a str; 4] {
+    ["--transport", "zenoh", flag, endpoint]
+}
+
 fn short_paper(dir: &Path, seconds: f64) -> PathBuf {
     config_with(
         dir,
@@ -234,10 +256,10 @@ fn lockstep_between_two_hosts_gives_the_log_bytes_of_one_process() {
     let endpoint = format!("tcp/{}:7447", h.a_addr);
     let out = dir.join("out");
     let mut p = plant_args(&id, cfgs, out.to_str().unwrap());
-    p.extend(["--transport", "zenoh", "--listen", &endpoint]);
+    p.extend(zenoh_flags("--listen", &endpoint));
     let plant = h.spawn(&h.a, &p);
     let mut c = ctrl_args(&id, cfgs, "reconstruct");
-    c.extend(["--transport", "zenoh", "--connect", &endpoint]);
+    c.extend(zenoh_flags("--connect", &endpoint));
     let ctrl = h.spawn(&h.b, &c);
     let op = finish(plant, Duration::from_secs(60));
     let oc = finish(ctrl, Duration::from_secs(60));
@@ -257,7 +279,7 @@ fn lockstep_between_two_hosts_gives_the_log_bytes_of_one_process() {
     if h.netem(&["delay", "1ms", "loss", "1%"]) {
         let out2 = dir.join("out-netem");
         let mut p = plant_args(&id, cfgs, out2.to_str().unwrap());
-        p.extend(["--transport", "zenoh", "--listen", &endpoint]);
+        p.extend(zenoh_flags("--listen", &endpoint));
         let plant = h.spawn(&h.a, &p);
         let ctrl = h.spawn(&h.b, &c);
         let op = finish(plant, Duration::from_secs(120));
@@ -277,31 +299,16 @@ fn a_killed_remote_controller_is_damped_and_a_restarted_one_taken_back() {
     let Some(h) = TwoHosts::new("r") else { return };
     let _alone = wall_clock_alone();
     let (dir, id) = scratch("zenoh-rt");
-    let cfg = config_with(
-        &dir,
-        &[
-            ("duration = 2.0      # s, a", "duration = 3.0      # s, a"),
-            (
-                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
-                "type = \"hold\"\npoint = [0.5, 0.0]",
-            ),
-        ],
-    );
+    let cfg = hold_config(&dir, 3.0);
     let cfgs = cfg.to_str().unwrap();
     let endpoint = format!("tcp/{}:7447", h.a_addr);
     let out = dir.join("out");
     let mut p = plant_args(&id, cfgs, out.to_str().unwrap());
-    p.extend([
-        "--mode",
-        "realtime",
-        "--transport",
-        "zenoh",
-        "--listen",
-        &endpoint,
-    ]);
+    p.extend(["--mode", "realtime"]);
+    p.extend(zenoh_flags("--listen", &endpoint));
     let plant = h.spawn(&h.a, &p);
     let mut c = ctrl_args(&id, cfgs, "reconstruct");
-    c.extend(["--transport", "zenoh", "--connect", &endpoint]);
+    c.extend(zenoh_flags("--connect", &endpoint));
     let mut ctrl = h.spawn(&h.b, &c);
     std::thread::sleep(Duration::from_millis(1200));
     // `ip netns exec` execs the controller in its own process: this is the controller.
@@ -340,32 +347,17 @@ fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
     let Some(h) = TwoHosts::new("s") else { return };
     let _alone = wall_clock_alone();
     let (dir, id) = scratch("zenoh-silent");
-    let cfg = config_with(
-        &dir,
-        &[
-            ("duration = 2.0      # s, a", "duration = 4.0      # s, a"),
-            (
-                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
-                "type = \"hold\"\npoint = [0.5, 0.0]",
-            ),
-        ],
-    );
+    let cfg = hold_config(&dir, 4.0);
     let cfgs = cfg.to_str().unwrap();
     let endpoint = format!("tcp/{}:7447", h.a_addr);
     let out = dir.join("out");
     let mut p = plant_args(&id, cfgs, out.to_str().unwrap());
-    p.extend([
-        "--mode",
-        "realtime",
-        "--transport",
-        "zenoh",
-        "--listen",
-        &endpoint,
-    ]);
+    p.extend(["--mode", "realtime"]);
+    p.extend(zenoh_flags("--listen", &endpoint));
     let started = Instant::now();
     let plant = h.spawn(&h.a, &p);
     let mut c = ctrl_args(&id, cfgs, "reconstruct");
-    c.extend(["--transport", "zenoh", "--connect", &endpoint]);
+    c.extend(zenoh_flags("--connect", &endpoint));
     let mut ctrl = h.spawn(&h.b, &c);
     std::thread::sleep(Duration::from_millis(1500));
     let down = Command::new("ip")

@@ -8,8 +8,8 @@ use std::collections::VecDeque;
 
 use cosim_common::formats::config::{EffectsConfig, MissPolicy, RunConfig};
 use cosim_common::msg::{
-    controller_tag, new_token, Header, JointCommand, ModelDigests, MsgKind, PlantState,
-    FLAG_ALLOCATION_REPORTED, MAX_DOF, PROTOCOL_VERSION,
+    controller_tag, is_task_scale, new_token, Header, JointCommand, ModelDigests, MsgKind,
+    PlantState, MAX_DOF, PROTOCOL_VERSION,
 };
 use cosim_common::transport::{PlantLink, TransportError};
 use rand::{Rng, SeedableRng};
@@ -190,13 +190,14 @@ pub fn classify(cmd: &JointCommand, k: u64, hello: &Header, controller: u64) -> 
             format!("torque {} on joint {}", cmd.tau[i], i + 1),
         );
     }
-    // NaN fails the comparison too. A command that does not report a scale is not judged by
-    // what its field holds.
-    let reported = cmd.flags & FLAG_ALLOCATION_REPORTED != 0;
-    if reported && !(0.0..=1.0).contains(&cmd.task_scale) {
+    // A command that does not report a scale is not judged by what its field holds.
+    if let Some((s, _)) = cmd
+        .reported_allocation()
+        .filter(|(s, _)| !is_task_scale(*s))
+    {
         return Verdict::Reject(
             Rejection::BadTaskScale,
-            format!("task scale {} (must be within [0, 1])", cmd.task_scale),
+            format!("task scale {s} (must be within [0, 1])"),
         );
     }
     Verdict::Apply
@@ -720,6 +721,7 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cosim_common::msg::FLAG_ALLOCATION_REPORTED;
     use cosim_common::physics::model::RobotModel;
     use proptest::prelude::*;
 
@@ -909,7 +911,7 @@ mod tests {
                 prop_assert_eq!(c.header.dof, 3);
                 prop_assert!(c.tau[..3].iter().all(|x| x.is_finite()));
                 prop_assert!(
-                    c.flags & FLAG_ALLOCATION_REPORTED == 0 || (0.0..=1.0).contains(&c.task_scale)
+                    c.reported_allocation().is_none_or(|(s, _)| is_task_scale(s))
                 );
             }
         }

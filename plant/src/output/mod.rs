@@ -176,9 +176,7 @@ impl StepRecord {
         self.vnull_d = cmd.vnull_d;
         self.task_not_held = cmd.flags & cosim_common::msg::FLAG_TASK_NOT_HELD != 0;
         self.task_residual = cmd.task_residual;
-        let reported = cmd.flags & cosim_common::msg::FLAG_ALLOCATION_REPORTED != 0;
-        self.task_scale = if reported { cmd.task_scale } else { f64::NAN };
-        self.iterations = if reported { cmd.iterations } else { 0 };
+        (self.task_scale, self.iterations) = cmd.reported_allocation().unwrap_or((f64::NAN, 0));
     }
 
     /// Sets what limit handling cost, from [`crate::Plant::allocation_effect`].
