@@ -78,6 +78,11 @@ impl PlantLink for InProcessLink {
             }),
         }
     }
+
+    /// Never: the controller lives in this process, and one that failed is not replaced.
+    fn ready_for_next_controller(&mut self) -> bool {
+        false
+    }
 }
 
 impl InProcessLink {

@@ -338,16 +338,19 @@ fn a_killed_remote_controller_is_damped_and_a_restarted_one_taken_back() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// Real time across the two hosts when the controller's host falls silent (its interface goes
-/// down: no reset, no answer, as a cable pulled): the plant does not stall on its sends, counts
-/// the controller lost within `lost_after` steps, damps the arm, and ends the run on time with
-/// every step logged; it fails, as a run whose controller never came back does.
-#[test]
-fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
-    let Some(h) = TwoHosts::new("s") else { return };
+/// A real-time run of `seconds` across the two hosts whose controller's host falls silent (its
+/// interface goes down: no reset, no answer, as a cable pulled) `down_after` after the plant
+/// started. Checks what holds whenever that happens: the run fails (its controller never came
+/// back), every step is logged, the controller was counted lost as soon as `lost_after` steps
+/// in a row had no command, the arm was damped, and neither the plant's loop nor its exit
+/// waited on the dead link (Zenoh's close did, for up to 15 s: its 5 s wait for room in the
+/// link's queue and its 10 s `SO_LINGER`). Returns the step the controller was lost at, or
+/// `None` where the namespaces cannot be made (the test is then skipped).
+fn silent_host_run(tag: &str, seconds: f64, down_after: Duration) -> Option<u64> {
+    let h = TwoHosts::new(tag)?;
     let _alone = wall_clock_alone();
-    let (dir, id) = scratch("zenoh-silent");
-    let cfg = hold_config(&dir, 4.0);
+    let (dir, id) = scratch(&format!("zenoh-silent-{tag}"));
+    let cfg = hold_config(&dir, seconds);
     let cfgs = cfg.to_str().unwrap();
     let endpoint = format!("tcp/{}:7447", h.a_addr);
     let out = dir.join("out");
@@ -359,7 +362,7 @@ fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
     let mut c = ctrl_args(&id, cfgs, "reconstruct");
     c.extend(zenoh_flags("--connect", &endpoint));
     let mut ctrl = h.spawn(&h.b, &c);
-    std::thread::sleep(Duration::from_millis(1500));
+    std::thread::sleep(down_after);
     let down = Command::new("ip")
         .args(["-n", &h.b, "link", "set", &h.b_dev, "down"])
         .output()
@@ -374,22 +377,71 @@ fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
     let _ = ctrl.kill();
     let _ = ctrl.wait();
     assert!(!op.status.success(), "a run that lost its controller fails");
-    assert!(
-        took < Duration::from_secs(12),
-        "the plant took {took:?} for a 4 s run: it stalled"
-    );
     let rows = std::fs::read_to_string(out.join("log.csv"))
         .unwrap()
         .lines()
         .count()
         - 1;
-    assert_eq!(rows, 4000, "every step logged");
+    let steps = (seconds * 1000.0).round() as usize;
+    assert_eq!(rows, steps, "every step logged");
     let s = summary(&out);
+    // `wall_time_s` runs from the plant's start to its link's close, after its last step.
+    let run_s = s["wall_time_s"].as_f64().expect("wall_time_s");
+    assert!(
+        run_s < seconds + 4.0,
+        "the {seconds} s run took {run_s} s: it waited on the dead link"
+    );
+    assert!(
+        took.as_secs_f64() - run_s < 5.0,
+        "the plant took {took:?} for a run of {run_s} s: its start or its exit stalled"
+    );
     let lost = s["realtime"]["controller_lost_at"][0]
         .as_u64()
         .expect("a loss");
-    assert!((1400..2500).contains(&lost), "lost at step {lost}");
     let events = std::fs::read_to_string(out.join("events.log")).unwrap();
+    let lost_after: u64 = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("lost_after = "))
+        .and_then(|v| v.split('#').next()?.trim().parse().ok())
+        .expect("the configuration's lost_after");
+    for k in lost + 1 - lost_after..=lost {
+        assert!(
+            events.contains(&format!("step {k}: no command within the budget\n")),
+            "step {k}, before the loss at {lost}, had a command: {events}"
+        );
+    }
+    assert!(
+        events.contains(&format!(
+            "step {lost}: controller lost ({lost_after} consecutive steps"
+        )),
+        "{events}"
+    );
     assert!(events.contains("fallback torque \"damp\""), "{events}");
     std::fs::remove_dir_all(&dir).ok();
+    Some(lost)
+}
+
+/// The host falls silent early in the run: the lease runs out while the plant goes on, the
+/// plant stops waiting for the lost controller's token and invites the next controller on the
+/// same session (closing it there stalled the loop for 10 s), and ends on time.
+#[test]
+fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
+    let Some(lost) = silent_host_run("s", 4.0, Duration::from_millis(1500)) else {
+        return;
+    };
+    // Silent 1.5 s after the plant started: after its first few hundred steps (how many
+    // depends on how long the start took) and well before the end.
+    assert!((500..2500).contains(&lost), "lost at step {lost}");
+}
+
+/// The host falls silent shortly before the end, so the plant closes its session while the
+/// link still looks alive to Zenoh and its queue is full: the close gives up within a bound
+/// instead of Zenoh's 15 s.
+#[test]
+fn a_remote_host_silent_at_the_end_does_not_hold_the_plant_s_exit() {
+    let Some(lost) = silent_host_run("e", 4.0, Duration::from_millis(3700)) else {
+        return;
+    };
+    assert!(lost >= 2500, "lost at step {lost}");
 }

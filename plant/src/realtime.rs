@@ -55,6 +55,9 @@ impl PlantLink for Closed {
     ) -> Result<cosim_common::msg::JointCommand, TransportError> {
         Err(Closed::gone())
     }
+    fn ready_for_next_controller(&mut self) -> bool {
+        false
+    }
 }
 
 impl Closed {
@@ -248,10 +251,13 @@ pub fn run_realtime(
                             return Err(PlantError::Interrupted { step: k });
                         }
                         Err(TransportError::PeerGone { .. }) => {
-                            // The lost controller is now known dead: a fresh link cleans it up
-                            // and can see the next one (closed first: no spare slot needed).
-                            drop(std::mem::replace(&mut link, Box::new(Closed)));
-                            link = open().map_err(|e| PlantError::from_link(k, e))?;
+                            // The lost controller is now known dead: the link forgets it, or a
+                            // fresh one cleans it up and can see the next one (the old one
+                            // closed first: no spare slot needed).
+                            if !link.ready_for_next_controller() {
+                                drop(std::mem::replace(&mut link, Box::new(Closed)));
+                                link = open().map_err(|e| PlantError::from_link(k, e))?;
+                            }
                             break;
                         }
                         Err(_) => break,
@@ -312,7 +318,7 @@ pub fn run_realtime(
                     if rt.on_lost == MissPolicy::Stop {
                         return Err(PlantError::ControllerLost { step: k, detail });
                     }
-                    if peer_gone {
+                    if peer_gone && !link.ready_for_next_controller() {
                         // The old link's peer is dead; a fresh one cleans it up and waits for a
                         // new one. The old link is closed first, so that the new one needs no
                         // spare publisher or subscriber slot.

@@ -167,6 +167,10 @@ impl cosim_common::transport::PlantLink for VanishesAt {
         }
         self.inner.recv_command(deadline)
     }
+
+    fn ready_for_next_controller(&mut self) -> bool {
+        false
+    }
 }
 
 #[test]

@@ -79,6 +79,9 @@ impl PlantLink for Attributed {
     fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError> {
         self.call(|l| l.recv_command(deadline))
     }
+    fn ready_for_next_controller(&mut self) -> bool {
+        self.call(|l| l.ready_for_next_controller())
+    }
 }
 
 struct Counting;

@@ -209,6 +209,13 @@ pub trait PlantLink {
     /// Returns the next command that arrives, waiting until `deadline`. Does not filter by
     /// kind or step: the caller validates.
     fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError>;
+    /// After [`PlantLink::recv_command`] reported the bound controller gone
+    /// ([`TransportError::PeerGone`]), makes this link ready to bind the next controller that
+    /// answers and returns `true`; returns `false` where only a fresh link can be, and the
+    /// caller then closes this one and opens another. iceoryx2 answers `false`: opening anew
+    /// cleans up the dead node's ports. Zenoh answers `true`: its session outlives any one
+    /// peer, and closing it would wait on a socket to the host that fell silent.
+    fn ready_for_next_controller(&mut self) -> bool;
 }
 
 /// The controller's end of a link.
@@ -369,6 +376,9 @@ impl<L: PlantLink + ?Sized> PlantLink for Box<L> {
     }
     fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError> {
         (**self).recv_command(deadline)
+    }
+    fn ready_for_next_controller(&mut self) -> bool {
+        (**self).ready_for_next_controller()
     }
 }
 

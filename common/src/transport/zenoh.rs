@@ -57,8 +57,17 @@ pub const LEASE: Duration = Duration::from_secs(2);
 /// How long `open` looks for another live token of its own role.
 pub const DUPLICATE_QUERY: Duration = Duration::from_millis(300);
 
+/// How long a message Zenoh must not drop (a declaration, an undeclaration at close) may wait
+/// for room in a link's transmit queue before Zenoh gives the link up. Zenoh's default, 5 s,
+/// made closing a session whose link led to a silent host (cable pulled, lease not yet run
+/// out) wait 5 s for each undeclaration, and the plant's exit with it. Samples are never
+/// blocked (they are sent with `CongestionControl::Drop`), so this bounds only the start and
+/// the end of a run; a link that cannot take one message in this time is as good as dead.
+pub const WAIT_BEFORE_CLOSE: Duration = Duration::from_millis(500);
+
 /// The Zenoh configuration `opts` describe (see [`ZenohOptions`]): a peer with a lease of
-/// [`LEASE`] and quick connection retries, unless a configuration file says otherwise.
+/// [`LEASE`], quick connection retries and [`WAIT_BEFORE_CLOSE`], unless a configuration file says
+/// otherwise.
 pub fn zenoh_config(opts: &ZenohOptions, run: &str) -> Result<Config, TransportError> {
     let setup = |what: &str, reason: String| TransportError::Setup {
         run: run.to_owned(),
@@ -75,9 +84,14 @@ pub fn zenoh_config(opts: &ZenohOptions, run: &str) -> Result<Config, TransportE
         None => {
             let mut c = Config::default();
             let lease = LEASE.as_millis().to_string();
+            let wait_before_close = WAIT_BEFORE_CLOSE.as_micros().to_string();
             for (key, value) in [
                 ("mode", "\"peer\""),
                 ("transport/link/tx/lease", lease.as_str()),
+                (
+                    "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                    wait_before_close.as_str(),
+                ),
                 (
                     "connect/retry",
                     "{period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2}",
@@ -340,7 +354,8 @@ impl<Tx: Pod, Rx: Pod> Endpoint<Tx, Rx> {
 impl<Tx, Rx> Drop for Endpoint<Tx, Rx> {
     fn drop(&mut self) {
         // Closing tells the peer at once (its tokens of this session disappear) and frees the
-        // listening endpoint for a link opened next.
+        // listening endpoint for a link opened next. Bounded by [`WAIT_BEFORE_CLOSE`] when a
+        // link's peer no longer reads.
         let _ = self.session.close().wait();
     }
 }
@@ -482,6 +497,13 @@ impl PlantLink for ZenohPlantLink {
 
     fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError> {
         port::recv(&mut self.ep, deadline, None)
+    }
+
+    /// The gone controller's token stays gone ([`PeerTokens`]); the next controller's token
+    /// binds as at the start.
+    fn ready_for_next_controller(&mut self) -> bool {
+        self.ep.forget_peer();
+        true
     }
 }
 

@@ -319,6 +319,9 @@ impl PlantLink for EchoLink {
             .take()
             .unwrap_or_else(|| JointCommand::zeroed(Header::default())))
     }
+    fn ready_for_next_controller(&mut self) -> bool {
+        false
+    }
 }
 
 /// A [`PlantLink`] that times how long the plant is busy between a command and the next
@@ -357,6 +360,9 @@ impl PlantLink for TimedPlantLink<'_> {
         let c = self.inner.recv_command(deadline);
         self.received = Some(Instant::now());
         c
+    }
+    fn ready_for_next_controller(&mut self) -> bool {
+        self.inner.ready_for_next_controller()
     }
 }
 

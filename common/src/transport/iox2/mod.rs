@@ -211,6 +211,11 @@ impl<S: Service> PlantLink for Iox2PlantLink<S> {
     fn recv_command(&mut self, deadline: Instant) -> Result<JointCommand, TransportError> {
         port::recv(&mut self.ep, deadline, None)
     }
+
+    /// Never: the dead controller's node and ports are cleaned up by opening the link anew.
+    fn ready_for_next_controller(&mut self) -> bool {
+        false
+    }
 }
 
 /// The controller's end of an iceoryx2 link: receives [`PlantState`], publishes
