@@ -477,7 +477,9 @@ fn concurrent_runs_are_isolated() {
 }
 
 /// A run id reused right after a run whose processes were SIGKILLed works without manual
-/// cleanup of shared memory.
+/// cleanup of shared memory, every time: the new plant and controller open at once, and one of
+/// them may still be removing the killed controller's node (and its one publisher slot) when
+/// the other opens its publisher.
 #[test]
 fn run_id_reused_after_a_crash_works() {
     let (dir, id) = scratch("reuse");
@@ -485,17 +487,6 @@ fn run_id_reused_after_a_crash_works() {
         &dir,
         &[("duration = 2.0      # s, a", "duration = 600.0      # s, a")],
     );
-    let out = dir.join("crashed");
-    let mut p = spawn(&plant_args(
-        &id,
-        long.to_str().unwrap(),
-        out.to_str().unwrap(),
-    ));
-    let mut c = spawn(&ctrl_args(&id, long.to_str().unwrap(), "clip"));
-    std::thread::sleep(Duration::from_millis(600));
-    p.kill().unwrap();
-    c.kill().unwrap();
-    let _ = (p.wait(), c.wait());
     let short = dir.join("short.toml");
     std::fs::write(
         &short,
@@ -506,8 +497,27 @@ fn run_id_reused_after_a_crash_works() {
         ),
     )
     .unwrap();
-    let o = run_cmd(&short, "clip", &dir.join("again"), "ipc", &id);
-    assert!(o.status.success(), "{}", stderr(&o));
+    for round in 0..3 {
+        let out = dir.join(format!("crashed-{round}"));
+        let mut p = spawn(&plant_args(
+            &id,
+            long.to_str().unwrap(),
+            out.to_str().unwrap(),
+        ));
+        let mut c = spawn(&ctrl_args(&id, long.to_str().unwrap(), "clip"));
+        std::thread::sleep(Duration::from_millis(600));
+        p.kill().unwrap();
+        c.kill().unwrap();
+        let _ = (p.wait(), c.wait());
+        let o = run_cmd(
+            &short,
+            "clip",
+            &dir.join(format!("again-{round}")),
+            "ipc",
+            &id,
+        );
+        assert!(o.status.success(), "round {round}: {}", stderr(&o));
+    }
 }
 
 #[test]

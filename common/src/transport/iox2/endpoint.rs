@@ -131,18 +131,34 @@ impl<S: Service, Tx: Wire, Rx: Wire> Endpoint<S, Tx, Rx> {
         let tx_ev = open_event(&node, run, tx_event)?;
         let rx_ev = open_event(&node, run, rx_event)?;
 
-        let publisher = tx_pubsub.publisher_builder().create().map_err(|e| {
+        // The one publisher slot may still be held by a killed process of this role whose
+        // resources are being removed: by another process of the run opening at the same
+        // time, or by a clean-up slower than `CLEANUP_WAIT`. Retry while such a dead node is
+        // listed; a live holder is refused at once.
+        let slot_deadline = Instant::now() + DEAD_SLOT_WAIT;
+        let publisher = loop {
             use iceoryx2::port::publisher::PublisherCreateError;
-            let reason = match e {
-                PublisherCreateError::ExceedsMaxSupportedPublishers => format!(
-                    "run {run} already has a {role} (another process publishes on \
-                     {tx_service}); this one is refused and the run in progress goes on. \
-                     Stop the other {role}, or give this one another run id"
-                ),
-                e => e.to_string(),
-            };
-            setup(format!("publisher on {tx_service}"), reason)
-        })?;
+            match tx_pubsub.publisher_builder().create() {
+                Ok(p) => break p,
+                Err(PublisherCreateError::ExceedsMaxSupportedPublishers)
+                    if Instant::now() < slot_deadline && dead_node_may_hold::<S>(node_name_str) =>
+                {
+                    cleanup_dead_nodes_bounded::<S>(CLEANUP_WAIT);
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                Err(e) => {
+                    let reason = match e {
+                        PublisherCreateError::ExceedsMaxSupportedPublishers => format!(
+                            "run {run} already has a {role} (another process publishes on \
+                             {tx_service}); this one is refused and the run in progress goes \
+                             on. Stop the other {role}, or give this one another run id"
+                        ),
+                        e => e.to_string(),
+                    };
+                    return Err(setup(format!("publisher on {tx_service}"), reason));
+                }
+            }
+        };
         let subscriber = rx_pubsub
             .subscriber_builder()
             .create()

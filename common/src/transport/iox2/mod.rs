@@ -157,7 +157,9 @@ mod setup;
 mod tests;
 
 use endpoint::Endpoint;
-pub use setup::{cleanup_dead_nodes, cleanup_dead_nodes_bounded, iox2_config, CLEANUP_WAIT};
+pub use setup::{
+    cleanup_dead_nodes, cleanup_dead_nodes_bounded, iox2_config, CLEANUP_WAIT, DEAD_SLOT_WAIT,
+};
 
 /// The plant's end of an iceoryx2 link: publishes [`PlantState`], receives [`JointCommand`].
 pub struct Iox2PlantLink<S: Service> {
@@ -215,6 +217,10 @@ impl<S: Service> PlantLink for Iox2PlantLink<S> {
     /// Never: the dead controller's node and ports are cleaned up by opening the link anew.
     fn ready_for_next_controller(&mut self) -> bool {
         false
+    }
+
+    fn controller_taken_back(&mut self) {
+        port::rebind(&mut self.ep);
     }
 }
 

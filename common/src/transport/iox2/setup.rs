@@ -100,6 +100,31 @@ pub fn cleanup_dead_nodes_bounded<S: Service>(limit: Duration) {
     }
 }
 
+/// Longest an open retries its publisher while a dead node of its own name (or one whose state
+/// cannot be read) is listed and may still hold the slot: another process of the run may be
+/// removing that node's resources at the same time, and iceoryx2 lets only one do it.
+pub const DEAD_SLOT_WAIT: Duration = Duration::from_secs(2);
+
+/// Whether a node that may hold a port of a node named `name` is not alive: listed dead under
+/// that name, or in a state that does not say (being removed by another process, or not
+/// readable). A listing that fails says nothing either, so it counts too.
+pub(super) fn dead_node_may_hold<S: Service>(name: &str) -> bool {
+    let mut found = false;
+    let listed = Node::<S>::list(iox2_config(), |state| {
+        found = match &state {
+            NodeState::Dead(view) => node_is_named(view, name),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => true,
+            NodeState::Alive(_) => false,
+        };
+        if found {
+            CallbackProgression::Stop
+        } else {
+            CallbackProgression::Continue
+        }
+    });
+    found || listed.is_err()
+}
+
 pub(super) fn node_is_named<V: NodeView>(view: &V, name: &str) -> bool {
     view.details()
         .as_ref()
