@@ -83,6 +83,8 @@ impl PlantLink for InProcessLink {
     fn ready_for_next_controller(&mut self) -> bool {
         false
     }
+
+    fn controller_taken_back(&mut self) {}
 }
 
 impl InProcessLink {

@@ -63,6 +63,8 @@ fn short_paper(dir: &Path, seconds: f64) -> PathBuf {
 
 #[test]
 fn lockstep_over_zenoh_gives_the_log_bytes_of_iceoryx2_and_of_one_process() {
+    // Not timed itself, but its processes would load the CPUs of this file's real-time runs.
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("zenoh-bytes");
     let cfg = paper_toml();
     let mut outs = Vec::new();
@@ -85,6 +87,7 @@ fn lockstep_over_zenoh_gives_the_log_bytes_of_iceoryx2_and_of_one_process() {
 /// other, and the run in progress is not disturbed.
 #[test]
 fn a_second_zenoh_plant_of_a_run_is_refused_and_the_first_goes_on() {
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("zenoh-dup");
     let cfg = short_paper(&dir, 1.0);
     let cfgs = cfg.to_str().unwrap();
@@ -250,6 +253,7 @@ fn finish(c: Child, limit: Duration) -> Output {
 #[test]
 fn lockstep_between_two_hosts_gives_the_log_bytes_of_one_process() {
     let Some(h) = TwoHosts::new("l") else { return };
+    let _alone = wall_clock_alone();
     let (dir, id) = scratch("zenoh-2h");
     let cfg = paper_toml();
     let cfgs = cfg.to_str().unwrap();
@@ -339,8 +343,8 @@ fn a_killed_remote_controller_is_damped_and_a_restarted_one_taken_back() {
 }
 
 /// A real-time run of `seconds` across the two hosts whose controller's host falls silent (its
-/// interface goes down: no reset, no answer, as a cable pulled) `down_after` after the plant
-/// started. Checks what holds whenever that happens: the run fails (its controller never came
+/// interface goes down: no reset, no answer, as a cable pulled) `down_after` after the plant's
+/// first steps reached its log. Checks what holds whenever that happens: the run fails (its controller never came
 /// back), every step is logged, the controller was counted lost as soon as `lost_after` steps
 /// in a row had no command, the arm was damped, and neither the plant's loop nor its exit
 /// waited on the dead link (Zenoh's close did, for up to 15 s: its 5 s wait for room in the
@@ -362,6 +366,16 @@ fn silent_host_run(tag: &str, seconds: f64, down_after: Duration) -> Option<u64>
     let mut c = ctrl_args(&id, cfgs, "reconstruct");
     c.extend(zenoh_flags("--connect", &endpoint));
     let mut ctrl = h.spawn(&h.b, &c);
+    // The run's start, within the log's write buffer (a few steps): the first data row.
+    let log = out.join("log.csv");
+    let begun = Instant::now();
+    while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 2 {
+        assert!(
+            begun.elapsed() < Duration::from_secs(30),
+            "the run did not start"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
     std::thread::sleep(down_after);
     let down = Command::new("ip")
         .args(["-n", &h.b, "link", "set", &h.b_dev, "down"])
@@ -385,18 +399,27 @@ fn silent_host_run(tag: &str, seconds: f64, down_after: Duration) -> Option<u64>
     let steps = (seconds * 1000.0).round() as usize;
     assert_eq!(rows, steps, "every step logged");
     let s = summary(&out);
-    // `wall_time_s` runs from the plant's start to its link's close, after its last step.
+    // `wall_time_s` runs from the plant's start (its link's open and the handshake) to its
+    // link's close, after its last step.
     let run_s = s["wall_time_s"].as_f64().expect("wall_time_s");
     assert!(
-        run_s < seconds + 4.0,
+        run_s < seconds + 6.0,
         "the {seconds} s run took {run_s} s: it waited on the dead link"
     );
+    // No step started much late: nothing on the loop waited on the link either (a session
+    // closed and opened anew there waited 1-10 s).
+    let late = s["realtime"]["lateness"]["max"].as_f64().expect("lateness");
+    assert!(late < 0.5, "a step started {late} s late");
     assert!(
         took.as_secs_f64() - run_s < 5.0,
         "the plant took {took:?} for a run of {run_s} s: its start or its exit stalled"
     );
-    let lost = s["realtime"]["controller_lost_at"][0]
-        .as_u64()
+    // The last loss is the silence's (the run ended with it); a stall of this shared machine
+    // may have cost an earlier one.
+    let lost = s["realtime"]["controller_lost_at"]
+        .as_array()
+        .and_then(|a| a.last())
+        .and_then(|v| v.as_u64())
         .expect("a loss");
     let events = std::fs::read_to_string(out.join("events.log")).unwrap();
     let lost_after: u64 = std::fs::read_to_string(&cfg)
@@ -427,12 +450,11 @@ fn silent_host_run(tag: &str, seconds: f64, down_after: Duration) -> Option<u64>
 /// same session (closing it there stalled the loop for 10 s), and ends on time.
 #[test]
 fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
-    let Some(lost) = silent_host_run("s", 4.0, Duration::from_millis(1500)) else {
+    let Some(lost) = silent_host_run("s", 4.0, Duration::from_millis(1200)) else {
         return;
     };
-    // Silent 1.5 s after the plant started: after its first few hundred steps (how many
-    // depends on how long the start took) and well before the end.
-    assert!((500..2500).contains(&lost), "lost at step {lost}");
+    // Silent about 1.2 s into the run, so that the lease runs out well before the end.
+    assert!((1000..2000).contains(&lost), "lost at step {lost}");
 }
 
 /// The host falls silent shortly before the end, so the plant closes its session while the
@@ -440,8 +462,9 @@ fn a_silent_remote_host_does_not_stall_a_realtime_plant() {
 /// instead of Zenoh's 15 s.
 #[test]
 fn a_remote_host_silent_at_the_end_does_not_hold_the_plant_s_exit() {
-    let Some(lost) = silent_host_run("e", 4.0, Duration::from_millis(3700)) else {
+    let Some(lost) = silent_host_run("e", 4.0, Duration::from_millis(3400)) else {
         return;
     };
-    assert!(lost >= 2500, "lost at step {lost}");
+    // Silent about 0.6 s before the end: the lease of 2 s runs out after it.
+    assert!((3000..4000).contains(&lost), "lost at step {lost}");
 }

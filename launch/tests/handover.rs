@@ -58,8 +58,19 @@ fn a_handover_from_one_builtin_law_to_another_switches_at_the_step() {
 /// with plant.on_miss until the next one answers its Hello, and records both.
 #[test]
 fn a_handover_works_in_real_time() {
+    handover_in_real_time("iceoryx2");
+}
+
+/// The same over Zenoh, where the first controller's liveliness token may still be alive when
+/// the next one's Hello is taken: its disappearance afterwards is not the new one's loss.
+#[test]
+fn a_handover_works_in_real_time_over_zenoh() {
+    handover_in_real_time("zenoh");
+}
+
+fn handover_in_real_time(transport: &str) {
     let _alone = wall_clock_alone();
-    let (dir, id) = scratch("ho-rt");
+    let (dir, id) = scratch(&format!("ho-rt-{transport}"));
     // A controller counts as lost only after half a second without commands: the test is
     // about the hand-over, and a stall of this shared machine (several ms, seen in CI) must
     // not turn into a loss and a third controller span.
@@ -84,6 +95,8 @@ fn a_handover_works_in_real_time() {
         "clip",
         "--mode",
         "realtime",
+        "--transport",
+        transport,
         "--out",
         out.to_str().unwrap(),
         "--run-id",
@@ -93,6 +106,11 @@ fn a_handover_works_in_real_time() {
     let s = summary(&out);
     assert_eq!(s["status"], "ok", "{s}");
     assert_eq!(s["steps"], 2000);
+    assert_eq!(
+        s["realtime"]["controller_lost_at"],
+        serde_json::json!([]),
+        "{s}"
+    );
     let c = s["controllers"].as_array().unwrap();
     assert_eq!(c.len(), 2, "{s}");
     assert_eq!(c[0], serde_json::json!({"name": "clip", "from_step": 0}));

@@ -28,7 +28,9 @@ use crate::output::{Event, Recorder, Timing};
 use crate::session::{PlantSpec, Received, RunStats, Session};
 use crate::PlantError;
 
-/// Opens a (new) link to the controller; called at start and after a dead peer.
+/// Opens a (new) link to the controller; called at start, and after a dead peer or a failed
+/// link where the link cannot take the next controller itself
+/// ([`PlantLink::ready_for_next_controller`]).
 pub type LinkOpener<'a> = dyn FnMut() -> Result<Box<dyn PlantLink>, TransportError> + 'a;
 
 /// Lateness of a step's start from which the plant counts as stalled (or 10 periods, if
@@ -58,6 +60,7 @@ impl PlantLink for Closed {
     fn ready_for_next_controller(&mut self) -> bool {
         false
     }
+    fn controller_taken_back(&mut self) {}
 }
 
 impl Closed {
@@ -205,11 +208,15 @@ pub fn run_realtime(
             // so a step that gets its command allocates nothing.
             let mut reason: Cow<'static, str> = Cow::Borrowed("no command in time");
             let mut peer_gone = false;
+            // Whether that failure was the peer's own end (its node or token gone), which a
+            // link may get over without being opened anew; any other link error reopens it.
+            let mut peer_ended = false;
             let mut applied = false;
             let mut restart_basis = false;
             if lost_at.is_none() {
                 let sent = Instant::now();
                 if let Err(e) = link.send_state(&state) {
+                    peer_ended = matches!(e, TransportError::PeerGone { .. });
                     reason = e.to_string().into();
                     peer_gone = true;
                 }
@@ -236,6 +243,7 @@ pub fn run_realtime(
                             return Err(PlantError::Interrupted { step: k });
                         }
                         Received::Link(e) => {
+                            peer_ended = matches!(e, TransportError::PeerGone { .. });
                             reason = e.to_string().into();
                             peer_gone = true;
                         }
@@ -272,6 +280,7 @@ pub fn run_realtime(
                         match s.check_hello(&cmd) {
                             Ok(()) => {
                                 s.bind(h.controller_token);
+                                link.controller_taken_back();
                                 lost_at = None;
                                 handing_over = false;
                                 misses = 0;
@@ -318,7 +327,7 @@ pub fn run_realtime(
                     if rt.on_lost == MissPolicy::Stop {
                         return Err(PlantError::ControllerLost { step: k, detail });
                     }
-                    if peer_gone && !link.ready_for_next_controller() {
+                    if peer_gone && !(peer_ended && link.ready_for_next_controller()) {
                         // The old link's peer is dead; a fresh one cleans it up and waits for a
                         // new one. The old link is closed first, so that the new one needs no
                         // spare publisher or subscriber slot.

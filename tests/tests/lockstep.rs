@@ -169,7 +169,11 @@ impl cosim_common::transport::PlantLink for VanishesAt {
     }
 
     fn ready_for_next_controller(&mut self) -> bool {
-        false
+        self.inner.ready_for_next_controller()
+    }
+
+    fn controller_taken_back(&mut self) {
+        self.inner.controller_taken_back()
     }
 }
 

@@ -82,6 +82,9 @@ impl PlantLink for Attributed {
     fn ready_for_next_controller(&mut self) -> bool {
         self.call(|l| l.ready_for_next_controller())
     }
+    fn controller_taken_back(&mut self) {
+        self.call(|l| l.controller_taken_back())
+    }
 }
 
 struct Counting;

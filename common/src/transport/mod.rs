@@ -216,6 +216,11 @@ pub trait PlantLink {
     /// cleans up the dead node's ports. Zenoh answers `true`: its session outlives any one
     /// peer, and closing it would wait on a socket to the host that fell silent.
     fn ready_for_next_controller(&mut self) -> bool;
+    /// The plant took a controller's `Hello` outside [`PlantLink::connect`] (after a loss or
+    /// at a hand-over): the link stops watching the controller it watched before, and watches
+    /// the one now there (bound once it is the only one). Without this, the earlier
+    /// controller's end, seen later, would be reported as the new one's.
+    fn controller_taken_back(&mut self);
 }
 
 /// The controller's end of a link.
@@ -379,6 +384,9 @@ impl<L: PlantLink + ?Sized> PlantLink for Box<L> {
     }
     fn ready_for_next_controller(&mut self) -> bool {
         (**self).ready_for_next_controller()
+    }
+    fn controller_taken_back(&mut self) {
+        (**self).controller_taken_back()
     }
 }
 

@@ -301,6 +301,14 @@ fn is_kind(header: &Header, kind: MsgKind) -> bool {
 /// processes, copies of the Hello) are skipped. A controller seen before is forgotten, and one
 /// that leaves while this waits is not an error: connect waits for a controller, whichever
 /// comes (the hand-over from one controller to the next reconnects this way).
+/// What [`crate::transport::PlantLink::controller_taken_back`] does on any port: forget the
+/// peer watched so far (and a loss of it already noticed), and bind the one now there if it
+/// is the only one.
+pub(crate) fn rebind<P: Port>(p: &mut P) {
+    p.forget_peer();
+    p.check_peer();
+}
+
 pub(crate) fn plant_connect<P: Port<Tx = PlantState, Rx = JointCommand>>(
     p: &mut P,
     hello: &PlantState,

@@ -58,11 +58,13 @@ pub const LEASE: Duration = Duration::from_secs(2);
 pub const DUPLICATE_QUERY: Duration = Duration::from_millis(300);
 
 /// How long a message Zenoh must not drop (a declaration, an undeclaration at close) may wait
-/// for room in a link's transmit queue before Zenoh gives the link up. Zenoh's default, 5 s,
-/// made closing a session whose link led to a silent host (cable pulled, lease not yet run
-/// out) wait 5 s for each undeclaration, and the plant's exit with it. Samples are never
-/// blocked (they are sent with `CongestionControl::Drop`), so this bounds only the start and
-/// the end of a run; a link that cannot take one message in this time is as good as dead.
+/// for room in a link's transmit queue before Zenoh gives the link up (after which further
+/// messages on it fail at once). Zenoh's default, 5 s, made closing a session whose link led to
+/// a silent host (cable pulled, lease not yet run out) wait 5 s, and the plant's end with it.
+/// Samples are sent with `CongestionControl::Drop` and wait at most Zenoh's `wait_before_drop`
+/// (1 ms), so this bounds only the start and the end of a run; a link that cannot take one
+/// message in this time is as good as dead. Set only when no Zenoh configuration file is
+/// given, like [`LEASE`].
 pub const WAIT_BEFORE_CLOSE: Duration = Duration::from_millis(500);
 
 /// The Zenoh configuration `opts` describe (see [`ZenohOptions`]): a peer with a lease of
@@ -354,8 +356,9 @@ impl<Tx: Pod, Rx: Pod> Endpoint<Tx, Rx> {
 impl<Tx, Rx> Drop for Endpoint<Tx, Rx> {
     fn drop(&mut self) {
         // Closing tells the peer at once (its tokens of this session disappear) and frees the
-        // listening endpoint for a link opened next. Bounded by [`WAIT_BEFORE_CLOSE`] when a
-        // link's peer no longer reads.
+        // listening endpoint for a link opened next. When a link's peer no longer reads, this
+        // waits up to [`WAIT_BEFORE_CLOSE`], the flush of Zenoh's queue (its keep-alive period)
+        // and the socket's linger (1 s, `.cargo/config.toml`).
         let _ = self.session.close().wait();
     }
 }
@@ -499,11 +502,17 @@ impl PlantLink for ZenohPlantLink {
         port::recv(&mut self.ep, deadline, None)
     }
 
-    /// The gone controller's token stays gone ([`PeerTokens`]); the next controller's token
-    /// binds as at the start.
+    /// The gone controller's token stays gone (a deleted token is never taken for alive
+    /// again); the next controller's token binds as at the start.
     fn ready_for_next_controller(&mut self) -> bool {
         self.ep.forget_peer();
         true
+    }
+
+    /// An earlier controller whose token is still alive (its host silent within the lease, or
+    /// one handing over) is no longer watched: the new one binds once it is the only one.
+    fn controller_taken_back(&mut self) {
+        port::rebind(&mut self.ep);
     }
 }
 
@@ -575,6 +584,14 @@ mod tests {
 
     /// A sample of another size on the command key is not a command: the plant skips and
     /// counts it, and still receives the well-formed command that follows.
+    /// `.cargo/config.toml` builds the workspace with Zenoh's TCP linger at 1 s
+    /// (docs/cross-host.md); a build without it would hold a plant's end for 10 s when its
+    /// controller's host fell silent.
+    #[test]
+    fn the_build_sets_zenoh_s_tcp_linger_to_one_second() {
+        assert_eq!(option_env!("TCP_LINGER_TIMEOUT"), Some("1"));
+    }
+
     #[test]
     fn a_sample_of_the_wrong_size_is_skipped_and_counted() {
         let endpoint = free_endpoint();

@@ -322,6 +322,7 @@ impl PlantLink for EchoLink {
     fn ready_for_next_controller(&mut self) -> bool {
         false
     }
+    fn controller_taken_back(&mut self) {}
 }
 
 /// A [`PlantLink`] that times how long the plant is busy between a command and the next
@@ -363,6 +364,9 @@ impl PlantLink for TimedPlantLink<'_> {
     }
     fn ready_for_next_controller(&mut self) -> bool {
         self.inner.ready_for_next_controller()
+    }
+    fn controller_taken_back(&mut self) {
+        self.inner.controller_taken_back()
     }
 }
 
