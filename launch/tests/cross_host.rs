@@ -344,8 +344,8 @@ fn a_killed_remote_controller_is_damped_and_a_restarted_one_taken_back() {
 
 /// A real-time run of `seconds` across the two hosts whose controller's host falls silent (its
 /// interface goes down: no reset, no answer, as a cable pulled) `down_after` after the plant's
-/// first steps reached its log. Checks what holds whenever that happens: the run fails (its controller never came
-/// back), every step is logged, the controller was counted lost as soon as `lost_after` steps
+/// first steps reached its log. Checks what holds whenever that happens: the run fails (its
+/// controller never came back), every step is logged, the controller was counted lost as soon as `lost_after` steps
 /// in a row had no command, the arm was damped, and neither the plant's loop nor its exit
 /// waited on the dead link (Zenoh's close did, for up to 15 s: its 5 s wait for room in the
 /// link's queue and its 10 s `SO_LINGER`). Returns the step the controller was lost at, or

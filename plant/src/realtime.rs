@@ -73,6 +73,18 @@ impl Closed {
     }
 }
 
+/// Closes `link` and opens a fresh one in its place, at step `k`. The old link is closed first,
+/// so that the new one needs no spare publisher or subscriber slot.
+fn reopen(
+    link: &mut Box<dyn PlantLink>,
+    open: &mut LinkOpener<'_>,
+    k: u64,
+) -> Result<(), PlantError> {
+    drop(std::mem::replace(link, Box::new(Closed)));
+    *link = open().map_err(|e| PlantError::from_link(k, e))?;
+    Ok(())
+}
+
 /// Waits until `deadline` with the configured strategy.
 pub fn wait_until(deadline: Instant, wait: WaitStrategy, spin_margin: Duration) {
     let sleep_until = |t: Instant| {
@@ -260,11 +272,9 @@ pub fn run_realtime(
                         }
                         Err(TransportError::PeerGone { .. }) => {
                             // The lost controller is now known dead: the link forgets it, or a
-                            // fresh one cleans it up and can see the next one (the old one
-                            // closed first: no spare slot needed).
+                            // fresh one cleans it up and can see the next one.
                             if !link.ready_for_next_controller() {
-                                drop(std::mem::replace(&mut link, Box::new(Closed)));
-                                link = open().map_err(|e| PlantError::from_link(k, e))?;
+                                reopen(&mut link, open, k)?;
                             }
                             break;
                         }
@@ -328,11 +338,9 @@ pub fn run_realtime(
                         return Err(PlantError::ControllerLost { step: k, detail });
                     }
                     if peer_gone && !(peer_ended && link.ready_for_next_controller()) {
-                        // The old link's peer is dead; a fresh one cleans it up and waits for a
-                        // new one. The old link is closed first, so that the new one needs no
-                        // spare publisher or subscriber slot.
-                        drop(std::mem::replace(&mut link, Box::new(Closed)));
-                        link = open().map_err(|e| PlantError::from_link(k, e))?;
+                        // The old link's peer is dead or the link failed; a fresh one cleans
+                        // it up and waits for a new controller.
+                        reopen(&mut link, open, k)?;
                     }
                 }
                 let policy = if lost_at.is_some() && !handing_over {

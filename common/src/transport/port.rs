@@ -295,12 +295,6 @@ fn is_kind(header: &Header, kind: MsgKind) -> bool {
     header.kind == kind as u32
 }
 
-/// The plant's `connect`: publishes `hello` (kind forced to `Hello`) every `hello_period`
-/// until a command of kind `Hello` (or `Abort`) that carries `hello.header.run_token` and a
-/// non-zero controller token arrives, and returns it; other commands (stale replies, foreign
-/// processes, copies of the Hello) are skipped. A controller seen before is forgotten, and one
-/// that leaves while this waits is not an error: connect waits for a controller, whichever
-/// comes (the hand-over from one controller to the next reconnects this way).
 /// What [`crate::transport::PlantLink::controller_taken_back`] does on any port: forget the
 /// peer watched so far (and a loss of it already noticed), and bind the one now there if it
 /// is the only one.
@@ -309,6 +303,12 @@ pub(crate) fn rebind<P: Port>(p: &mut P) {
     p.check_peer();
 }
 
+/// The plant's `connect`: publishes `hello` (kind forced to `Hello`) every `hello_period`
+/// until a command of kind `Hello` (or `Abort`) that carries `hello.header.run_token` and a
+/// non-zero controller token arrives, and returns it; other commands (stale replies, foreign
+/// processes, copies of the Hello) are skipped. A controller seen before is forgotten, and one
+/// that leaves while this waits is not an error: connect waits for a controller, whichever
+/// comes (the hand-over from one controller to the next reconnects this way).
 pub(crate) fn plant_connect<P: Port<Tx = PlantState, Rx = JointCommand>>(
     p: &mut P,
     hello: &PlantState,

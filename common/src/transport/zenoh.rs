@@ -582,8 +582,6 @@ mod tests {
         format!("tcp/127.0.0.1:{port}")
     }
 
-    /// A sample of another size on the command key is not a command: the plant skips and
-    /// counts it, and still receives the well-formed command that follows.
     /// `.cargo/config.toml` builds the workspace with Zenoh's TCP linger at 1 s
     /// (docs/cross-host.md); a build without it would hold a plant's end for 10 s when its
     /// controller's host fell silent.
@@ -592,6 +590,8 @@ mod tests {
         assert_eq!(option_env!("TCP_LINGER_TIMEOUT"), Some("1"));
     }
 
+    /// A sample of another size on the command key is not a command: the plant skips and
+    /// counts it, and still receives the well-formed command that follows.
     #[test]
     fn a_sample_of_the_wrong_size_is_skipped_and_counted() {
         let endpoint = free_endpoint();
