@@ -37,8 +37,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::wait::WaitStrategy;
 
-/// Environment variable naming the directory of the claim files (default: `cosim-cpus` in
-/// the system's temporary directory).
+/// Environment variable naming the directory of the claim files (default: see
+/// [`claim_dir`]).
 pub const CLAIM_DIR_ENV: &str = "COSIM_CPU_CLAIMS";
 
 /// Which CPUs a run's processes go to, as asked on the command line (`--cpus`).
@@ -124,12 +124,22 @@ impl CpuClaims {
     }
 }
 
-/// The directory of the claim files: `$COSIM_CPU_CLAIMS`, or `cosim-cpus` in the system's
-/// temporary directory.
+/// The directory of the claim files: `$COSIM_CPU_CLAIMS`; else `cosim-cpus` in the user's
+/// runtime directory (`$XDG_RUNTIME_DIR`, which only the user may enter); else
+/// `cosim-cpus-UID` in the system's temporary directory.
+///
+/// Claims coordinate the runs of one user: the directory and its files belong to that user
+/// and nobody else may write them ([`try_claim_in`] refuses them otherwise). Runs of other
+/// users do not see these claims; dividing a machine's CPUs between users is the
+/// scheduler's or a batch system's job.
 pub fn claim_dir() -> PathBuf {
-    std::env::var_os(CLAIM_DIR_ENV)
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::env::temp_dir().join("cosim-cpus"))
+    if let Some(dir) = std::env::var_os(CLAIM_DIR_ENV) {
+        return PathBuf::from(dir);
+    }
+    match std::env::var_os("XDG_RUNTIME_DIR").map(PathBuf::from) {
+        Some(run) if run.is_absolute() => run.join("cosim-cpus"),
+        _ => std::env::temp_dir().join(format!("cosim-cpus-{}", nix::unistd::geteuid())),
+    }
 }
 
 /// Tries to claim `cpu` for this process in [`claim_dir`]: `Ok(Some(file))` holds it,
@@ -139,29 +149,110 @@ pub fn try_claim(cpu: usize) -> std::io::Result<Option<File>> {
 }
 
 /// [`try_claim`] with the claim files in `dir`.
+///
+/// Refused with an error, so that the run goes unpinned and says why: a `dir` that is a
+/// symbolic link, not a directory, owned by another user or writable by group or others;
+/// a claim file that is a link, not a regular file, has other names (hard links), is owned
+/// by another user or is writable by group or others. Nothing is ever followed, created
+/// through a link or has its mode changed: a missing `dir` is made `0700`, a missing claim
+/// file `0600`, and an existing one is only opened and locked.
 pub fn try_claim_in(dir: &std::path::Path, cpu: usize) -> std::io::Result<Option<File>> {
     try_lock_in(dir, &format!("cpu{cpu}.lock"))
 }
 
-/// Opens (creating them where missing) `dir` and its file `name`, both for every user, and
-/// tries an exclusive lock on the file: `Ok(Some(file))` holds it, `Ok(None)` means another
-/// holder has it.
-fn try_lock_in(dir: &std::path::Path, name: &str) -> std::io::Result<Option<File>> {
-    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
-    if !dir.is_dir() {
-        std::fs::create_dir_all(dir)?;
-        // Every user's runs claim CPUs in the same directory.
-        let _ = std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o1777));
+fn refused(what: String) -> std::io::Error {
+    std::io::Error::new(std::io::ErrorKind::PermissionDenied, what)
+}
+
+/// Checks that `md` (of `what`, with `lstat`'s view) belongs to this user and that no other
+/// user may write it.
+fn owned_and_private(md: &std::fs::Metadata, what: &std::path::Path) -> std::io::Result<()> {
+    use std::os::unix::fs::MetadataExt;
+    let me = nix::unistd::geteuid().as_raw();
+    if md.uid() != me {
+        return Err(refused(format!(
+            "{} belongs to user {}, not to this user ({me})",
+            what.display(),
+            md.uid()
+        )));
     }
+    if md.mode() & 0o022 != 0 {
+        return Err(refused(format!(
+            "{} may be written by other users (mode {:o})",
+            what.display(),
+            md.mode() & 0o7777
+        )));
+    }
+    Ok(())
+}
+
+/// Makes `dir` (mode `0700`) where it is missing, then checks it as [`try_claim_in`] says.
+fn claim_dir_checked(dir: &std::path::Path) -> std::io::Result<()> {
+    use std::os::unix::fs::DirBuilderExt;
+    if std::fs::symlink_metadata(dir).is_err() {
+        if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent)?;
+        }
+        // mkdir(2) never follows a link at the last component; another process that made it
+        // first is checked below like any existing directory.
+        match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+            Err(e) => return Err(e),
+        }
+    }
+    let md = std::fs::symlink_metadata(dir)?;
+    if md.file_type().is_symlink() {
+        return Err(refused(format!(
+            "{} is a symbolic link, which claims never follow",
+            dir.display()
+        )));
+    }
+    if !md.is_dir() {
+        return Err(refused(format!("{} is not a directory", dir.display())));
+    }
+    owned_and_private(&md, dir)
+}
+
+/// Opens (creating them where missing) `dir` and its file `name`, as [`try_claim_in`] says,
+/// and tries an exclusive lock on the file: `Ok(Some(file))` holds it, `Ok(None)` means
+/// another holder has it.
+fn try_lock_in(dir: &std::path::Path, name: &str) -> std::io::Result<Option<File>> {
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    claim_dir_checked(dir)?;
+    let path = dir.join(name);
     let file = OpenOptions::new()
         .read(true)
         .write(true)
         .create(true)
         .truncate(false)
-        .mode(0o666)
-        .open(dir.join(name))?;
-    // Whoever created it, every user's runs open it (the umask narrows the mode above).
-    let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
+        .mode(0o600)
+        // O_NOFOLLOW: a link in the claim file's place fails the open (ELOOP) instead of
+        // creating or opening its target; O_NONBLOCK: a FIFO there does not hold the open.
+        .custom_flags((nix::fcntl::OFlag::O_NOFOLLOW | nix::fcntl::OFlag::O_NONBLOCK).bits())
+        .open(&path)
+        .map_err(|e| {
+            if e.raw_os_error() == Some(nix::libc::ELOOP) {
+                refused(format!(
+                    "{} is a symbolic link, which claims never follow",
+                    path.display()
+                ))
+            } else {
+                std::io::Error::new(e.kind(), format!("{}: {e}", path.display()))
+            }
+        })?;
+    let md = file.metadata()?;
+    if !md.is_file() {
+        return Err(refused(format!("{} is not a regular file", path.display())));
+    }
+    if md.nlink() != 1 {
+        return Err(refused(format!(
+            "{} has {} names (hard links); a claim file has one",
+            path.display(),
+            md.nlink()
+        )));
+    }
+    owned_and_private(&md, &path)?;
     match file.try_lock() {
         Ok(()) => Ok(Some(file)),
         Err(TryLockError::WouldBlock) => Ok(None),
@@ -582,5 +673,130 @@ mod tests {
         drop(first);
         assert!(try_claim_in(&dir, cpu).unwrap().is_some());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn private_scratch(name: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("cosim-claims-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    fn mode_of(p: &std::path::Path) -> u32 {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::symlink_metadata(p).unwrap().permissions().mode() & 0o7777
+    }
+
+    #[test]
+    fn a_claim_file_that_is_a_link_is_refused_and_its_target_keeps_its_mode() {
+        use std::os::unix::fs::PermissionsExt;
+        let d = private_scratch("file-link");
+        let victim = d.join("secret");
+        std::fs::write(&victim, b"keep").unwrap();
+        std::fs::set_permissions(&victim, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let claims = d.join("claims");
+        std::fs::create_dir(&claims).unwrap();
+        std::fs::set_permissions(&claims, std::fs::Permissions::from_mode(0o700)).unwrap();
+        std::os::unix::fs::symlink(&victim, claims.join("cpu0.lock")).unwrap();
+        let e = try_claim_in(&claims, 0).unwrap_err();
+        assert!(e.to_string().contains("symbolic link"), "{e}");
+        assert_eq!(mode_of(&victim), 0o600);
+        assert_eq!(std::fs::read(&victim).unwrap(), b"keep");
+        // A dangling link's target is not created.
+        let absent = d.join("absent");
+        std::os::unix::fs::symlink(&absent, claims.join("cpu1.lock")).unwrap();
+        assert!(try_claim_in(&claims, 1).is_err());
+        assert!(std::fs::symlink_metadata(&absent).is_err());
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_claim_directory_that_is_a_link_or_writable_by_others_is_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        let d = private_scratch("dir");
+        let real = d.join("real");
+        std::fs::create_dir(&real).unwrap();
+        let link = d.join("claims");
+        std::os::unix::fs::symlink(&real, &link).unwrap();
+        let e = try_claim_in(&link, 0).unwrap_err();
+        assert!(e.to_string().contains("symbolic link"), "{e}");
+        assert!(
+            std::fs::read_dir(&real).unwrap().next().is_none(),
+            "nothing made in it"
+        );
+        std::fs::set_permissions(&real, std::fs::Permissions::from_mode(0o1777)).unwrap();
+        let e = try_claim_in(&real, 0).unwrap_err();
+        assert!(e.to_string().contains("written by other users"), "{e}");
+        // The claims never change a mode they did not set.
+        assert_eq!(mode_of(&real), 0o1777);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_missing_claim_directory_and_its_files_are_made_for_this_user_only() {
+        let d = private_scratch("fresh");
+        let claims = d.join("a").join("claims");
+        let held = try_claim_in(&claims, 3).unwrap();
+        assert!(held.is_some());
+        assert_eq!(mode_of(&claims), 0o700);
+        assert_eq!(mode_of(&claims.join("cpu3.lock")), 0o600);
+        drop(held);
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_claim_file_writable_by_others_or_with_a_second_name_is_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        let d = private_scratch("file-mode");
+        let claims = d.join("claims");
+        drop(try_claim_in(&claims, 0).unwrap());
+        let f = claims.join("cpu0.lock");
+        std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o666)).unwrap();
+        let e = try_claim_in(&claims, 0).unwrap_err();
+        assert!(e.to_string().contains("written by other users"), "{e}");
+        assert_eq!(mode_of(&f), 0o666, "left as found");
+        std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600)).unwrap();
+        std::fs::hard_link(&f, d.join("other-name")).unwrap();
+        let e = try_claim_in(&claims, 0).unwrap_err();
+        assert!(e.to_string().contains("hard links"), "{e}");
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_claim_file_or_directory_of_another_user_is_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        if !nix::unistd::geteuid().is_root() {
+            eprintln!("skipped: giving a file to another user needs root");
+            return;
+        }
+        let nobody = Some(nix::unistd::Uid::from_raw(65534));
+        let d = private_scratch("owner");
+        let claims = d.join("claims");
+        drop(try_claim_in(&claims, 0).unwrap());
+        nix::unistd::chown(&claims.join("cpu0.lock"), nobody, None).unwrap();
+        let e = try_claim_in(&claims, 0).unwrap_err();
+        assert!(e.to_string().contains("belongs to user 65534"), "{e}");
+        let theirs = d.join("theirs");
+        std::fs::create_dir(&theirs).unwrap();
+        std::fs::set_permissions(&theirs, std::fs::Permissions::from_mode(0o755)).unwrap();
+        nix::unistd::chown(&theirs, nobody, None).unwrap();
+        let e = try_claim_in(&theirs, 0).unwrap_err();
+        assert!(e.to_string().contains("belongs to user 65534"), "{e}");
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn the_default_claim_directory_is_one_of_this_user() {
+        let d = claim_dir();
+        if std::env::var_os(CLAIM_DIR_ENV).is_none() {
+            let name = d.file_name().unwrap().to_string_lossy().into_owned();
+            let uid = nix::unistd::geteuid().to_string();
+            assert!(
+                name == "cosim-cpus" && d.starts_with(std::env::var_os("XDG_RUNTIME_DIR").unwrap())
+                    || name == format!("cosim-cpus-{uid}"),
+                "{}",
+                d.display()
+            );
+        }
     }
 }

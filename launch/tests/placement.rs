@@ -285,3 +285,36 @@ fn a_claim_directory_that_cannot_be_used_leaves_the_run_unpinned_and_says_why() 
         "{p}"
     );
 }
+
+#[test]
+fn claim_files_planted_as_links_to_a_file_of_this_user_leave_it_untouched_and_the_run_unpinned() {
+    use std::os::unix::fs::PermissionsExt;
+    let (dir, id) = scratch("place-planted");
+    // What another user could leave in a shared claim directory: each claim file a link to a
+    // file of this user (and a dangling one), in the hope that the run opens and chmods it.
+    let victim = dir.join("secret");
+    std::fs::write(&victim, b"private").unwrap();
+    std::fs::set_permissions(&victim, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let claims = dir.join("claims");
+    std::fs::create_dir(&claims).unwrap();
+    std::fs::set_permissions(&claims, std::fs::Permissions::from_mode(0o700)).unwrap();
+    for c in allowed_cpus() {
+        std::os::unix::fs::symlink(&victim, claims.join(format!("cpu{c}.lock"))).unwrap();
+    }
+    let out = dir.join("out");
+    let o = run_with_claims(&claims, &out, &id, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mode = std::fs::metadata(&victim).unwrap().permissions().mode() & 0o7777;
+    assert_eq!(mode, 0o600, "the link's target keeps its mode");
+    assert_eq!(std::fs::read(&victim).unwrap(), b"private");
+    let p = placement(&out);
+    assert!(
+        p["plant_cpu"].is_null() && p["controller_cpu"].is_null(),
+        "{p}"
+    );
+    let reason = p["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("cannot be used") && reason.contains("symbolic link"),
+        "{p}"
+    );
+}
