@@ -188,10 +188,7 @@ pub fn run_compare(opts: &CompareOptions) -> anyhow::Result<CompareReport> {
             status: r.outcome.status(),
             metrics: r.metrics.clone(),
             allocation: if ok {
-                let summary = std::fs::read_to_string(dir.join("summary.json"))
-                    .ok()
-                    .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-                    .unwrap_or_default();
+                let summary = crate::sweep::read_summary(&dir).unwrap_or_default();
                 ALLOCATION_METRICS
                     .iter()
                     .map(|m| crate::sweep::metric(&summary, m))

@@ -143,9 +143,11 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
     let out = &args.out;
     // Keep the exact configuration with the results.
     let text = match &args.config {
-        Some(p) => {
-            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
-        }
+        Some(p) => cosim_common::formats::read_text_file(
+            p,
+            cosim_common::formats::config::MAX_CONFIG_BYTES,
+        )
+        .with_context(|| format!("cannot read {}", p.display()))?,
         None => PAPER_TOML.to_string(),
     };
     let config = out.join("config.toml");
@@ -181,7 +183,12 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
     // (earlier outputs without --force, another live run) leaves nothing half done.
     let _claim = out_dir::claim(out, &PAPER_FILES, args.force)?;
     for sc in &runs {
-        out_dir::check(&out.join(&sc.name), &out_dir::RUN_FILES, args.force)?;
+        // A link planted at a scenario's place is refused, never written through.
+        out_dir::check(
+            &out_dir::subdir(out, &sc.name)?,
+            &out_dir::RUN_FILES,
+            args.force,
+        )?;
     }
     out_dir::create_file(&config)
         .and_then(|mut f| f.write_all(text.as_bytes()))

@@ -14,6 +14,7 @@ use cosim_common::transport::{open_plant_link, LinkOptions, TransportKind};
 use cosim_common::wait::WaitStrategy;
 use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::ControllerRuntime;
+use cosim_plant::out_dir;
 use cosim_plant::output::read_log;
 use cosim_plant::replay::{recorded_steps, replay, RecordedStep};
 use cosim_plant::PlantSpec;
@@ -21,6 +22,12 @@ use cosim_plant::PlantSpec;
 use crate::supervisor::{
     child, controller_process, fresh_run_id, ControllerChoice, Mode, RunSpec, RunTransport,
 };
+
+/// What `cosim replay` writes into its output directory (besides the closed loop's `run/`).
+const REPLAY_FILES: [&str; 2] = ["replay.csv", "replay.png"];
+
+/// Most bytes of a recording's `model.json` read back.
+const MAX_MODEL_JSON_BYTES: u64 = 16 << 20;
 
 /// One value per joint, per step.
 type PerStep = Vec<Vec<f64>>;
@@ -126,10 +133,24 @@ pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     }
     let model = cfg.model()?;
     let described = opts.recording.join("model.json");
-    let text = std::fs::read_to_string(&described)
+    let text = cosim_common::formats::read_back_text(&described, MAX_MODEL_JSON_BYTES)
         .with_context(|| format!("cannot read {}", described.display()))?;
     let recorded_model: ModelDescription = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a model description", described.display()))?;
+    // The identity field alone proves nothing of the numbers beside it: the model they
+    // describe must give that identity too.
+    let described_model = recorded_model
+        .to_model()
+        .map_err(|e| anyhow::anyhow!("{}: not a valid model: {e}", described.display()))?;
+    let of_numbers = format!("{:#018x}", described_model.hash());
+    if of_numbers != recorded_model.identity {
+        bail!(
+            "{}: its numbers give model {of_numbers}, not the identity {} it states; the file \
+             was changed after the run and cannot say what was recorded",
+            described.display(),
+            recorded_model.identity
+        );
+    }
     let identity = format!("{:#018x}", model.hash());
     if recorded_model.identity != identity {
         bail!(
@@ -149,15 +170,10 @@ pub fn run_replay(opts: &ReplayOptions) -> anyhow::Result<ReplayReport> {
     let log = read_log(&log_path).map_err(anyhow::Error::msg)?;
     let steps = recorded_steps(&log, model.dof())
         .map_err(|e| anyhow::anyhow!("{}: {e}", log_path.display()))?;
-    std::fs::create_dir_all(&opts.out)
-        .with_context(|| format!("cannot create {}", opts.out.display()))?;
+    // Claimed, locked and cleared as a run's directory is: earlier outputs (or links planted
+    // in their place) are removed with --force, never written through.
+    let _claim = out_dir::claim(&opts.out, &REPLAY_FILES, opts.force)?;
     let csv = opts.out.join("replay.csv");
-    if csv.exists() && !opts.force {
-        bail!(
-            "{} holds an earlier replay: pass --force to replace it",
-            opts.out.display()
-        );
-    }
     let t: Vec<f64> = log
         .column("t")
         .map(|c| log.rows.iter().map(|r| r[c]).collect())
@@ -268,7 +284,7 @@ fn closed_loop(
     recorded_log: &Path,
     n: usize,
 ) -> anyhow::Result<(PerStep, PerStep)> {
-    let out = opts.out.join("run");
+    let out = out_dir::subdir(&opts.out, "run")?;
     let spec = RunSpec {
         run_id: fresh_run_id("replay"),
         config: opts.config.clone(),
@@ -345,9 +361,7 @@ fn write_csv(
 ) -> anyhow::Result<()> {
     use std::io::Write;
     let n = recorded.first().map_or(0, Vec::len);
-    let mut w = std::io::BufWriter::new(
-        std::fs::File::create(path).with_context(|| format!("cannot write {}", path.display()))?,
-    );
+    let mut w = std::io::BufWriter::new(out_dir::create_file(path)?);
     let names = |p: &'static str| (1..=n).map(move |j| format!("{p}{j}"));
     let header: Vec<String> = std::iter::once("step".to_string())
         .chain(names("recorded"))

@@ -137,13 +137,16 @@ fn digest(run: &PlannedRun, controller: &SweepController) -> String {
 
 /// Whether `dir` holds a finished run of `marker` (a matching marker and an `ok` summary).
 fn is_done(dir: &Path, marker: &Marker) -> Option<serde_json::Value> {
-    let m: Marker =
-        serde_json::from_str(&std::fs::read_to_string(dir.join(MARKER_FILE)).ok()?).ok()?;
+    // A run directory that is not a directory of its own (a link planted in the tree) holds
+    // no finished run; running it refuses it (`out_dir::subdir`).
+    if !std::fs::symlink_metadata(dir).is_ok_and(|m| m.is_dir()) {
+        return None;
+    }
+    let m: Marker = serde_json::from_str(&read_back(&dir.join(MARKER_FILE))?).ok()?;
     if m != *marker {
         return None;
     }
-    let s: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).ok()?).ok()?;
+    let s = read_summary(dir)?;
     (s["status"] == "ok").then_some(s)
 }
 
@@ -243,9 +246,7 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
     let out = &opts.out;
     // One sweep at a time in a directory; its table and figures are written anew each time.
     let _claim = out_dir::claim(out, &SWEEP_FILES, true)?;
-    let runs_dir = out.join("runs");
-    std::fs::create_dir_all(&runs_dir)
-        .with_context(|| format!("cannot create {}", runs_dir.display()))?;
+    let runs_dir = out_dir::subdir(out, "runs")?;
 
     let mut rows: Vec<SweepRow> = plan
         .iter()
@@ -369,8 +370,17 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
     })
 }
 
-fn read_summary(dir: &Path) -> Option<serde_json::Value> {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).ok()?).ok()
+/// Most bytes read back from a file of a run's directory (a marker, a summary).
+const MAX_READ_BACK: u64 = 16 << 20;
+
+/// A file of a run's directory as text, read back without following a link, waiting on a
+/// FIFO or reading past [`MAX_READ_BACK`]; `None` for anything else.
+fn read_back(path: &Path) -> Option<String> {
+    cosim_common::formats::read_back_text(path, MAX_READ_BACK).ok()
+}
+
+pub(crate) fn read_summary(dir: &Path) -> Option<serde_json::Value> {
+    serde_json::from_str(&read_back(&dir.join("summary.json"))?).ok()
 }
 
 /// Runs one planned run in `dir`: its configuration and marker first, then the run.
@@ -383,7 +393,9 @@ fn run_one(
     wait: Option<WaitStrategy>,
     opts: &SweepOptions,
 ) -> anyhow::Result<serde_json::Value> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    // A link, file or FIFO planted at the run's place is refused, never written through.
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    out_dir::subdir(parent, &run.name)?;
     // An earlier attempt's marker and summary go first: a run that fails before the plant
     // replaces its outputs must not leave them to answer for this one.
     for stale in [MARKER_FILE, "summary.json"] {
@@ -396,8 +408,7 @@ fn run_one(
         }
     }
     let config = dir.join("config.toml");
-    std::fs::write(&config, &run.config_text)
-        .with_context(|| format!("cannot write {}", config.display()))?;
+    out_dir::replace_file(&config, run.config_text.as_bytes())?;
     let spec = RunSpec {
         // The plan index makes the id unique among the sweep's own concurrent runs.
         run_id: supervisor::fresh_run_id(&format!("sweep{index}")),
@@ -422,8 +433,11 @@ fn run_one(
 
 /// Marks `dir` as the finished run of `marker`.
 fn write_marker(dir: &Path, marker: &Marker) -> anyhow::Result<()> {
-    std::fs::write(dir.join(MARKER_FILE), serde_json::to_string_pretty(marker)?)
-        .with_context(|| format!("cannot write {}", dir.join(MARKER_FILE).display()))
+    out_dir::replace_file(
+        &dir.join(MARKER_FILE),
+        serde_json::to_string_pretty(marker)?.as_bytes(),
+    )?;
+    Ok(())
 }
 
 /// The table's parameter cells of a row: controller, case (if any), each axis' value.

@@ -66,6 +66,75 @@ fn ensure_dir(dir: &Path) -> io::Result<()> {
     Ok(())
 }
 
+/// Creates (where missing) the directory `name` inside `parent`, a directory cosim makes in
+/// an output tree of its own (a sweep's `runs/` and `runs/NAME/`, a scenario of `cosim paper`,
+/// a run of `cosim check`), and returns its path. Whatever stands there already must be a
+/// directory itself: a symbolic link (even to a directory), a file or a FIFO is refused, so
+/// that no run is ever written outside the tree through a link planted inside it. `name` is
+/// one path component.
+pub fn subdir(parent: &Path, name: &str) -> io::Result<PathBuf> {
+    if name.is_empty() || name == "." || name == ".." || name.contains('/') {
+        return Err(err(
+            io::ErrorKind::InvalidInput,
+            format!(
+                "{name:?} is not a directory name inside {}",
+                parent.display()
+            ),
+        ));
+    }
+    let dir = parent.join(name);
+    match std::fs::create_dir(&dir) {
+        Ok(()) => return Ok(dir),
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {}
+        Err(e) => {
+            return Err(err(
+                e.kind(),
+                format!("cannot create the output directory {}: {e}", dir.display()),
+            ))
+        }
+    }
+    let md = std::fs::symlink_metadata(&dir)?;
+    if md.file_type().is_symlink() {
+        return Err(err(
+            io::ErrorKind::InvalidInput,
+            format!(
+                "{} is a symbolic link: cosim writes no outputs through a link inside its                  output tree; remove it (rm {}) and run again",
+                dir.display(),
+                dir.display()
+            ),
+        ));
+    }
+    if !md.is_dir() {
+        return Err(err(
+            io::ErrorKind::NotADirectory,
+            format!(
+                "{} is not a directory; remove it and run again",
+                dir.display()
+            ),
+        ));
+    }
+    Ok(dir)
+}
+
+/// Replaces the output file `path` with `bytes`: an earlier file, or a symlink planted there,
+/// is removed (never followed), and the file is created anew ([`create_file`]).
+pub fn replace_file(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    use std::io::Write;
+    match std::fs::remove_file(path) {
+        Ok(()) => {}
+        Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+        Err(e) => {
+            return Err(err(
+                e.kind(),
+                format!("cannot remove the earlier {}: {e}", path.display()),
+            ))
+        }
+    }
+    create_file(path)?
+        .write_all(bytes)
+        .map_err(|e| err(e.kind(), format!("cannot write {}: {e}", path.display())))
+}
+
 /// Opens (creating) the lock file of `dir` without following a symlink, and tries the lock.
 fn try_lock(dir: &Path) -> io::Result<Flock<File>> {
     let path = dir.join(LOCK_FILE);
@@ -114,7 +183,8 @@ fn earlier_outputs(dir: &Path, names: &[&str]) -> Vec<PathBuf> {
 }
 
 fn refuse_earlier(dir: &Path, found: &[PathBuf]) -> io::Error {
-    let run = std::fs::read_to_string(dir.join("summary.json"))
+    // Read back bounded, never through a link, a FIFO or a device planted there.
+    let run = cosim_common::formats::read_back_text(&dir.join("summary.json"), 16 << 20)
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .and_then(|v| v.get("run").and_then(|r| r.as_str()).map(str::to_owned));
@@ -261,5 +331,53 @@ mod tests {
         let e = claim(&d, &RUN_FILES, true).unwrap_err();
         assert!(e.to_string().contains(&d.display().to_string()), "{e}");
         std::fs::remove_file(&d).unwrap();
+    }
+
+    #[test]
+    fn a_subdirectory_planted_as_a_link_or_a_file_is_refused_and_nothing_written_through_it() {
+        let d = scratch("subdir");
+        std::fs::create_dir_all(&d).unwrap();
+        let victim = d.join("victim");
+        std::fs::create_dir(&victim).unwrap();
+        std::os::unix::fs::symlink(&victim, d.join("run1")).unwrap();
+        let e = subdir(&d, "run1").unwrap_err();
+        assert!(e.to_string().contains("symbolic link"), "{e}");
+        std::fs::write(d.join("run2"), b"").unwrap();
+        assert!(subdir(&d, "run2").is_err());
+        for bad in ["", ".", "..", "a/b"] {
+            assert!(subdir(&d, bad).is_err(), "{bad:?}");
+        }
+        // A real directory is taken as it is, made once and found again.
+        assert_eq!(subdir(&d, "run3").unwrap(), d.join("run3"));
+        assert_eq!(subdir(&d, "run3").unwrap(), d.join("run3"));
+        assert!(std::fs::read_dir(&victim).unwrap().next().is_none());
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn a_replaced_file_removes_a_planted_link_instead_of_writing_its_target() {
+        let d = scratch("replace");
+        std::fs::create_dir_all(&d).unwrap();
+        let target = d.join("precious.txt");
+        std::fs::write(&target, "keep me").unwrap();
+        std::os::unix::fs::symlink(&target, d.join("config.toml")).unwrap();
+        replace_file(&d.join("config.toml"), b"new").unwrap();
+        assert_eq!(std::fs::read_to_string(&target).unwrap(), "keep me");
+        assert_eq!(
+            std::fs::read_to_string(d.join("config.toml")).unwrap(),
+            "new"
+        );
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn an_earlier_summary_that_is_a_device_is_not_read_when_refusing_a_directory() {
+        let d = scratch("devsummary");
+        std::fs::create_dir_all(&d).unwrap();
+        std::os::unix::fs::symlink("/dev/zero", d.join("summary.json")).unwrap();
+        // Reading /dev/zero to its end would never return: the refusal comes at once.
+        let e = claim(&d, &RUN_FILES, false).unwrap_err();
+        assert!(e.to_string().contains("an earlier run"), "{e}");
+        std::fs::remove_dir_all(&d).unwrap();
     }
 }
