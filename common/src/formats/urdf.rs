@@ -253,6 +253,49 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
     for j in &robot.joints {
         children.entry(j.parent.link.as_str()).or_default().push(j);
     }
+    // A URDF is a tree: each link the child of one joint at most, and no walk up the parents
+    // comes back to where it started (a fixed joint from the tip back to the base, say).
+    for j in &robot.joints {
+        if by_child
+            .get(j.child.link.as_str())
+            .is_some_and(|k| k.name != j.name)
+        {
+            return Err(unsupported(
+                format!("link {:?}", j.child.link),
+                format!(
+                    "is the child of two joints ({:?} and {:?}); a URDF describes a tree",
+                    by_child[j.child.link.as_str()].name,
+                    j.name
+                ),
+            ));
+        }
+    }
+    for start in robot.joints.iter().map(|j| j.child.link.as_str()) {
+        let mut at = start;
+        let mut walked: Vec<&str> = Vec::new();
+        while let Some(j) = by_child.get(at) {
+            walked.push(j.name.as_str());
+            at = j.parent.link.as_str();
+            if at == start {
+                walked.reverse();
+                return Err(unsupported(
+                    "joints".into(),
+                    format!(
+                        "the kinematic tree has a loop through link {start:?} (joints {}); a \
+                         URDF describes a tree",
+                        walked
+                            .iter()
+                            .map(|n| format!("{n:?}"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
+            if walked.len() > robot.joints.len() {
+                break;
+            }
+        }
+    }
     // Walk up from the tip to the base.
     let mut path_joints = Vec::new();
     let mut at = chain.tip;
@@ -649,5 +692,26 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("x-y plane"), "{e}");
+    }
+
+    #[test]
+    fn a_fixed_joint_from_the_tip_back_to_the_base_is_refused_as_a_loop() {
+        let looped = two_link(
+            r#"<joint name="back" type="fixed"><parent link="tip"/><child link="base"/></joint>"#,
+        );
+        let e = refusal(&looped);
+        assert!(
+            e.contains("loop") && e.contains("\"back\"") && e.contains("\"j1\""),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_link_that_is_the_child_of_two_joints_is_refused() {
+        let two_parents = two_link(
+            r#"<joint name="again" type="fixed"><parent link="base"/><child link="b"/></joint>"#,
+        );
+        let e = refusal(&two_parents);
+        assert!(e.contains("link \"b\"") && e.contains("two joints"), "{e}");
     }
 }
