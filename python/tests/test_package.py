@@ -310,6 +310,25 @@ class Loop(unittest.TestCase):
                 run(self.rt, link, 1.0, 1.0)
             self.assertTrue(all(c.header.kind != wire.STEP for c in link.sent))
 
+    def test_targets_of_the_wrong_length_are_refused_before_anything_is_sent(self):
+        from cosim_controller import Command, ControllerError, Runtime, run
+
+        m, n = self.model.task_dim, self.model.dof
+        for name, length in (("p_d", 9), ("p_d", m + 1), ("v_d", max(m - 1, 1)), ("vnull_d", n)):
+            self.rt = Runtime(self.model, lambda k, t, q, qd, a={name: [0.5] * length}: Command(tau=[0.0] * n, **a),
+                              "long", 1_000_000)
+            link = FakeLink([[self.state(wire.HELLO, 0, tag=0)], [self.state(wire.STEP, 0)]])
+            with self.assertRaisesRegex(ControllerError, f"Command.{name} has {length} values"):
+                run(self.rt, link, 1.0, 1.0)
+            self.assertTrue(all(c.header.kind != wire.STEP for c in link.sent))
+        # One value per coordinate, or none, is sent as given.
+        self.rt = Runtime(self.model, lambda k, t, q, qd: Command(tau=[0.0] * n, p_d=[0.25] * m, vnull_d=[0.5] * (n - m)),
+                          "exact", 1_000_000)
+        link = FakeLink([[self.state(wire.HELLO, 0, tag=0)], [self.state(wire.STEP, 0)], [self.state(wire.END, 1)]])
+        run(self.rt, link, 1.0, 1.0)
+        self.assertEqual(list(link.sent[1].p_d[:m]), [0.25] * m)
+        self.assertEqual(list(link.sent[1].vnull_d[:n - m]), [0.5] * (n - m))
+
     def test_a_state_for_another_controller_ends_the_run(self):
         from cosim_controller import ControllerError, run
 

@@ -143,10 +143,19 @@ class Runtime:
         for i in range(n):
             c.tau[i] = tau[i]
             c.tau_raw[i] = raw[i]
-        for dst, src, cap in ((c.p_d, out.p_d, wire.MAX_TASK), (c.v_d, out.v_d, wire.MAX_TASK),
-                              (c.vnull_d, out.vnull_d, wire.MAX_DOF)):
-            for i, x in enumerate(list(src)[:cap]):
-                dst[i] = float(x)
+        m = self.model.task_dim
+        r = max(n - m, 0)
+        for name, dst, src, want in (("p_d", c.p_d, out.p_d, m), ("v_d", c.v_d, out.v_d, m),
+                                     ("vnull_d", c.vnull_d, out.vnull_d, r)):
+            values = [float(x) for x in src]
+            # Empty: not reported. Anything else must be one value per coordinate: a longer
+            # list would be cut without a word, a shorter one padded with zeros.
+            if values and len(values) != want:
+                raise ControllerError(
+                    f"step {k}: Command.{name} has {len(values)} values; the task has {want} "
+                    f"(task dimension {m}, {n} joints), or give none")
+            for i, x in enumerate(values):
+                dst[i] = x
         c.saturated = int(out.saturated)
         c.flags = wire.FLAG_ALLOCATION_REPORTED | (wire.FLAG_TASK_NOT_HELD if out.task_not_held else 0)
         c.task_residual = float(out.task_residual)
