@@ -358,16 +358,36 @@ impl Plant {
         let at_limit = self.model.at_limit(self.tau.as_slice());
         let h = self.dt_ns as f64 * 1e-9 / f64::from(self.substeps);
         for _ in 0..self.substeps {
-            self.rk4
-                .step(
-                    &self.model,
-                    &mut self.data,
-                    &mut self.q,
-                    &mut self.qd,
-                    &self.tau,
-                    h,
-                )
-                .map_err(|source| PlantError::Dynamics { step, source })?;
+            if let Err(source) = self.rk4.step(
+                &self.model,
+                &mut self.data,
+                &mut self.q,
+                &mut self.qd,
+                &self.tau,
+                h,
+            ) {
+                // A stage state that is no longer finite (a torque of 1e308, say) makes M(q)
+                // fail its factorisation: that is the state diverging, not the model.
+                let stage = (0..self.q.len()).find(|&i| {
+                    !(self.rk4.q_stage[i].is_finite() && self.rk4.v_stage[i].is_finite())
+                });
+                return Err(match stage {
+                    Some(i) => PlantError::Diverged {
+                        step,
+                        reason: format!(
+                            "joint {}: within the step q = {} rad, qd = {} rad/s under \
+                             τ = {:e} N·m (from q = {} rad, qd = {} rad/s)",
+                            i + 1,
+                            self.rk4.q_stage[i],
+                            self.rk4.v_stage[i],
+                            self.tau[i],
+                            self.q[i],
+                            self.qd[i]
+                        ),
+                    },
+                    None => PlantError::Dynamics { step, source },
+                });
+            }
         }
         // NaN fails both comparisons, so it is caught here too.
         if let Some(i) = (0..self.q.len())
@@ -682,12 +702,16 @@ mod tests {
         let model = RobotModel::paper_3r().without_torque_limits();
         let mut p = Plant::new(model, DVector::zeros(3), DVector::zeros(3), 1_000_000, 1);
         let e = p.advance(&[1e308, 1e308, 1e308]).unwrap_err();
+        assert!(matches!(e, PlantError::Diverged { step: 0, .. }), "{e}");
+        let text = e.to_string();
         assert!(
-            matches!(
-                e,
-                PlantError::Diverged { step: 0, .. } | PlantError::Dynamics { step: 0, .. }
-            ),
-            "{e}"
+            text.contains("the state diverged")
+                && text.contains("joint ")
+                && text.contains("1e308"),
+            "{text}"
         );
+        // The state before the step is kept: it is what the log's row of step 0 shows.
+        assert_eq!(p.step(), 0);
+        assert!(p.q().iter().chain(p.qd().iter()).all(|x| *x == 0.0));
     }
 }
