@@ -20,6 +20,8 @@ fn main() -> ExitCode {
     ) {
         // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
         cosim_plant_cli::install_stop_handler();
+        // What a controller detaches from itself stays the launcher's, to end with its run.
+        supervisor::adopt_orphans();
     }
     let (who, result) = match &cli.cmd {
         Cmd::Plant(a) => ("cosim plant", cosim_plant_cli::main_with(a).map(|_| ())),

@@ -1,7 +1,11 @@
 //! Runs one plant/controller pair, as two child processes or in one process.
 
+use std::collections::{BTreeMap, HashSet, VecDeque};
+use std::io::{Read, Write};
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Child, ChildStderr, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
@@ -15,6 +19,9 @@ use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::ControllerKind;
 use cosim_plant::output::Summary;
 pub use cosim_plant::Mode;
+use nix::sys::signal::{kill, killpg, Signal};
+use nix::sys::wait::{waitpid, WaitPidFlag};
+use nix::unistd::Pid;
 use std::sync::atomic::Ordering;
 
 /// Where the controller runs and, in its own process, how the plant reaches it
@@ -312,6 +319,37 @@ pub fn handover_controllers(cfg: &RunConfig) -> anyhow::Result<Vec<ControllerCho
 /// in another language can ask it for the model (`$COSIM_BIN model --config FILE`).
 pub const COSIM_BIN_ENV: &str = "COSIM_BIN";
 
+/// How long a lockstep plant is given to end by itself once its controller has failed: past
+/// the handshake it sees a dead controller within about 0.1 s and ends with its own error;
+/// still waiting for its controller, it would wait out `transport.connect_timeout`. Then the
+/// launcher sends it SIGTERM (it stops with its outputs flushed).
+pub const PLANT_NOTICE: Duration = Duration::from_millis(300);
+
+/// How long a controller is given to end by itself once the plant has ended (the plant's
+/// `End` or `Abort` tells it at once); then its process group gets SIGTERM.
+pub const CONTROLLER_NOTICE: Duration = Duration::from_secs(2);
+
+/// From SIGTERM to SIGKILL, for a controller's process group and for the processes a run
+/// leaves behind.
+pub const STOP_GRACE: Duration = Duration::from_secs(3);
+
+/// From the stop request (Ctrl-C, SIGTERM) to SIGKILL for whatever of a run still runs.
+const INTERRUPT_GRACE: Duration = Duration::from_secs(5);
+
+/// Makes this process a child subreaper (Linux): a process that a controller orphans (a
+/// double fork, a `setsid` child) is reparented to the launcher instead of init, so that the
+/// end of its run finds it, ends it and reaps it. Called once at start by the commands that
+/// run processes; a failure is a warning.
+pub fn adopt_orphans() {
+    #[cfg(target_os = "linux")]
+    if let Err(e) = nix::sys::prctl::set_child_subreaper(true) {
+        eprintln!(
+            "cosim: warning: cannot become a child subreaper ({e}): a process a controller \
+             detaches from itself may outlive its run"
+        );
+    }
+}
+
 /// Starts `exe args`, stdin closed, with `COSIM_BIN` set to `cosim`.
 pub(crate) fn child(exe: &Path, args: &[String], cosim: &Path) -> anyhow::Result<Child> {
     Command::new(exe)
@@ -322,9 +360,468 @@ pub(crate) fn child(exe: &Path, args: &[String], cosim: &Path) -> anyhow::Result
         .with_context(|| format!("cannot start {} {}", exe.display(), args.join(" ")))
 }
 
-/// Spawns `cosim plant` and `cosim controller` for the run and waits for both. If one fails,
-/// the other is given the configured step timeout to notice and stop by itself, then killed,
-/// so no child outlives the launcher.
+/// A controller process: as [`child`], but the leader of a process group of its own (the
+/// launcher ends the group, whatever the controller started), and with its stderr passed on
+/// through the launcher, which keeps the end of it for its error message.
+fn controller_child(
+    exe: &Path,
+    args: &[String],
+    cosim: &Path,
+) -> anyhow::Result<(Child, StderrTail)> {
+    let mut c = Command::new(exe)
+        .args(args)
+        .env(COSIM_BIN_ENV, cosim)
+        .stdin(Stdio::null())
+        .stderr(Stdio::piped())
+        .process_group(0)
+        .spawn()
+        .with_context(|| format!("cannot start {} {}", exe.display(), args.join(" ")))?;
+    let tail = StderrTail::relay(c.stderr.take());
+    Ok((c, tail))
+}
+
+/// How many bytes of a controller's stderr the launcher keeps.
+const TAIL_BYTES: usize = 4096;
+
+/// The end of what a controller wrote on stderr, which a thread passes on to the launcher's
+/// stderr as it comes.
+struct StderrTail {
+    bytes: Arc<Mutex<VecDeque<u8>>>,
+    relay: Option<std::thread::JoinHandle<()>>,
+}
+
+impl StderrTail {
+    fn relay(pipe: Option<ChildStderr>) -> Self {
+        let bytes = Arc::new(Mutex::new(VecDeque::with_capacity(TAIL_BYTES)));
+        let kept = Arc::clone(&bytes);
+        let relay = pipe.and_then(|mut pipe| {
+            std::thread::Builder::new()
+                .name("controller stderr".into())
+                .spawn(move || {
+                    let mut buf = [0u8; 4096];
+                    loop {
+                        match pipe.read(&mut buf) {
+                            Ok(0) => break,
+                            Ok(n) => {
+                                // The launcher's own stderr may be closed; the controller's
+                                // must still be drained.
+                                let _ = std::io::stderr().write_all(&buf[..n]);
+                                let mut t = kept.lock().unwrap_or_else(|e| e.into_inner());
+                                t.extend(&buf[..n]);
+                                let extra = t.len().saturating_sub(TAIL_BYTES);
+                                t.drain(..extra);
+                            }
+                            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                            Err(_) => break,
+                        }
+                    }
+                })
+                .ok()
+        });
+        StderrTail { bytes, relay }
+    }
+
+    /// The last `n` lines that are not blank (control characters dropped, at most 200
+    /// characters each), once the pipe has ended or after at most 200 ms.
+    fn last_lines(&self, n: usize) -> Vec<String> {
+        let deadline = Instant::now() + Duration::from_millis(200);
+        while self.relay.as_ref().is_some_and(|h| !h.is_finished()) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let bytes: Vec<u8> = {
+            let t = self.bytes.lock().unwrap_or_else(|e| e.into_inner());
+            t.iter().copied().collect()
+        };
+        let text = String::from_utf8_lossy(&bytes);
+        let lines: Vec<String> = text
+            .lines()
+            .map(|l| {
+                l.chars()
+                    .filter(|c| !c.is_control())
+                    .take(200)
+                    .collect::<String>()
+                    .trim()
+                    .to_string()
+            })
+            .filter(|l| !l.is_empty())
+            .collect();
+        lines[lines.len().saturating_sub(n)..].to_vec()
+    }
+}
+
+/// The children the runs of this process watch, and how many runs are under way (a sweep
+/// runs several at once). A child is spawned and registered under the lock, and every look
+/// for what a run left behind holds it, so that the clean-up of one run never signals or
+/// reaps the plant or controller of another.
+struct Registry {
+    watched: Vec<u32>,
+    runs: usize,
+}
+
+static REGISTRY: Mutex<Registry> = Mutex::new(Registry {
+    watched: Vec::new(),
+    runs: 0,
+});
+
+fn registry() -> MutexGuard<'static, Registry> {
+    REGISTRY.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// One run under way in this process, counted while it lives.
+struct ActiveRun;
+
+impl ActiveRun {
+    fn start() -> Self {
+        registry().runs += 1;
+        ActiveRun
+    }
+}
+
+impl Drop for ActiveRun {
+    fn drop(&mut self) {
+        let mut r = registry();
+        r.runs = r.runs.saturating_sub(1);
+    }
+}
+
+/// Runs `spawn` and registers the child it starts as watched, under the registry's lock.
+fn spawn_watched<T>(
+    spawn: impl FnOnce() -> anyhow::Result<T>,
+    pid: impl Fn(&T) -> u32,
+) -> anyhow::Result<T> {
+    let mut r = registry();
+    let started = spawn()?;
+    r.watched.push(pid(&started));
+    Ok(started)
+}
+
+fn unwatch(pid: u32) {
+    registry().watched.retain(|&p| p != pid);
+}
+
+/// A process as /proc/PID/stat shows it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct ProcStat {
+    pid: i32,
+    ppid: i32,
+    pgrp: i32,
+    /// Exited, not yet reaped.
+    zombie: bool,
+    name: String,
+}
+
+/// Parses /proc/PID/stat: `pid (comm) state ppid pgrp …`, the command name possibly holding
+/// spaces and parentheses.
+fn parse_stat(text: &str) -> Option<ProcStat> {
+    let open = text.find('(')?;
+    let close = text.rfind(')')?;
+    let pid = text.get(..open)?.trim().parse().ok()?;
+    let name = text.get(open + 1..close)?.to_string();
+    let mut fields = text.get(close + 1..)?.split_whitespace();
+    let state = fields.next()?;
+    let ppid = fields.next()?.parse().ok()?;
+    let pgrp = fields.next()?.parse().ok()?;
+    Some(ProcStat {
+        pid,
+        ppid,
+        pgrp,
+        zombie: state == "Z" || state == "X",
+        name,
+    })
+}
+
+/// Every process of the system (Linux: /proc; elsewhere none is found).
+fn processes() -> Vec<ProcStat> {
+    #[cfg(target_os = "linux")]
+    if let Ok(dir) = std::fs::read_dir("/proc") {
+        return dir
+            .filter_map(|e| {
+                let e = e.ok()?;
+                if !e.file_name().to_str()?.bytes().all(|b| b.is_ascii_digit()) {
+                    return None;
+                }
+                parse_stat(&std::fs::read_to_string(e.path().join("stat")).ok()?)
+            })
+            .collect();
+    }
+    Vec::new()
+}
+
+/// What a run left behind, among `all`: the members of its controllers' process `groups`
+/// and, when it is `alone` (no other run of this launcher under way), every child of the
+/// launcher `me`; with all their descendants. Never the launcher, a watched child, nor what
+/// descends from one.
+fn left_behind(
+    all: &[ProcStat],
+    me: i32,
+    watched: &[u32],
+    groups: &[i32],
+    alone: bool,
+) -> Vec<ProcStat> {
+    let eligible =
+        |p: &ProcStat| p.pid != me && p.pid > 0 && !watched.iter().any(|&w| w as i32 == p.pid);
+    let mut found: BTreeMap<i32, &ProcStat> = all
+        .iter()
+        .filter(|p| eligible(p) && (groups.contains(&p.pgrp) || (alone && p.ppid == me)))
+        .map(|p| (p.pid, p))
+        .collect();
+    loop {
+        let before = found.len();
+        for p in all {
+            if eligible(p) && !found.contains_key(&p.pid) && found.contains_key(&p.ppid) {
+                found.insert(p.pid, p);
+            }
+        }
+        if found.len() == before {
+            break;
+        }
+    }
+    found.into_values().cloned().collect()
+}
+
+/// Reaps the zombies among `all` that are children of the launcher `me` and not watched:
+/// orphans it adopted as a subreaper (a watched child is reaped by its `Child`).
+fn reap(all: &[ProcStat], me: i32, watched: &[u32]) {
+    for p in all
+        .iter()
+        .filter(|p| p.zombie && p.ppid == me && !watched.contains(&(p.pid as u32)))
+    {
+        let _ = waitpid(Pid::from_raw(p.pid), Some(WaitPidFlag::WNOHANG));
+    }
+}
+
+/// Reaps the orphans the launcher adopted that have exited.
+fn reap_orphans() {
+    let r = registry();
+    reap(&processes(), std::process::id() as i32, &r.watched);
+}
+
+/// What [`end_leftovers`] found and did.
+#[derive(Debug, Default)]
+struct Ended {
+    /// Pid and name of every process it signalled.
+    found: BTreeMap<i32, String>,
+    /// How many of them needed SIGKILL.
+    killed: usize,
+    /// Those still there when it gave up.
+    left: Vec<i32>,
+}
+
+/// Ends what a run left behind once its plant and controller have exited ([`left_behind`]):
+/// SIGTERM to its controllers' process groups and to each process found, found again every
+/// 10 ms (a process that dies hands its children to the launcher), SIGKILL to what is still
+/// there after [`STOP_GRACE`], everything reaped; it gives up 2 s after that.
+fn end_leftovers(groups: &[i32]) -> Ended {
+    let me = std::process::id() as i32;
+    let start = Instant::now();
+    let mut ended = Ended::default();
+    let mut termed = HashSet::new();
+    let mut killed = HashSet::new();
+    let mut groups_termed = false;
+    loop {
+        let alive: Vec<ProcStat> = {
+            let r = registry();
+            let all = processes();
+            reap(&all, me, &r.watched);
+            left_behind(&all, me, &r.watched, groups, r.runs <= 1)
+                .into_iter()
+                .filter(|p| !p.zombie)
+                .collect()
+        };
+        if alive.is_empty() {
+            break;
+        }
+        let late = start.elapsed() >= STOP_GRACE;
+        if start.elapsed() >= STOP_GRACE + Duration::from_secs(2) {
+            ended.left = alive.iter().map(|p| p.pid).collect();
+            break;
+        }
+        if !groups_termed {
+            groups_termed = true;
+            for &g in groups {
+                if alive.iter().any(|p| p.pgrp == g) {
+                    let _ = killpg(Pid::from_raw(g), Signal::SIGTERM);
+                }
+            }
+        }
+        for p in &alive {
+            ended.found.entry(p.pid).or_insert_with(|| p.name.clone());
+            let pid = Pid::from_raw(p.pid);
+            if late {
+                if killed.insert(p.pid) {
+                    ended.killed += 1;
+                }
+                let _ = kill(pid, Signal::SIGKILL);
+            } else if termed.insert(p.pid) {
+                let _ = kill(pid, Signal::SIGTERM);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    ended
+}
+
+/// A child of a run (the plant, or the controller of the moment) and what the launcher did
+/// to it.
+struct Watched {
+    name: &'static str,
+    child: Child,
+    /// What it is in messages: the controller's name or command.
+    what: String,
+    /// The process group it leads (a controller).
+    group: Option<Pid>,
+    /// The end of its stderr (a controller).
+    tail: Option<StderrTail>,
+    status: Option<ExitStatus>,
+    ended_at: Option<Instant>,
+    /// When the launcher sends it SIGTERM, and SIGKILL.
+    term_at: Option<Instant>,
+    kill_at: Option<Instant>,
+    termed: bool,
+    killed: bool,
+}
+
+impl Watched {
+    fn plant(child: Child) -> Self {
+        Watched::new("plant", child, String::new(), None, None)
+    }
+
+    /// A controller, which leads a process group of its own.
+    fn controller(child: Child, what: String, tail: StderrTail) -> Self {
+        let group = Pid::from_raw(child.id() as i32);
+        Watched::new("controller", child, what, Some(group), Some(tail))
+    }
+
+    fn new(
+        name: &'static str,
+        child: Child,
+        what: String,
+        group: Option<Pid>,
+        tail: Option<StderrTail>,
+    ) -> Self {
+        Watched {
+            name,
+            child,
+            what,
+            group,
+            tail,
+            status: None,
+            ended_at: None,
+            term_at: None,
+            kill_at: None,
+            termed: false,
+            killed: false,
+        }
+    }
+
+    fn running(&self) -> bool {
+        self.status.is_none()
+    }
+
+    /// Signalled by the launcher rather than ended by itself.
+    fn stopped(&self) -> bool {
+        self.termed || self.killed
+    }
+
+    /// When it failed by itself (exited unsuccessfully before the launcher signalled it).
+    fn failed_at(&self) -> Option<Instant> {
+        match self.status {
+            Some(s) if !s.success() && !self.stopped() => self.ended_at,
+            _ => None,
+        }
+    }
+
+    fn ended(&mut self, status: ExitStatus) {
+        self.status = Some(status);
+        self.ended_at = Some(Instant::now());
+        unwatch(self.child.id());
+    }
+
+    fn poll(&mut self) -> std::io::Result<()> {
+        if self.running() {
+            if let Some(s) = self.child.try_wait()? {
+                self.ended(s);
+            }
+        }
+        Ok(())
+    }
+
+    /// SIGTERM at `term` (if given) and SIGKILL at `kill`, or earlier if already planned.
+    fn stop_at(&mut self, term: Option<Instant>, kill: Instant) {
+        if let Some(t) = term {
+            self.term_at = Some(self.term_at.map_or(t, |u| u.min(t)));
+        }
+        self.kill_at = Some(self.kill_at.map_or(kill, |u| u.min(kill)));
+    }
+
+    /// `signal` to the process, or to its whole group.
+    fn signal(&self, signal: Signal) {
+        let _ = match self.group {
+            Some(g) => killpg(g, signal),
+            None => kill(Pid::from_raw(self.child.id() as i32), signal),
+        };
+    }
+
+    /// Sends what is due at `now`.
+    fn enforce(&mut self, now: Instant) -> std::io::Result<()> {
+        if !self.running() {
+            return Ok(());
+        }
+        if self.kill_at.is_some_and(|t| t <= now) {
+            self.signal(Signal::SIGKILL);
+            let _ = self.child.kill();
+            self.killed = true;
+            let s = self.child.wait()?;
+            self.ended(s);
+        } else if !self.termed && self.term_at.is_some_and(|t| t <= now) {
+            self.signal(Signal::SIGTERM);
+            self.termed = true;
+        }
+        Ok(())
+    }
+
+    /// Kills it (and its group) and reaps it, for a run that ends in an error.
+    fn abandon(&mut self) {
+        if self.running() {
+            self.signal(Signal::SIGKILL);
+            let _ = self.child.kill();
+            if let Ok(s) = self.child.wait() {
+                self.ended(s);
+            }
+        }
+    }
+
+    /// How it failed by itself, for the run's error: its exit status and, for a controller,
+    /// the last lines of its stderr.
+    fn failure(&self) -> String {
+        let status = self.status.map_or("unknown".into(), |s| s.to_string());
+        let who = if self.what.is_empty() {
+            format!("the {}", self.name)
+        } else {
+            format!("the {} ({})", self.name, self.what)
+        };
+        let said = self
+            .tail
+            .as_ref()
+            .map(|t| t.last_lines(3))
+            .unwrap_or_default();
+        if said.is_empty() {
+            format!("{who} failed ({status})")
+        } else {
+            format!(
+                "{who} failed ({status}); its stderr ended with: {}",
+                said.join(" | ")
+            )
+        }
+    }
+}
+
+/// Spawns `cosim plant` and the controller for the run and watches both. A controller that
+/// fails ends a lockstep run: the plant is given [`PLANT_NOTICE`] to end by itself, then
+/// SIGTERM (in real time, where a plant rides out a lost controller, the step timeout plus
+/// 2 s). A controller still running [`CONTROLLER_NOTICE`] after the plant has ended gets
+/// SIGTERM to its process group, and SIGKILL [`STOP_GRACE`] later. Then whatever the run's
+/// processes left behind is ended ([`end_leftovers`]), so nothing outlives the run.
 fn run_processes(
     spec: &RunSpec,
     transport: TransportKind,
@@ -392,124 +889,248 @@ fn run_processes(
             placement.wait,
             &controller_link,
         )
+        .map(|(program, args)| (program, args, choice.describe()))
     };
-    let (ctrl_exe, ctrl_args) = controller_command(&spec.controller)?;
+    let (ctrl_exe, ctrl_args, ctrl_what) = controller_command(&spec.controller)?;
     // The controllers that take over, in order; each starts when the one before has left
     // (the run's command service admits one publisher).
-    let mut next: std::collections::VecDeque<(PathBuf, Vec<String>)> = successors
+    let mut next: VecDeque<(PathBuf, Vec<String>, String)> = successors
         .iter()
         .map(&controller_command)
         .collect::<anyhow::Result<_>>()?;
-    let mut plant = child(&exe, &plant_args, &exe)?;
-    pin(&plant, placement.plant_cpu, "plant");
-    let controller = match child(&ctrl_exe, &ctrl_args, &exe) {
-        Ok(c) => {
+    let _active = ActiveRun::start();
+    let start_controller = |program: &Path, args: &[String], what: String| {
+        spawn_watched(|| controller_child(program, args, &exe), |(c, _)| c.id()).map(|(c, tail)| {
             pin(&c, placement.controller_cpu, "controller");
-            c
-        }
+            Watched::controller(c, what, tail)
+        })
+    };
+    let plant = spawn_watched(|| child(&exe, &plant_args, &exe), Child::id)?;
+    pin(&plant, placement.plant_cpu, "plant");
+    let mut plant = Watched::plant(plant);
+    let mut controller = match start_controller(&ctrl_exe, &ctrl_args, ctrl_what) {
+        Ok(c) => c,
         Err(e) => {
             // No plant may be left waiting for a controller that never started.
-            let _ = plant.kill();
-            let _ = plant.wait();
+            plant.abandon();
+            end_leftovers(&[]);
             return Err(e);
         }
     };
-    let mut children = [("plant", plant), ("controller", controller)];
+    // Every controller's process group, for the clean-up at the end.
+    let mut groups: Vec<i32> = controller.group.iter().map(|g| g.as_raw()).collect();
     let grace = Duration::from_secs_f64(cfg.transport.step_timeout) + Duration::from_secs(2);
-    let mut status: [Option<ExitStatus>; 2] = [None, None];
-    let mut first_failure: Option<Instant> = None;
     let mut interrupted: Option<Instant> = None;
-    let mut killed = [false; 2];
     // An error while watching (a failed wait, a successor that cannot start) must not leave a
     // child running, nor the CPU claims released while it runs.
     let watched = (|| -> anyhow::Result<()> {
+        let mut reaped_at = Instant::now();
         loop {
-            for (i, (_, c)) in children.iter_mut().enumerate() {
-                if status[i].is_none() {
-                    if let Some(s) = c.try_wait()? {
-                        status[i] = Some(s);
-                        if !s.success() && first_failure.is_none() {
-                            first_failure = Some(Instant::now());
+            // The controller first: of two seen ended at once, a plant that noticed a dead
+            // controller only followed it.
+            controller.poll()?;
+            plant.poll()?;
+            // A controller handed over from ends successfully while the plant goes on: start the
+            // one that takes over (what the one before left running is told to stop).
+            if plant.running() && controller.status.is_some_and(|s| s.success()) {
+                if let Some((program, args, what)) = next.pop_front() {
+                    controller.signal(Signal::SIGTERM);
+                    controller = start_controller(&program, &args, what)?;
+                    groups.extend(controller.group.map(|g| g.as_raw()));
+                }
+            }
+            if !plant.running() && !controller.running() {
+                break;
+            }
+            let now = Instant::now();
+            if cosim_plant::STOP.load(Ordering::Relaxed) && interrupted.is_none() {
+                // Ctrl-C or SIGTERM: ask the plant to stop (it flushes its outputs and tells the
+                // controller, which then exits by itself: a controller stopped first would
+                // turn the stop into a fault); kill whatever is left after the grace period.
+                interrupted = Some(now);
+                plant.stop_at(Some(now), now + INTERRUPT_GRACE);
+                controller.stop_at(None, now + INTERRUPT_GRACE);
+            }
+            if plant.running() {
+                if let Some(t) = controller.failed_at() {
+                    match spec.mode {
+                        // Without its controller a lockstep plant cannot go on.
+                        Mode::Lockstep => plant.stop_at(Some(t + PLANT_NOTICE), t + grace),
+                        // A real-time plant rides out a lost controller (docs/realtime.md).
+                        Mode::Realtime => {
+                            plant.stop_at(Some(t + grace), t + grace + INTERRUPT_GRACE)
                         }
                     }
                 }
             }
-            // A controller handed over from ends successfully while the plant goes on: start the
-            // one that takes over.
-            if status[0].is_none() && status[1].is_some_and(|s| s.success()) {
-                if let Some((program, args)) = next.pop_front() {
-                    children[1].1 = child(&program, &args, &exe)?;
-                    pin(&children[1].1, placement.controller_cpu, "controller");
-                    status[1] = None;
+            if controller.running() {
+                if let Some(t) = plant.ended_at {
+                    let term = t + CONTROLLER_NOTICE;
+                    controller.stop_at(Some(term), term + STOP_GRACE);
                 }
             }
-            if status.iter().all(Option::is_some) {
-                break;
-            }
-            if cosim_plant::STOP.load(Ordering::Relaxed) && interrupted.is_none() {
-                // Ctrl-C or SIGTERM: ask the plant to stop (it flushes its outputs and tells the
-                // controller), then the controller; kill whatever is left after the grace period.
-                interrupted = Some(Instant::now());
-                // Only the plant: it stops at its next step and tells the controller, which then
-                // exits by itself (a controller killed first would turn the stop into a fault).
-                if status[0].is_none() {
-                    let pid = nix::unistd::Pid::from_raw(children[0].1.id() as i32);
-                    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-                }
-            }
-            let expired =
-                |t: Option<Instant>, limit: Duration| t.is_some_and(|t| t.elapsed() > limit);
-            if expired(first_failure, grace) || expired(interrupted, Duration::from_secs(5)) {
-                for (i, (_, c)) in children.iter_mut().enumerate() {
-                    if status[i].is_none() {
-                        let _ = c.kill();
-                        status[i] = Some(c.wait()?);
-                        killed[i] = true;
-                    }
-                }
-                break;
+            plant.enforce(now)?;
+            controller.enforce(now)?;
+            if reaped_at.elapsed() >= Duration::from_millis(500) {
+                reap_orphans();
+                reaped_at = Instant::now();
             }
             std::thread::sleep(Duration::from_millis(2));
         }
         Ok(())
     })();
-    if let Err(e) = watched {
-        for (i, (_, c)) in children.iter_mut().enumerate() {
-            if status[i].is_none() {
-                let _ = c.kill();
-                let _ = c.wait();
-            }
-        }
-        return Err(e);
+    if watched.is_err() {
+        plant.abandon();
+        controller.abandon();
     }
-    // The one that failed by itself first; one the launcher had to stop afterwards only
-    // followed it.
-    let failed: Vec<String> = children
-        .iter()
-        .zip(&status)
-        .zip(killed)
-        .filter(|((_, s), _)| !s.is_some_and(|s| s.success()))
-        .map(|(((name, _), s), killed)| {
-            if killed {
-                format!("{name} (stopped by the launcher after the other failed)")
+    let ended = end_leftovers(&groups);
+    if !ended.found.is_empty() {
+        let list: Vec<String> = ended
+            .found
+            .iter()
+            .map(|(pid, name)| format!("{pid} ({name})"))
+            .collect();
+        eprintln!(
+            "cosim: warning: run {}: ended {} process(es) left behind by the run's processes: \
+             {}{}{}",
+            spec.run_id,
+            ended.found.len(),
+            list.join(", "),
+            if ended.killed > 0 {
+                format!("; {} of them with SIGKILL", ended.killed)
             } else {
-                format!("{name} ({})", s.map_or("unknown".into(), |s| s.to_string()))
+                String::new()
+            },
+            if ended.left.is_empty() {
+                String::new()
+            } else {
+                format!("; still there: {:?}", ended.left)
             }
-        })
-        .collect();
+        );
+    }
+    watched?;
     if interrupted.is_some() {
         bail!("interrupted; outputs so far are in {}", spec.out.display());
     }
+    // The ones that failed by themselves, first first; the one the launcher had to stop
+    // afterwards only followed.
+    let mut failed: Vec<&Watched> = [&plant, &controller]
+        .into_iter()
+        .filter(|w| w.failed_at().is_some())
+        .collect();
+    failed.sort_by_key(|w| w.failed_at());
     if !failed.is_empty() {
+        let mut parts: Vec<String> = failed.iter().map(|w| w.failure()).collect();
+        for w in [&plant, &controller] {
+            if w.stopped() && !w.status.is_some_and(|s| s.success()) {
+                parts.push(format!("the {} was stopped by the launcher", w.name));
+            }
+        }
         bail!(
-            "run {}: {} failed; outputs so far are in {}",
+            "run {}: {}; outputs so far are in {}",
             spec.run_id,
-            failed.join(" and "),
+            parts.join("; "),
             spec.out.display()
         );
     }
-    let text = std::fs::read_to_string(spec.out.join("summary.json"))
-        .with_context(|| format!("run {}: no summary.json", spec.run_id))?;
+    if controller.stopped() {
+        eprintln!(
+            "cosim: warning: run {}: the controller was still running {} s after the plant had \
+             ended: its process group was sent SIGTERM{}",
+            spec.run_id,
+            CONTROLLER_NOTICE.as_secs_f64(),
+            if controller.killed {
+                format!(", and SIGKILL {} s later", STOP_GRACE.as_secs_f64())
+            } else {
+                String::new()
+            }
+        );
+    }
+    if plant.stopped() {
+        bail!(
+            "run {}: the plant was stopped by the launcher ({}); outputs so far are in {}",
+            spec.run_id,
+            plant.status.map_or("unknown".into(), |s| s.to_string()),
+            spec.out.display()
+        );
+    }
+    let path = spec.out.join("summary.json");
+    let text = cosim_common::formats::read_back_text(&path, 16 << 20)
+        .with_context(|| format!("run {}: cannot read {}", spec.run_id, path.display()))?;
     serde_json::from_str(&text)
-        .with_context(|| format!("run {}: unreadable summary.json", spec.run_id))
+        .with_context(|| format!("run {}: unreadable {}", spec.run_id, path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p(pid: i32, ppid: i32, pgrp: i32, zombie: bool) -> ProcStat {
+        ProcStat {
+            pid,
+            ppid,
+            pgrp,
+            zombie,
+            name: format!("p{pid}"),
+        }
+    }
+
+    #[test]
+    fn a_stat_line_is_parsed_whatever_the_command_name_holds() {
+        let s = parse_stat("4242 (a (b) c) S 17 4242 4242 0 -1 4194560 99 0").unwrap();
+        assert_eq!(
+            s,
+            ProcStat {
+                pid: 4242,
+                ppid: 17,
+                pgrp: 4242,
+                zombie: false,
+                name: "a (b) c".into()
+            }
+        );
+        assert!(parse_stat("7 (sleep) Z 1 7 7").unwrap().zombie);
+        assert_eq!(parse_stat("7 (sleep"), None);
+        assert_eq!(parse_stat("x (sleep) S 1 7"), None);
+        assert_eq!(parse_stat(""), None);
+    }
+
+    /// The launcher is 100; 200 is a watched plant (with a child 201), 300 a controller's
+    /// group: 301 its member reparented to the launcher, 302 a setsid child of 301, 303 a
+    /// child of 302; 400 an orphan of no group, 500 someone else's process.
+    fn tree() -> Vec<ProcStat> {
+        vec![
+            p(100, 1, 100, false),
+            p(200, 100, 100, false),
+            p(201, 200, 100, false),
+            p(301, 100, 300, false),
+            p(302, 301, 302, false),
+            p(303, 302, 302, true),
+            p(400, 100, 400, false),
+            p(500, 1, 500, false),
+        ]
+    }
+
+    fn pids(v: Vec<ProcStat>) -> Vec<i32> {
+        v.into_iter().map(|p| p.pid).collect()
+    }
+
+    #[test]
+    fn what_a_run_left_behind_is_its_groups_and_their_descendants_never_a_watched_child() {
+        let all = tree();
+        assert_eq!(
+            pids(left_behind(&all, 100, &[200], &[300], false)),
+            vec![301, 302, 303],
+            "beside another run: its own group and what descends from it"
+        );
+        assert_eq!(
+            pids(left_behind(&all, 100, &[200], &[300], true)),
+            vec![301, 302, 303, 400],
+            "alone: every child of the launcher too, but not the watched one"
+        );
+        assert_eq!(
+            pids(left_behind(&all, 100, &[], &[], true)),
+            vec![200, 201, 301, 302, 303, 400]
+        );
+        assert!(left_behind(&all, 100, &[200], &[], false).is_empty());
+    }
 }
