@@ -282,17 +282,14 @@ impl Kdc {
     }
 }
 
-/// The tip orientation at the run's initial configuration: what a pose task holds.
+/// The tip orientation at the run's initial configuration: what a pose task holds
+/// ([`RunConfig::initial_tip_rotation`], the one the plant measures errors against).
 pub fn initial_orientation(
     cfg: &RunConfig,
     model: &RobotModel,
 ) -> Result<Matrix3<f64>, ControlError> {
-    let q0 = cfg
-        .initial_q(model)
-        .map_err(|e| ControlError::Config(e.to_string()))?;
-    let mut data = RobotData::new(model);
-    cosim_common::physics::dynamics::forward_kinematics(model, &mut data, &q0);
-    Ok(data.tip_rot)
+    cfg.initial_tip_rotation(model)
+        .map_err(|e| ControlError::Config(e.to_string()))
 }
 
 /// How [`KdcController`] treats actuator limits.

@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::physics::ik::{max_manipulability_3r, solve_from_seed, Elbow};
 use crate::physics::model::{Link, RobotModel, TaskSpace, TorqueLimit};
+use crate::physics::target::TaskTarget;
 use crate::physics::trajectory::Trajectory;
 
 /// A configuration that cannot be used.
@@ -1012,6 +1013,28 @@ impl RunConfig {
                 format!("unknown rule {other:?}: use \"max-manipulability\", \"ik\" or a list of joint positions"),
             )),
         }
+    }
+
+    /// The tip orientation at the initial configuration: what a pose task holds.
+    pub fn initial_tip_rotation(
+        &self,
+        model: &RobotModel,
+    ) -> Result<nalgebra::Matrix3<f64>, ConfigError> {
+        let q0 = self.initial_q(model)?;
+        let mut data = crate::physics::dynamics::RobotData::new(model);
+        crate::physics::dynamics::forward_kinematics(model, &mut data, &q0);
+        Ok(data.tip_rot)
+    }
+
+    /// The task this run asks for ([`TaskTarget`]): the `[task]` trajectory and, for a pose
+    /// task, the initial tip orientation held.
+    pub fn task_target(&self, model: &RobotModel) -> Result<TaskTarget, ConfigError> {
+        Ok(TaskTarget::new(
+            self.task.clone(),
+            &self.initial_tip_rotation(model)?,
+            model.task_dim(),
+            self.dt_ns(),
+        ))
     }
 
     /// The initial joint velocities (zero unless given).

@@ -7,4 +7,5 @@ pub mod ik;
 pub mod linalg;
 pub mod model;
 pub mod null_space;
+pub mod target;
 pub mod trajectory;

@@ -106,6 +106,17 @@ fn joint_pd_holds_a_vertical_arm_at_its_start_against_gravity() {
         .flat_map(|row| q.iter().map(move |&c| (row[c] - first[c]).abs()))
         .fold(0.0, f64::max);
     assert!(drift < 1e-9, "the arm moved by {drift} rad");
+    // joint-pd reports the start as its target, so by its own report it tracks perfectly;
+    // the configured task circles (radius 0.1 m from the start point) and the summary's
+    // errors are measured against it: 2 R = 0.2 m when the circle passes opposite the start.
+    assert_eq!(summary.errors_against, "configured task");
+    let e = summary.position_error.max;
+    assert!((0.199..=0.2 + 1e-9).contains(&e), "position error {e} m");
+    assert!(
+        summary.reported_target_differs_steps > 1900,
+        "{}",
+        summary.reported_target_differs_steps
+    );
     let tau1 = log.column("tau1").unwrap();
     assert!(
         first[tau1].abs() > 1.0,

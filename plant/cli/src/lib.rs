@@ -124,6 +124,8 @@ fn with_outputs(
     let model = spec.cfg.model()?;
     let mut outputs = RunOutputs::create(out, run_id, label, &model, spec.cfg.sim.dt)
         .with_context(|| format!("cannot create outputs in {}", out.display()))?;
+    // Errors against what the run asked, not what its controller says it pursued.
+    outputs.set_task_target(spec.cfg.task_target(&model)?);
     cosim_plant::output::write_model_file(out, &model, spec.cfg.dt_ns())
         .with_context(|| format!("cannot write the model description in {}", out.display()))?;
     if spec.cfg.output.mcap {

@@ -390,6 +390,12 @@ impl RunOutputs {
         self.progress = Some(progress);
     }
 
+    /// Measures `summary.json`'s task errors against the run's configured task
+    /// ([`SummaryRecorder::set_task_target`]).
+    pub fn set_task_target(&mut self, target: cosim_common::physics::target::TaskTarget) {
+        self.summary.set_task_target(target);
+    }
+
     /// Records in `summary.json` the `[controller]` table the run's controller was given.
     pub fn set_controller_params(&mut self, params: serde_json::Value) {
         self.summary.set_controller_params(params);

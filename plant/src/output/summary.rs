@@ -7,6 +7,7 @@ use std::io::Write;
 use std::path::Path;
 
 use cosim_common::physics::model::RobotModel;
+use cosim_common::physics::target::TaskTarget;
 use cosim_common::placement::Placement;
 use serde::{Deserialize, Serialize};
 
@@ -102,6 +103,17 @@ pub struct Summary {
     /// Task space: "planar", "position" or "pose".
     #[serde(default)]
     pub task_space: String,
+    /// What the task errors are measured against: `"configured task"` (the run
+    /// configuration's `[task]`, as the plant computes it) or, where the plant was given no
+    /// task (a recorder used on its own), `"reported target"` (the `p_d`, `v_d` of each
+    /// command).
+    #[serde(default)]
+    pub errors_against: String,
+    /// Steps whose command reported a target (`p_d`, `v_d`) other than the configured task
+    /// (by more than 1e-9 in any coordinate): the log's `p_d`/`v_d` columns then show what
+    /// the controller pursued, not what the run asked. 0 for the built-in laws.
+    #[serde(default)]
+    pub reported_target_differs_steps: u64,
     /// Task position error |p_d − p| (the tip position part), m.
     pub position_error: ErrorStats,
     /// Task velocity error |ṗ_d − ṗ| (linear part), m/s.
@@ -387,6 +399,8 @@ pub struct SummaryRecorder {
     realtime: Option<RealtimeCounts>,
     allocation: AllocAcc,
     rss_start: u64,
+    target: Option<TaskTarget>,
+    target_differs: u64,
 }
 
 impl SummaryRecorder {
@@ -421,7 +435,15 @@ impl SummaryRecorder {
             realtime: None,
             allocation: AllocAcc::default(),
             rss_start: 0,
+            target: None,
+            target_differs: 0,
         }
+    }
+
+    /// Measures the task errors against `target`, the run's configured task, instead of
+    /// the target each command reports.
+    pub fn set_task_target(&mut self, target: TaskTarget) {
+        self.target = Some(target);
     }
 
     /// Records the `[controller]` table the run's controller was given.
@@ -485,6 +507,13 @@ impl SummaryRecorder {
                 })
                 .collect(),
             task_space: self.model.task_space().name().into(),
+            errors_against: if self.target.is_some() {
+                "configured task"
+            } else {
+                "reported target"
+            }
+            .into(),
+            reported_target_differs_steps: self.target_differs,
             position_error: self.pos.stats(),
             velocity_error: self.vel.stats(),
             orientation_error: (m == 6).then(|| self.rot.stats()),
@@ -529,12 +558,25 @@ impl Recorder for SummaryRecorder {
             self.not_held += 1;
         }
         let lin = m.min(3);
-        self.pos.add(norm(&rec.p[..lin], &rec.p_d[..lin]));
-        self.vel.add(norm(&rec.v[..lin], &rec.v_d[..lin]));
+        // The target the errors are measured against: the configured task where the plant
+        // has it, so that a controller reporting a target of its own cannot shrink them.
+        let (mut p_d, mut v_d) = (rec.p_d, rec.v_d);
+        if let Some(target) = &self.target {
+            target.at_step(rec.step, &mut p_d, &mut v_d);
+            let differs = |a: &[f64], b: &[f64]| {
+                a.iter()
+                    .zip(b)
+                    .any(|(x, y)| x.is_finite() && (x - y).abs() > 1e-9)
+            };
+            if differs(&rec.p_d[..m], &p_d[..m]) || differs(&rec.v_d[..m], &v_d[..m]) {
+                self.target_differs += 1;
+            }
+        }
+        self.pos.add(norm(&rec.p[..lin], &p_d[..lin]));
+        self.vel.add(norm(&rec.v[..lin], &v_d[..lin]));
         if m == 6 {
-            self.rot
-                .add(orientation_angle(&rec.p[3..6], &rec.p_d[3..6]));
-            self.ang.add(norm(&rec.v[3..6], &rec.v_d[3..6]));
+            self.rot.add(orientation_angle(&rec.p[3..6], &p_d[3..6]));
+            self.ang.add(norm(&rec.v[3..6], &v_d[3..6]));
         }
         let (pos_out, vel_out) = self.model.state_limit_violations(&rec.q[..n], &rec.qd[..n]);
         for i in 0..n {
@@ -609,6 +651,47 @@ mod tests {
             s.record(&r, true).unwrap();
         }
         s
+    }
+
+    /// A controller that holds the arm still and reports where the tip is as its target: by
+    /// its own report it has no error at all.
+    #[test]
+    fn errors_are_measured_against_the_configured_task_not_a_target_the_controller_reports() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper.toml");
+        let cfg = cosim_common::formats::config::RunConfig::from_file(&path).unwrap();
+        let model = cfg.model().unwrap();
+        let start = cfg.task.start();
+        let mut held = record(0, [0.0, 0.0], [0.0; 3], 0);
+        held.p[..2].copy_from_slice(&[start[0] + 0.003, start[1] + 0.004]);
+        held.p_d = held.p;
+        held.v_d = held.v;
+
+        let mut fooled = SummaryRecorder::new("r", "r", &model, cfg.sim.dt);
+        fooled.record(&held, true).unwrap();
+        let fooled = fooled.summary(None, 0.0, None);
+        assert_eq!(fooled.position_error.max, 0.0);
+        assert_eq!(fooled.errors_against, "reported target");
+
+        let mut s = SummaryRecorder::new("r", "r", &model, cfg.sim.dt);
+        s.set_task_target(cfg.task_target(&model).unwrap());
+        s.record(&held, true).unwrap();
+        let s = s.summary(None, 0.0, None);
+        // |(3, 4)| mm from x_d(0), the trajectory's start.
+        assert!(
+            (s.position_error.max - 0.005).abs() < 1e-12,
+            "{:?}",
+            s.position_error
+        );
+        assert_eq!(s.errors_against, "configured task");
+        assert_eq!(s.reported_target_differs_steps, 1);
+
+        // A command that reports the configured target is not counted as differing.
+        let mut honest = held;
+        honest.p_d[..2].copy_from_slice(&start[..2]);
+        let mut s = SummaryRecorder::new("r", "r", &model, cfg.sim.dt);
+        s.set_task_target(cfg.task_target(&model).unwrap());
+        s.record(&honest, true).unwrap();
+        assert_eq!(s.summary(None, 0.0, None).reported_target_differs_steps, 0);
     }
 
     #[test]
