@@ -1,12 +1,13 @@
 //! `cosim check determinism`: one configuration and one controller, run several times over
-//! two processes (and once in one process where the controller allows), every `log.csv`
-//! compared with the first. Either they are identical (and their SHA-1 is printed), or the
+//! two processes (and once in one process where the controller and the configuration allow),
+//! every `log.csv` compared with the first. Either they are identical (and their SHA-1 is printed), or the
 //! first differing step and column are named with both values and the runs they come from.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
+use cosim_common::formats::config::RunConfig;
 use cosim_common::transport::TransportKind;
 
 use crate::supervisor::{fresh_run_id, ControllerChoice, Mode, RunSpec, RunTransport};
@@ -123,16 +124,31 @@ impl fmt::Display for DeterminismReport {
     }
 }
 
+/// Why a check of `controller` on `config` makes no run in one process, or `None` when it
+/// makes one: a controller command is a process of its own, and a hand-over passes the run
+/// from one controller process to the next. A configuration that cannot be read makes one
+/// (the first run reports what is wrong with it).
+fn no_in_process_run(config: &Path, controller: &ControllerChoice) -> Option<&'static str> {
+    if !matches!(controller, ControllerChoice::Builtin(_)) {
+        return Some("a controller command runs as a process of its own");
+    }
+    RunConfig::from_file(config)
+        .is_ok_and(|c| !c.handover.is_empty())
+        .then_some("[[handover]] passes the run to other controller processes")
+}
+
 /// Runs the check: `runs` lockstep runs over iceoryx2 one after another, then one in one
-/// process for a built-in controller, each in `out/<name>`; compares every log with the
-/// first. A run that fails ends the check with its error.
+/// process for a built-in controller on a configuration without `[[handover]]`, each in
+/// `out/<name>`; compares every log with the first. A run that fails ends the check with its
+/// error.
 pub fn check_determinism(opts: &DeterminismOptions) -> anyhow::Result<DeterminismReport> {
-    let in_process = matches!(opts.controller, ControllerChoice::Builtin(_));
+    let skipped = no_in_process_run(&opts.config, &opts.controller);
+    let in_process = skipped.is_none();
     let total = opts.runs + u32::from(in_process);
     if opts.runs == 0 || total < 2 {
         bail!(
-            "--runs {}: a check compares at least two runs (a controller command cannot run in \
-             one process, so it needs --runs 2 or more)",
+            "--runs {}: a check compares at least two runs (a controller command or a \
+             [[handover]] cannot run in one process, so it needs --runs 2 or more)",
             opts.runs
         );
     }
@@ -190,8 +206,7 @@ pub fn check_determinism(opts: &DeterminismOptions) -> anyhow::Result<Determinis
     Ok(DeterminismReport {
         runs,
         outcome,
-        in_process_skipped: (!in_process)
-            .then(|| "a controller command runs as a process of its own".to_string()),
+        in_process_skipped: skipped.map(str::to_string),
     })
 }
 

@@ -7,7 +7,11 @@
 //! skipped when it arrives. After `lost_after` consecutive missed steps the controller counts
 //! as lost and the plant applies `realtime.on_lost` (damping by default) until a controller
 //! answers its `Hello` again — a controller restarted under the same run id resumes from the
-//! current state. Every step is logged with its timing.
+//! current state. The gap of a hand-over (`[[handover]]`) is bounded by the same count: the
+//! steps until the next controller answers use `plant.on_miss`, and once `lost_after`
+//! consecutive steps have passed without a command the run counts as having lost its
+//! controller and `realtime.on_lost` applies until the next one binds. Every step is logged
+//! with its timing.
 //!
 //! In its steady state (a step whose command arrives in time, no event) the loop allocates
 //! nothing, recorders included: text is only formatted for events and errors.
@@ -173,10 +177,18 @@ pub fn run_realtime(
     let on_miss = spec.cfg.plant.on_miss;
     let mut hello_state = s.invitation(0);
     let handovers = spec.cfg.handover_steps();
-    // From a hand-over until the next controller's Hello: the gap is not a loss.
-    let mut handing_over = false;
+    // The step of the hand-over whose next controller has not answered yet. Its first
+    // `lost_after` steps without a command are misses (plant.on_miss), not a loss.
+    let mut handing_over: Option<u64> = None;
+    // Consecutive steps without a valid command since the last one applied, whichever
+    // controller sent it: a hand-over does not restart the count.
     let mut misses: u32 = 0;
+    // The first step without a bound controller (lost, or handed over from): the plant
+    // invites the next one from there.
     let mut lost_at: Option<u64> = None;
+    // Whether the loss has been declared (realtime.on_lost applies), after a loss or a
+    // hand-over gap of `lost_after` steps.
+    let mut declared_lost = false;
     let mut stall: Option<(u64, Duration)> = None;
     let dt = Duration::from_nanos(dt_ns);
     let stall_after = STALL_AFTER.max(dt * 10);
@@ -209,8 +221,11 @@ pub fn run_realtime(
                     k,
                 )));
                 rec.event(&Event::HandOver { step: k })?;
-                lost_at = Some(k);
-                handing_over = true;
+                // A controller already lost stays lost: its on_lost torque goes on.
+                if lost_at.is_none() {
+                    lost_at = Some(k);
+                }
+                handing_over = Some(k);
                 hello_state = s.invitation(k);
             }
             let until = deadline + budget;
@@ -292,7 +307,7 @@ pub fn run_realtime(
                                 s.bind(h.controller_token);
                                 link.controller_taken_back();
                                 lost_at = None;
-                                handing_over = false;
+                                handing_over = None;
                                 misses = 0;
                                 restart_basis = true;
                                 rec.event(&Event::ControllerBack { step: k + 1 })?;
@@ -324,6 +339,7 @@ pub fn run_realtime(
                 misses = misses.saturating_add(1);
                 if lost_at.is_none() && (peer_gone || misses >= rt.lost_after) {
                     lost_at = Some(k);
+                    declared_lost = true;
                     hello_state = s.invitation(k);
                     let detail = if peer_gone {
                         reason.to_string()
@@ -342,15 +358,31 @@ pub fn run_realtime(
                         // it up and waits for a new controller.
                         reopen(&mut link, open, k)?;
                     }
+                } else if let Some(at) = handing_over.filter(|_| !declared_lost) {
+                    if misses >= rt.lost_after {
+                        // No controller took over in time: the hold ends here, as after a
+                        // loss; the next controller is still invited every period.
+                        declared_lost = true;
+                        let detail = format!(
+                            "{misses} consecutive steps without a valid command; no controller \
+                             took over after the hand-over at step {at}"
+                        );
+                        rec.event(&Event::ControllerLost {
+                            step: k,
+                            detail: &detail,
+                        })?;
+                        if rt.on_lost == MissPolicy::Stop {
+                            return Err(PlantError::ControllerLost { step: k, detail });
+                        }
+                    }
                 }
-                let policy = if lost_at.is_some() && !handing_over {
-                    rt.on_lost
-                } else {
-                    on_miss
-                };
+                let policy = if declared_lost { rt.on_lost } else { on_miss };
                 s.apply_fallback(&state, policy, &reason, rec)?;
             }
             if restart_basis {
+                // This step had no command from it yet (on_lost after a loss); its commands
+                // apply from the next one.
+                declared_lost = false;
                 // The rejoining controller builds its null basis from the next state (k + 1);
                 // the logged one starts afresh there too, after this step's row.
                 s.plant.restart_null_basis();
@@ -365,15 +397,15 @@ pub fn run_realtime(
         Ok::<(), PlantError>(())
     })();
     // A lost controller acknowledges nothing: tell whoever listens, but do not wait.
-    let failure = match (&result, lost_at) {
-        (Err(e), _) => Some(format!("plant: {e}")),
-        (Ok(()), Some(step)) if handing_over => Some(format!(
+    let failure = match (&result, lost_at, handing_over) {
+        (Err(e), _, _) => Some(format!("plant: {e}")),
+        (Ok(()), Some(_), Some(step)) => Some(format!(
             "plant: the run was handed over at step {step} and no controller took over"
         )),
-        (Ok(()), Some(step)) => Some(format!(
+        (Ok(()), Some(step), None) => Some(format!(
             "plant: the controller was lost at step {step} and had not come back"
         )),
-        (Ok(()), None) => None,
+        (Ok(()), None, _) => None,
     };
     s.close(link.as_mut(), failure.as_deref(), lost_at.is_none());
     if let Some((from, max_late)) = stall {
@@ -385,8 +417,8 @@ pub fn run_realtime(
     }
     match (result, lost_at) {
         (Ok(()), Some(step)) => Err(PlantError::ControllerLost {
-            step,
-            detail: if handing_over {
+            step: handing_over.unwrap_or(step),
+            detail: if handing_over.is_some() {
                 "no controller took over after the hand-over".into()
             } else {
                 "still lost when the run ended".into()
