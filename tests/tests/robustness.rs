@@ -345,7 +345,13 @@ fn urdf_robot_values_are_checked() {
     panda_refused(
         "../models/panda_like.urdf",
         "../models/no_such.urdf",
-        &["robot.urdf", "no_such.urdf", "cannot read"],
+        &[
+            "robot.urdf",
+            "no_such.urdf",
+            "does not exist",
+            "taken from the directory of the configuration file",
+            "or an absolute one",
+        ],
     );
     panda_refused(
         "tip = \"panda_hand_tcp\"",

@@ -895,8 +895,29 @@ impl RunConfig {
                     task: rc.task.unwrap_or(TaskSpace::Position),
                     gravity: gravity.unwrap_or(nalgebra::Vector3::new(0.0, 0.0, -9.81)),
                 };
-                let model = crate::formats::urdf::load(path, &chain)
-                    .map_err(|e| self.invalid("robot.urdf", e.to_string()))?;
+                let model = crate::formats::urdf::load(path, &chain).map_err(|e| {
+                    if std::fs::symlink_metadata(path).is_err() {
+                        let dir = self.source.parent().unwrap_or(Path::new(""));
+                        return self.invalid(
+                            "robot.urdf",
+                            format!(
+                                "{} does not exist. A relative urdf path is taken from the \
+                                 directory of the configuration file ({}): a configuration \
+                                 copied elsewhere needs the path from its new place, or an \
+                                 absolute one (or use --set KEY=VALUE on the original instead \
+                                 of a copy)",
+                                path.display(),
+                                if dir.as_os_str().is_empty() {
+                                    Path::new(".")
+                                } else {
+                                    dir
+                                }
+                                .display()
+                            ),
+                        );
+                    }
+                    self.invalid("robot.urdf", e.to_string())
+                })?;
                 let mut limits = match rc.torque_limits {
                     LimitSource::Urdf => model.torque_limits().to_vec(),
                     LimitSource::None => vec![None; model.dof()],
