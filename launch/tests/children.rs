@@ -241,16 +241,19 @@ fn orphans_of_a_controller_are_adopted_and_reaped_while_the_run_goes_on() {
     ]);
     let launcher_pid = launcher.id() as i32;
     let pid = read_pid(&pidfile);
-    let adopted = proc_state(pid).map(|(_, ppid)| ppid);
-    // It exits after its second; then it is reaped (not left a zombie of the launcher).
+    // Its parent is the subshell until that exits, then the launcher; once it exits after its
+    // second it is reaped (not left a zombie of the launcher).
     let start = Instant::now();
-    let mut reaped = false;
+    let (mut adopted, mut reaped) = (false, false);
     while start.elapsed() < Duration::from_secs(10) {
-        if proc_state(pid).is_none() {
-            reaped = true;
-            break;
+        match proc_state(pid) {
+            Some((_, ppid)) => adopted |= ppid == launcher_pid,
+            None => {
+                reaped = true;
+                break;
+            }
         }
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(20));
     }
     let running = proc_state(launcher_pid).is_some_and(|(s, _)| s != 'Z');
     nix::sys::signal::kill(
@@ -260,11 +263,7 @@ fn orphans_of_a_controller_are_adopted_and_reaped_while_the_run_goes_on() {
     .unwrap();
     let (o, _) = wait_bounded(launcher, Duration::from_secs(20));
     assert!(running, "the run ended too early: {}", stderr(&o));
-    assert_eq!(
-        adopted,
-        Some(launcher_pid),
-        "the orphan's parent is the launcher"
-    );
+    assert!(adopted, "the orphan's parent became the launcher");
     assert!(reaped, "the orphan (pid {pid}) was left a zombie");
 }
 
