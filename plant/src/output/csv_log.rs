@@ -1,11 +1,12 @@
 //! `log.csv`, the file format: a header of column names ([`csv_header`]) and one row per
 //! logged step, every f64 in its shortest text that parses back to the same number (Rust's
 //! `Display`), so a log read back ([`read_log`]) gives the recorded values exactly. Written by
-//! [`CsvLog`] as the run goes.
+//! [`CsvLog`] as the run goes, in whole rows: a disk that fills leaves the log ending on its
+//! last whole row.
 
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
-use std::path::Path;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
 
 use super::{Recorder, StepRecord};
 use crate::out_dir::create_file;
@@ -85,41 +86,157 @@ pub const ALLOCATION_COLUMNS: [&str; 4] = [
 
 /// Writes `log.csv`: the header when created, then the row of every step recorded with
 /// `write_row`.
+///
+/// Rows are gathered in a buffer of whole rows and written with `write(2)` directly, so the
+/// writer always knows how far the file holds whole rows. When a write fails (a full disk, a
+/// quota), the file is truncated back to the end of the last row written whole, the error
+/// names the file, and the log takes no further row: it ends on a whole row, with no gap.
 #[derive(Debug)]
 pub struct CsvLog {
-    out: BufWriter<File>,
+    file: File,
+    path: PathBuf,
+    /// Whole rows not yet written, each ending in `\n`.
+    buf: Vec<u8>,
     line: String,
+    /// Bytes of the file, all of them whole rows (and the header).
+    written: u64,
+    /// The step of the last row the file holds whole, if any.
+    last_step: Option<u64>,
+    /// The step of the last row in `buf`.
+    buffered_step: Option<u64>,
+    /// The error that ended the log: its kind and text, repeated to every later call.
+    failed: Option<(std::io::ErrorKind, String)>,
 }
+
+/// Rows are written once this many bytes of them are buffered (and at every flush).
+const CSV_BUFFER: usize = 8 << 10;
 
 impl CsvLog {
     /// Creates the log at `path` (a new file; an existing one is an error) for n joints, m task
     /// coordinates and r null coordinates, and writes its header.
     pub fn create(path: &Path, n: usize, m: usize, r: usize) -> std::io::Result<Self> {
-        let mut out = BufWriter::new(create_file(path)?);
-        writeln!(out, "{}", csv_header(n, m, r))?;
-        Ok(Self {
-            out,
+        let file = create_file(path)?;
+        let mut buf = Vec::with_capacity(CSV_BUFFER + (16 << 10));
+        buf.extend_from_slice(csv_header(n, m, r).as_bytes());
+        buf.push(b'\n');
+        let mut log = Self {
+            file,
+            path: path.to_owned(),
+            buf,
             line: String::with_capacity(1024),
-        })
+            written: 0,
+            last_step: None,
+            buffered_step: None,
+            failed: None,
+        };
+        log.write_out()?;
+        Ok(log)
+    }
+
+    /// The error that ended the log, again.
+    fn failure(&self) -> Option<std::io::Error> {
+        self.failed
+            .as_ref()
+            .map(|(kind, text)| std::io::Error::new(*kind, text.clone()))
+    }
+
+    /// Writes the buffered rows. On an error, truncates the file back to its last whole row,
+    /// keeps the error (every later call returns it) and returns it naming the file.
+    fn write_out(&mut self) -> std::io::Result<()> {
+        if let Some(e) = self.failure() {
+            return Err(e);
+        }
+        let mut done = 0;
+        let result = loop {
+            if done == self.buf.len() {
+                break Ok(());
+            }
+            match self.file.write(&self.buf[done..]) {
+                Ok(0) => break Err(std::io::Error::from(std::io::ErrorKind::WriteZero)),
+                Ok(k) => done += k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => break Err(e),
+            }
+        };
+        match result {
+            Ok(()) => {
+                self.written += done as u64;
+                self.last_step = self.buffered_step.or(self.last_step);
+                self.buf.clear();
+                Ok(())
+            }
+            Err(e) => Err(self.fail(e, done)),
+        }
+    }
+
+    /// Ends the log after a write of `buf` failed with `e` once `done` of its bytes were
+    /// written: cuts the file back to the last row written whole.
+    fn fail(&mut self, e: std::io::Error, done: usize) -> std::io::Error {
+        let whole = self.buf[..done]
+            .iter()
+            .rposition(|&b| b == b'\n')
+            .map_or(0, |i| i + 1);
+        if whole > 0 {
+            // The step of the last row written whole: the first cell of the line that ends
+            // at `whole` (none when that line is the header).
+            let start = self.buf[..whole - 1]
+                .iter()
+                .rposition(|&b| b == b'\n')
+                .map_or(0, |i| i + 1);
+            let first = self.buf[start..whole].split(|&b| b == b',').next();
+            if let Some(step) = first
+                .and_then(|c| std::str::from_utf8(c).ok())
+                .and_then(|c| c.parse::<u64>().ok())
+            {
+                self.last_step = Some(step);
+            }
+        }
+        let keep = self.written + whole as u64;
+        let ends = match (self.file.set_len(keep), self.last_step) {
+            (Ok(()), Some(step)) => format!("it ends on the row of step {step}"),
+            (Ok(()), None) => "it holds no row".to_string(),
+            (Err(t), _) => format!("and cutting it back to its last whole row failed: {t}"),
+        };
+        self.written = keep;
+        let text = format!("{}: {e}; {ends}", self.path.display());
+        self.failed = Some((e.kind(), text.clone()));
+        std::io::Error::new(e.kind(), text)
     }
 }
 
 impl Recorder for CsvLog {
     fn record(&mut self, rec: &StepRecord, write_row: bool) -> std::io::Result<()> {
+        if let Some(e) = self.failure() {
+            return Err(e);
+        }
         if write_row {
             format_row(&mut self.line, rec);
-            writeln!(self.out, "{}", self.line)?;
+            self.buf.extend_from_slice(self.line.as_bytes());
+            self.buf.push(b'\n');
+            self.buffered_step = Some(rec.step);
+            if self.buf.len() >= CSV_BUFFER {
+                self.write_out()?;
+            }
         }
         Ok(())
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
-        self.out.flush()
+        self.write_out()
     }
 }
 
-/// A `log.csv` read back: the column names and every row. A cell that is not a number (a
-/// line cut short by a crash) reads as NaN, a missing cell is absent from its row.
+/// A log dropped without [`Recorder::flush`] still writes its rows (and loses the error).
+impl Drop for CsvLog {
+    fn drop(&mut self) {
+        let _ = self.write_out();
+    }
+}
+
+/// A `log.csv` read back: the column names and every row. Every cell is a number (`NaN`
+/// and `inf` as the log writes them included); a row with fewer cells than the header is
+/// kept as it is (readers that need a column say so), and a last line without its line end
+/// (a writer killed mid-row) is left out.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct LogTable {
     /// Column names, as in the header.
@@ -210,28 +327,73 @@ impl LogTable {
     }
 }
 
-/// Reads the `log.csv` at `path`. Errors name the file.
+/// The largest `log.csv` [`read_log`] reads: 2 GiB, about 30 simulated minutes of the
+/// Panda arm logged at 1 kHz (64 cells, 1.1 kB a row), which take about 1 GB of memory read
+/// back. A longer run is read back thinned (`output.log_every`).
+pub const MAX_LOG_BYTES: u64 = 2 << 30;
+
+/// Reads the `log.csv` at `path`, a regular file of at most [`MAX_LOG_BYTES`]: a FIFO, a
+/// device or a symbolic link in its place is refused without waiting on it
+/// ([`cosim_common::formats::open_read_back`]). Errors name the file, and for a cell that is
+/// not a number its line and column.
 pub fn read_log(path: &Path) -> Result<LogTable, String> {
-    let file = File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut lines = BufReader::new(file).lines();
-    let header = lines
-        .next()
-        .ok_or(format!("{}: empty log", path.display()))?
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    let rows = lines
-        .map(|l| {
-            l.map(|l| {
-                l.split(',')
-                    .map(|x| x.parse().unwrap_or(f64::NAN))
-                    .collect()
-            })
-            .map_err(|e| format!("{}: {e}", path.display()))
-        })
-        .collect::<Result<_, _>>()?;
-    Ok(LogTable {
-        columns: header.split(',').map(str::to_owned).collect(),
-        rows,
-    })
+    let at = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let file = cosim_common::formats::open_read_back(path, MAX_LOG_BYTES).map_err(|e| at(&e))?;
+    // One byte past the bound tells a file that grew past it from one that ends there.
+    let mut reader = BufReader::with_capacity(64 << 10, file.take(MAX_LOG_BYTES + 1));
+    let mut read = 0u64;
+    let mut line = String::with_capacity(1024);
+    let mut next_line = |line: &mut String| -> Result<bool, String> {
+        line.clear();
+        let k = reader.read_line(line).map_err(|e| at(&e))?;
+        read += k as u64;
+        if read > MAX_LOG_BYTES {
+            return Err(at(&format!(
+                "grew past {MAX_LOG_BYTES} bytes while being read; at most that many are read"
+            )));
+        }
+        Ok(k > 0)
+    };
+    if !next_line(&mut line)? {
+        return Err(at(&"empty log"));
+    }
+    let columns: Vec<String> = strip_line_end(&line)
+        .split(',')
+        .map(str::to_owned)
+        .collect();
+    let mut rows = Vec::new();
+    let mut number = 1usize;
+    while next_line(&mut line)? {
+        number += 1;
+        if !line.ends_with('\n') {
+            // Cut short: its last cell may have lost digits and still parse.
+            break;
+        }
+        let mut row = Vec::with_capacity(columns.len());
+        for (c, cell) in strip_line_end(&line).split(',').enumerate() {
+            let Some(name) = columns.get(c) else {
+                let cells = strip_line_end(&line).split(',').count();
+                return Err(at(&format!(
+                    "line {number} has {cells} cells, the header {}",
+                    columns.len()
+                )));
+            };
+            let value = cell.parse::<f64>().map_err(|_| {
+                at(&format!(
+                    "line {number}, column {name}: {cell:?} is not a number"
+                ))
+            })?;
+            row.push(value);
+        }
+        rows.push(row);
+    }
+    Ok(LogTable { columns, rows })
+}
+
+/// `line` without its `\n` or `\r\n`.
+fn strip_line_end(line: &str) -> &str {
+    let line = line.strip_suffix('\n').unwrap_or(line);
+    line.strip_suffix('\r').unwrap_or(line)
 }
 
 #[cfg(test)]
@@ -397,13 +559,68 @@ mod tests {
         std::fs::write(&empty, "").unwrap();
         let e = read_log(&empty).unwrap_err();
         assert!(e.contains("empty.csv") && e.contains("empty log"), "{e}");
-        let garbage = dir.join("garbage.csv");
-        std::fs::write(&garbage, "step,t\n1,x\n").unwrap();
-        let t = read_log(&garbage).unwrap();
-        assert_eq!(t.rows[0][0], 1.0);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A recording edited by hand: the error names the file, the line and the column, not a
+    /// NaN found later. `NaN` and `inf` as the log writes them are numbers.
+    #[test]
+    fn a_cell_that_is_no_number_is_an_error_naming_its_line_and_column() {
+        let dir = temp_dir("csv-garbage");
+        let garbage = dir.join(LOG_FILE);
+        std::fs::write(&garbage, "step,t,q1\n0,0,NaN\n1,0.001,inf\n2,0.002,hello\n").unwrap();
+        let e = read_log(&garbage).unwrap_err();
+        assert!(e.contains(&garbage.display().to_string()), "{e}");
         assert!(
-            t.rows[0][1].is_nan(),
-            "a cell that is no number reads as NaN"
+            e.contains("line 4") && e.contains("q1") && e.contains("hello"),
+            "{e}"
+        );
+
+        let long = dir.join("long.csv");
+        std::fs::write(&long, "step,t\n0,0,7\n").unwrap();
+        let e = read_log(&long).unwrap_err();
+        assert!(e.contains("line 2") && e.contains("3 cells"), "{e}");
+
+        let ok = dir.join("ok.csv");
+        std::fs::write(&ok, "step,t,q1\n0,0,NaN\n1,0.001,-inf\n").unwrap();
+        let t = read_log(&ok).unwrap();
+        assert!(t.rows[0][2].is_nan() && t.rows[1][2] == f64::NEG_INFINITY);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A log whose writer was killed mid-row: the rows before it are read, the cut one is
+    /// left out (its last cell may have lost digits and still parse).
+    #[test]
+    fn a_last_row_cut_short_is_left_out() {
+        let dir = temp_dir("csv-cut");
+        let cut = dir.join(LOG_FILE);
+        std::fs::write(&cut, "step,t,q1\n0,0,0.5\n1,0.001,0.2").unwrap();
+        let t = read_log(&cut).unwrap();
+        assert_eq!(t.rows, vec![vec![0.0, 0.0, 0.5]]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// `cosim replay` and the figures read a recording back: a FIFO in its place is refused
+    /// at once rather than waited on for ever, and a link is not followed.
+    #[test]
+    fn reading_back_a_fifo_or_a_link_in_place_of_the_log_is_refused_at_once() {
+        let dir = temp_dir("csv-fifo");
+        let fifo = dir.join(LOG_FILE);
+        nix::unistd::mkfifo(&fifo, nix::sys::stat::Mode::from_bits_truncate(0o600)).unwrap();
+        let e = read_log(&fifo).unwrap_err();
+        assert!(
+            e.contains("log.csv") && e.contains("not a regular file"),
+            "{e}"
+        );
+
+        let target = dir.join("elsewhere.csv");
+        std::fs::write(&target, "step,t\n0,0\n").unwrap();
+        let link = dir.join("linked.csv");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        let e = read_log(&link).unwrap_err();
+        assert!(
+            e.contains("linked.csv") && e.contains("symbolic link"),
+            "{e}"
         );
         std::fs::remove_dir_all(&dir).ok();
     }

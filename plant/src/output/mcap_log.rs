@@ -26,12 +26,38 @@
 //! [`Recorder::flush`] finishes the file (summary and index); a run that ends in an error
 //! finishes it too, and a process killed outright leaves every completed chunk readable
 //! (`mcap recover`).
+//!
+//! # A disk that fills
+//!
+//! The file keeps room reserved on its disk ahead of what it has written (`Room`: blocks
+//! allocated past the end of the file with `fallocate(FALLOC_FL_KEEP_SIZE)`, which tmpfs,
+//! ext4, XFS and Btrfs support), enough for the rest of the chunk being written whatever
+//! zstd makes of it, the chunk's message indexes, the summary section and the footer. Rows
+//! go into the file only once the room for them and for the file's end is reserved; when it
+//! cannot be (the disk or the quota is full), the file is finished at once into the room
+//! already reserved: the open chunk with every row before, the summary and the footer. So
+//! a standard reader reads every row the file took, and the run gets the error, naming the
+//! file, at its next record. A row goes in whole (all its topics) or not at all. When the
+//! file is finished the room left over is given back (`FALLOC_FL_PUNCH_HOLE`).
+//!
+//! Why a reservation and not a truncation after a failed write: once a write of the `mcap`
+//! crate's writer fails, the writer refuses every further call, so its summary can no longer
+//! be written, and the room a truncation gives back (part of one chunk) need not hold the
+//! summary, which repeats the schemas. The reservation costs one `fallocate` per
+//! `RESERVE_STEP` (64 KiB) of file and, on a disk that fills, the part of the disk it holds
+//! at that moment: at most a chunk (`CHUNK_TARGET`, 256 KiB before compression), the summary
+//! and a step, so the file ends at about 0.8 MiB on a 1 MiB disk. A process killed outright
+//! leaves that room allocated past the end of the file until the file is removed. Where the
+//! file system cannot reserve (no `fallocate`), the file is written as before: a write that
+//! fails leaves the chunks completed before it, for `mcap recover`.
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use cosim_common::formats::urdf_write::{link_name, to_urdf};
@@ -52,6 +78,15 @@ const QUEUE: usize = 1024;
 
 /// Rows per drawn piece of the tip paths on `/scene`.
 const PATH_PIECE: usize = 100;
+
+/// Uncompressed bytes after which the writer finishes a chunk. The room kept reserved ahead
+/// of the file's end is about this much (a chunk may not compress at all), so it is the part
+/// of a disk that fills which the file leaves unused; 256 KiB compresses about as well as
+/// the `mcap` crate's 1 MiB on these rows.
+const CHUNK_TARGET: u64 = 256 << 10;
+
+/// The reservation grows by at least this much at a time.
+const RESERVE_STEP: u64 = 64 << 10;
 
 /// What the run hands to the writing thread.
 enum Msg {
@@ -96,7 +131,7 @@ impl McapLog {
         cpus: Option<Vec<usize>>,
     ) -> std::io::Result<Self> {
         let file = create_file(path)?;
-        let mut writer = Writer::start(BufWriter::new(file), run, label, model, dt_ns)?;
+        let mut writer = Writer::start(file, run, label, model, dt_ns)?;
         let (tx, rx) = sync_channel::<Msg>(QUEUE);
         let (spare_tx, spare) = sync_channel::<Box<StepRecord>>(QUEUE + 2);
         for _ in 0..QUEUE + 2 {
@@ -628,9 +663,170 @@ const TOPICS: [(&str, &str); 7] = [
     ("/robot_description", "std_msgs/String"),
 ];
 
+/// Where the file stands on its disk, shared by the [`Tracked`] stream the `mcap` writer
+/// writes to and the [`Room`] the writing thread reserves with.
+#[derive(Debug, Default)]
+struct Extent {
+    /// Bytes of the file written (to the stream; the file's size once flushed).
+    end: AtomicU64,
+    /// Bytes of the disk allocated to the file from its start, written or reserved.
+    reserved: AtomicU64,
+    /// The furthest a reservation reached for, granted or not: a file system may keep part
+    /// of one that failed, and that part is given back too.
+    touched: AtomicU64,
+}
+
+/// `log.mcap` as the `mcap` writer writes it: buffered, and counting where the file ends.
+struct Tracked {
+    inner: BufWriter<File>,
+    pos: u64,
+    extent: Arc<Extent>,
+}
+
+impl Write for Tracked {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let k = self.inner.write(buf)?;
+        self.pos += k as u64;
+        self.extent.end.fetch_max(self.pos, Ordering::Relaxed);
+        Ok(k)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl Seek for Tracked {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.inner.seek(to)?;
+        Ok(self.pos)
+    }
+
+    /// Without a flush of the buffer (the default asks the file).
+    fn stream_position(&mut self) -> std::io::Result<u64> {
+        Ok(self.pos)
+    }
+}
+
+impl Tracked {
+    /// Flushes the file and gives back the room reserved past its end. A hole that cannot be
+    /// punched only leaves the room allocated until the file is removed.
+    fn release(&mut self) -> std::io::Result<()> {
+        use nix::fcntl::{fallocate, FallocateFlags};
+        self.inner.flush()?;
+        let end = self.extent.end.load(Ordering::Relaxed);
+        let reserved = self
+            .extent
+            .reserved
+            .swap(end, Ordering::Relaxed)
+            .max(self.extent.touched.swap(end, Ordering::Relaxed));
+        if reserved > end {
+            let (Ok(at), Ok(len)) = (i64::try_from(end), i64::try_from(reserved - end)) else {
+                return Ok(());
+            };
+            let _ = fallocate(
+                self.inner.get_ref(),
+                FallocateFlags::FALLOC_FL_PUNCH_HOLE | FallocateFlags::FALLOC_FL_KEEP_SIZE,
+                at,
+                len,
+            );
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Tracked {
+    fn drop(&mut self) {
+        let _ = self.release();
+    }
+}
+
+/// The room reserved on the disk ahead of the file's end (see the module documentation).
+struct Room {
+    /// A second handle on the file, to reserve with.
+    file: File,
+    extent: Arc<Extent>,
+    /// False once the file system said it cannot reserve: the file is then written as it
+    /// goes, without room kept for its end.
+    can_reserve: bool,
+}
+
+impl Room {
+    /// Makes the first `need` bytes of the file allocated on the disk. An error means the
+    /// disk cannot give them (full, or over the quota).
+    fn ensure(&mut self, need: u64) -> Result<(), nix::errno::Errno> {
+        use nix::errno::Errno;
+        use nix::fcntl::{fallocate, FallocateFlags};
+        let reserved = self.extent.reserved.load(Ordering::Relaxed);
+        if !self.can_reserve || need <= reserved {
+            return Ok(());
+        }
+        let mut last = Errno::ENOSPC;
+        // A step more when the disk has it, so that reserving stays rare; else what is needed.
+        for to in [need.saturating_add(RESERVE_STEP), need] {
+            let (Ok(at), Ok(len)) = (i64::try_from(reserved), i64::try_from(to - reserved)) else {
+                return Err(Errno::EFBIG);
+            };
+            self.extent.touched.fetch_max(to, Ordering::Relaxed);
+            let r = loop {
+                match fallocate(&self.file, FallocateFlags::FALLOC_FL_KEEP_SIZE, at, len) {
+                    Err(Errno::EINTR) => {}
+                    r => break r,
+                }
+            };
+            match r {
+                Ok(()) => {
+                    self.extent.reserved.store(to, Ordering::Relaxed);
+                    return Ok(());
+                }
+                Err(Errno::EOPNOTSUPP | Errno::ENOSYS) => {
+                    self.can_reserve = false;
+                    return Ok(());
+                }
+                Err(e) => last = e,
+            }
+        }
+        Err(last)
+    }
+}
+
+/// zstd's bound on what `n` bytes compress to, with room to spare: incompressible data grows
+/// by a block header per 128 KiB and a frame header.
+fn compress_bound(n: u64) -> u64 {
+    n + n / 128 + 1024
+}
+
+/// Bytes of a message record beyond its data: opcode, length, channel, sequence, two times.
+const MESSAGE_RECORD: u64 = 1 + 8 + 2 + 4 + 8 + 8;
+
+/// Bytes of a chunk record beyond its compressed data (opcode, length, times, sizes, CRC,
+/// compression name), rounded up.
+const CHUNK_RECORD: u64 = 64;
+
+/// Bytes of the summary's index of one chunk (for 7 channels), rounded up.
+const CHUNK_INDEX: u64 = 192;
+
+/// Bytes of a chunk's message indexes beyond 16 per message: one record per channel.
+const MESSAGE_INDEX_RECORDS: u64 = 7 * (1 + 8 + 2 + 4);
+
 /// The writing thread's state.
 struct Writer {
-    out: mcap::Writer<BufWriter<File>>,
+    /// `None` once the file is finished.
+    out: Option<mcap::Writer<Tracked>>,
+    room: Room,
+    /// Where the open chunk starts (or the next one will).
+    chunk_start: u64,
+    /// Uncompressed bytes and messages in the open chunk.
+    chunk_bytes: u64,
+    chunk_messages: u64,
+    /// Chunks finished.
+    chunks: u64,
+    /// The summary section and the footer without the chunk indexes, at most.
+    summary_bytes: u64,
+    /// The messages encoded into `buf` and not yet written: channel index and end in `buf`.
+    pending: Vec<(usize, usize)>,
+    /// The last step whose row the file holds.
+    last_row: Option<u64>,
     channels: [u16; 7],
     sequence: u32,
     model: RobotModel,
@@ -648,22 +844,77 @@ struct Writer {
 
 impl Writer {
     fn start(
-        file: BufWriter<File>,
+        file: File,
         run: &str,
         label: &str,
         model: &RobotModel,
         dt_ns: u64,
     ) -> std::io::Result<Self> {
+        let schemas = schemas();
+        let urdf = to_urdf(model);
+        let model_json =
+            cosim_common::formats::model_json::ModelDescription::of(model, Some(dt_ns)).to_json();
+        let names: Vec<&str> = model.joints().iter().map(|j| j.name.as_str()).collect();
+        let metadata = BTreeMap::from([
+            ("run".to_string(), run.to_string()),
+            ("label".into(), label.into()),
+            ("model".into(), model.name().into()),
+            ("model_hash".into(), format!("{:016x}", model.hash())),
+            ("joints".into(), serde_json::to_string(&names)?),
+            ("dt_ns".into(), dt_ns.to_string()),
+            ("task".into(), model.task_space().name().into()),
+            ("fixed_frame".into(), "base".into()),
+        ]);
+        // The schema and channel records, written in the first chunk and again in the
+        // summary; the attachments and the metadata, written once.
+        let schema_bytes: u64 = schemas
+            .iter()
+            .map(|(name, schema)| 64 + (name.len() + schema.to_string().len()) as u64)
+            .sum();
+        let channel_bytes: u64 = TOPICS.iter().map(|(t, _)| 64 + t.len() as u64).sum();
+        let once = (urdf.len() + model_json.len()) as u64
+            + metadata
+                .iter()
+                .map(|(k, v)| 8 + (k.len() + v.len()) as u64)
+                .sum::<u64>()
+            + 1024;
+        let summary_bytes = schema_bytes + channel_bytes + 4096;
+        let extent = Arc::new(Extent::default());
+        let mut room = Room {
+            file: file.try_clone()?,
+            extent: extent.clone(),
+            can_reserve: true,
+        };
+        room.ensure(
+            1024 + CHUNK_RECORD
+                + compress_bound(schema_bytes + channel_bytes)
+                + once
+                + summary_bytes
+                + CHUNK_INDEX,
+        )
+        .map_err(|e| {
+            std::io::Error::new(
+                std::io::Error::from(e).kind(),
+                format!("{MCAP_FILE}: no room on the disk for its start and end: {e}"),
+            )
+        })?;
+        let tracked = Tracked {
+            inner: BufWriter::new(file),
+            pos: 0,
+            extent: extent.clone(),
+        };
         let mut out = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             // No worker threads beside this one: the run's processes have the CPUs. Level 1:
             // about as small as the default level on these rows, in less time.
             .compression_threads(0)
             .compression_level(1)
-            .create(file)
+            // Chunks are finished here, where the room they need is known (`commit`).
+            .chunk_size(None)
+            .create(tracked)
             .map_err(io_err)?;
         let mut ids = BTreeMap::new();
-        for (name, schema) in schemas() {
+        for (name, schema) in schemas {
             let id = out
                 .add_schema(name, "jsonschema", schema.to_string().as_bytes())
                 .map_err(io_err)?;
@@ -675,9 +926,6 @@ impl Writer {
                 .add_channel(ids[schema], topic, "json", &BTreeMap::new())
                 .map_err(io_err)?;
         }
-        let urdf = to_urdf(model);
-        let model_json =
-            cosim_common::formats::model_json::ModelDescription::of(model, Some(dt_ns)).to_json();
         for (name, media_type, data) in [
             ("robot.urdf", "application/xml", urdf.as_bytes()),
             ("model.json", "application/json", model_json.as_bytes()),
@@ -691,24 +939,23 @@ impl Writer {
             })
             .map_err(io_err)?;
         }
-        let names: Vec<&str> = model.joints().iter().map(|j| j.name.as_str()).collect();
         out.write_metadata(&mcap::records::Metadata {
             name: "cosim".into(),
-            metadata: BTreeMap::from([
-                ("run".into(), run.into()),
-                ("label".into(), label.into()),
-                ("model".into(), model.name().into()),
-                ("model_hash".into(), format!("{:016x}", model.hash())),
-                ("joints".into(), serde_json::to_string(&names)?),
-                ("dt_ns".into(), dt_ns.to_string()),
-                ("task".into(), model.task_space().name().into()),
-                ("fixed_frame".into(), "base".into()),
-            ]),
+            metadata,
         })
         .map_err(io_err)?;
         let n = model.dof();
         let mut w = Self {
-            out,
+            out: Some(out),
+            room,
+            // The metadata record finished the chunk of schemas and channels.
+            chunk_start: extent.end.load(Ordering::Relaxed),
+            chunk_bytes: 0,
+            chunk_messages: 0,
+            chunks: 1,
+            summary_bytes,
+            pending: Vec::with_capacity(8),
+            last_row: None,
             channels,
             sequence: 0,
             model: model.clone(),
@@ -722,30 +969,110 @@ impl Writer {
             last_ts: Time::of_ns(0),
             tip_z: 0.0,
         };
-        w.buf.clear();
-        serde_json::to_writer(&mut w.buf, &json!({ "data": urdf }))?;
-        w.emit(6, 0)?;
+        w.begin();
+        w.encode(&json!({ "data": urdf }))?;
+        w.push(6);
+        w.commit(0)?;
         Ok(w)
     }
 
-    /// Writes `self.buf` as a message of channel `c` at `ns`.
-    fn emit(&mut self, c: usize, ns: u64) -> std::io::Result<()> {
-        self.sequence = self.sequence.wrapping_add(1);
-        self.out
-            .write_to_known_channel(
+    /// Starts a group of messages written together ([`Writer::commit`]).
+    fn begin(&mut self) {
+        self.buf.clear();
+        self.pending.clear();
+    }
+
+    /// Makes the bytes encoded into `buf` since the last message one more message, of
+    /// channel `c`.
+    fn push(&mut self, c: usize) {
+        self.pending.push((c, self.buf.len()));
+    }
+
+    /// Writes the messages pushed since [`Writer::begin`], all at `ns`, once the room for
+    /// them and for the end of the file is reserved; when it cannot be, finishes the file
+    /// without them and returns the error. Finishes the chunk once it holds
+    /// [`CHUNK_TARGET`] bytes.
+    fn commit(&mut self, ns: u64) -> std::io::Result<()> {
+        let mut bytes = 0;
+        let mut start = 0;
+        for &(_, end) in &self.pending {
+            bytes += MESSAGE_RECORD + (end - start) as u64;
+            start = end;
+        }
+        let messages = self.chunk_messages + self.pending.len() as u64;
+        let need = self.chunk_start
+            + CHUNK_RECORD
+            + compress_bound(self.chunk_bytes + bytes)
+            + 16 * messages
+            + MESSAGE_INDEX_RECORDS
+            + self.summary_bytes
+            + CHUNK_INDEX * (self.chunks + 1);
+        if let Err(e) = self.room.ensure(need) {
+            return Err(self.end_early(e));
+        }
+        let Some(out) = self.out.as_mut() else {
+            return Err(std::io::Error::other(format!(
+                "{MCAP_FILE}: already finished"
+            )));
+        };
+        let mut start = 0;
+        for &(c, end) in &self.pending {
+            self.sequence = self.sequence.wrapping_add(1);
+            out.write_to_known_channel(
                 &mcap::records::MessageHeader {
                     channel_id: self.channels[c],
                     sequence: self.sequence,
                     log_time: ns,
                     publish_time: ns,
                 },
-                &self.buf,
+                &self.buf[start..end],
             )
-            .map_err(io_err)
+            .map_err(io_err)?;
+            start = end;
+        }
+        self.chunk_bytes += bytes;
+        self.chunk_messages = messages;
+        if self.chunk_bytes >= CHUNK_TARGET {
+            out.flush().map_err(io_err)?;
+            self.chunk_start = self.room.extent.end.load(Ordering::Relaxed);
+            self.chunk_bytes = 0;
+            self.chunk_messages = 0;
+            self.chunks += 1;
+        }
+        Ok(())
     }
 
+    /// The disk cannot give the room for more (`e`): finishes the file with what it holds,
+    /// into the room reserved for that, and says so.
+    fn end_early(&mut self, e: nix::errno::Errno) -> std::io::Error {
+        let kind = std::io::Error::from(e).kind();
+        let rows = match self.last_row {
+            Some(k) => format!("every row up to step {k}"),
+            None => "no row".to_string(),
+        };
+        let text = match self.close() {
+            Ok(()) => format!(
+                "{MCAP_FILE}: no more room on its disk ({e}); the file is finished, with {rows}"
+            ),
+            Err(c) => {
+                format!("{MCAP_FILE}: no more room on its disk ({e}), and finishing it failed: {c}")
+            }
+        };
+        std::io::Error::new(kind, text)
+    }
+
+    /// Finishes the file (the open chunk, the summary, the footer), flushes it and gives back
+    /// the room left reserved. Does nothing once it is finished.
+    fn close(&mut self) -> std::io::Result<()> {
+        let Some(mut out) = self.out.take() else {
+            return Ok(());
+        };
+        out.finish().map_err(io_err)?;
+        out.into_inner().release()
+    }
+
+    /// Appends `value` as JSON to `buf`.
     fn encode(&mut self, value: &impl Serialize) -> std::io::Result<()> {
-        self.buf.clear();
         serde_json::to_writer(&mut self.buf, value).map_err(std::io::Error::other)
     }
 
@@ -758,6 +1085,7 @@ impl Writer {
             *a = rec.saturated & (1 << i) != 0;
         }
         let at_limit = std::mem::take(&mut self.at_limit);
+        self.begin();
         self.encode(&JointStateMsg {
             timestamp: ts,
             step: rec.step,
@@ -771,7 +1099,7 @@ impl Writer {
             at_limit: &at_limit,
         })?;
         self.at_limit = at_limit;
-        self.emit(0, ns)?;
+        self.push(0);
         self.encode(&TaskMsg {
             timestamp: ts,
             step: rec.step,
@@ -783,7 +1111,7 @@ impl Writer {
             vnull: &rec.vnull[..r],
             vnull_d: &rec.vnull_d[..r],
         })?;
-        self.emit(1, ns)?;
+        self.push(1);
         self.encode(&ControllerMsg {
             timestamp: ts,
             step: rec.step,
@@ -795,14 +1123,17 @@ impl Writer {
             applied_task_residual: rec.applied_task_residual,
             applied_null_degradation: rec.applied_null_degradation,
         })?;
-        self.emit(2, ns)?;
+        self.push(2);
         self.transforms(ts, &rec.q[..n])?;
-        self.emit(3, ns)?;
+        self.push(3);
         self.scene(ts, rec)?;
-        self.emit(4, ns)
+        self.push(4);
+        self.commit(ns)?;
+        self.last_row = Some(rec.step);
+        Ok(())
     }
 
-    /// `/tf` at joint positions `q` into `self.buf`: parent link → child link, the joint's
+    /// `/tf` at joint positions `q` appended to `self.buf`: parent link → child link, the joint's
     /// placement composed with its motion, as the URDF's joints say.
     fn transforms(&mut self, ts: Time, q: &[f64]) -> std::io::Result<()> {
         let n = q.len();
@@ -833,13 +1164,12 @@ impl Writer {
             rotation: self.model.tip_rotation().into(),
         });
         self.tip_z = (world_pos + world_rot * self.model.tip_translation()).z;
-        self.buf.clear();
         serde_json::to_writer(&mut self.buf, &FrameTransforms { transforms: &list })
             .map_err(std::io::Error::other)
     }
 
-    /// `/scene` into `self.buf`: the tip and its target, and a further piece of each path every
-    /// [`PATH_PIECE`] rows.
+    /// `/scene` appended to `self.buf`: the tip and its target, and a further piece of each
+    /// path every [`PATH_PIECE`] rows.
     fn scene(&mut self, ts: Time, rec: &StepRecord) -> std::io::Result<()> {
         let z = self.tip_z;
         let (p, p_d) = (
@@ -878,7 +1208,6 @@ impl Writer {
         ];
         let piece = entity(ts, &id, &[], &lines);
         let entities: Vec<Entity<'_>> = also.into_iter().chain([piece]).collect();
-        self.buf.clear();
         serde_json::to_writer(
             &mut self.buf,
             &SceneUpdate {
@@ -899,21 +1228,24 @@ impl Writer {
 
     fn event(&mut self, step: u64, level: u8, text: &str) -> std::io::Result<()> {
         let ns = step.saturating_mul(self.dt_ns);
+        self.begin();
         self.encode(&json!({
             "timestamp": Time::of_ns(ns), "level": level, "message": text,
             "name": "cosim-plant", "file": "", "line": 0
         }))?;
-        self.emit(5, ns)
+        self.push(5);
+        self.commit(ns)
     }
 
     fn finish(mut self) -> std::io::Result<()> {
         if self.desired.len().max(self.actual.len()) > 1 {
             let ts = self.last_ts;
+            self.begin();
             self.path_piece(ts, None)?;
+            self.push(4);
             let ns = ts.sec * 1_000_000_000 + ts.nsec;
-            self.emit(4, ns)?;
+            self.commit(ns)?;
         }
-        self.out.finish().map_err(io_err)?;
-        Ok(())
+        self.close()
     }
 }
