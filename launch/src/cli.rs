@@ -212,11 +212,13 @@ pub struct SweepArgs {
     /// 150.0], [-250.0, 250.0]]`. Repeatable.
     #[arg(long, value_name = "KEY=VALUES")]
     pub vary: Vec<String>,
-    /// The built-in controllers, comma-separated (instead of the file's).
+    /// The built-in controllers, comma-separated (instead of the file's); `''` for none, so
+    /// that only the --controller-cmd programs run.
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub controllers: Option<Vec<String>>,
     /// A controller program of your own, as NAME=COMMAND (the command as for `cosim run
-    /// --controller-cmd`). Repeatable; added to the controllers.
+    /// --controller-cmd`). Repeatable. Added to the controllers the file or --controllers
+    /// names; where neither names any, it replaces the default `reconstruct`.
     #[arg(long, value_name = "NAME=COMMAND")]
     pub controller_cmd: Vec<String>,
     /// The summary.json fields to tabulate and plot, comma-separated, e.g.
@@ -281,10 +283,15 @@ impl SweepArgs {
             });
         }
         if let Some(names) = &self.controllers {
+            // `--controllers ''` names none: only the commands below run.
             sweep.controllers = names
                 .iter()
+                .filter(|n| !n.trim().is_empty())
                 .map(|n| SweepController::Builtin(n.trim().to_string()))
                 .collect();
+        } else if !sweep.controllers_given && !self.controller_cmd.is_empty() {
+            // A controller of one's own is what the user came to sweep, not the default law.
+            sweep.controllers.clear();
         }
         for c in &self.controller_cmd {
             let (name, command) = c

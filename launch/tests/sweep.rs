@@ -299,3 +299,45 @@ fn a_controller_command_in_a_sweep_runs_like_the_built_in_law_it_wraps() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_controller_command_alone_replaces_the_default_law_and_an_empty_list_names_no_built_in_one() {
+    let (dir, _) = scratch("sweep-own");
+    let cmd = format!("own={COSIM} controller --controller clip");
+    let config = paper_toml();
+    let sweep = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "sweep",
+            "--config",
+            config.to_str().unwrap(),
+            "--vary",
+            "controller.kappa=[20.0, 30.0]",
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ];
+        args.extend_from_slice(extra);
+        cosim(&args)
+    };
+    // Neither a file nor --controllers names a controller: only the command runs.
+    let out = dir.join("alone");
+    let o = sweep(&out, &["--controller-cmd", &cmd]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows = table(&out);
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert!(rows.iter().all(|r| r["controller"] == "own"), "{rows:?}");
+    // `--controllers ''` says the same explicitly.
+    let out = dir.join("empty");
+    let o = sweep(&out, &["--controllers", "", "--controller-cmd", &cmd]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(table(&out).iter().all(|r| r["controller"] == "own"));
+    // Nothing at all to run is refused before any run.
+    let o = sweep(&dir.join("none"), &["--controllers", ""]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("controllers: is empty"),
+        "{}",
+        stderr(&o)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

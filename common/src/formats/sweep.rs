@@ -165,6 +165,10 @@ pub struct SweepFile {
     /// Where it was read from (messages, relative paths); not in the file.
     #[serde(skip)]
     pub source: PathBuf,
+    /// Whether the file named its controllers (else they are the default, `reconstruct`, which
+    /// a controller given on the command line replaces); not in the file.
+    #[serde(skip)]
+    pub controllers_given: bool,
 }
 
 fn default_controllers() -> Vec<SweepController> {
@@ -206,6 +210,9 @@ impl SweepFile {
             message: e.to_string().trim_end().to_string(),
         })?;
         sweep.source = path.to_owned();
+        sweep.controllers_given = toml::from_str::<Table>(text)
+            .map(|t| t.contains_key("controllers"))
+            .unwrap_or(true);
         if sweep.config.is_relative() {
             sweep.config = path.parent().unwrap_or(Path::new("")).join(&sweep.config);
         }
