@@ -163,9 +163,12 @@ pub fn check_determinism(opts: &DeterminismOptions) -> anyhow::Result<Determinis
     if in_process {
         plan.push(("in-process".into(), RunTransport::InProcess));
     }
+    // Claimed as a run's directory is; each run's directory is made inside it, never
+    // through a link planted there.
+    let _claim = cosim_plant::out_dir::claim(&opts.out, &[], opts.force)?;
     let mut runs = Vec::new();
     for (name, transport) in plan {
-        let out = opts.out.join(&name);
+        let out = cosim_plant::out_dir::subdir(&opts.out, &name)?;
         let spec = RunSpec {
             run_id: fresh_run_id("check"),
             config: opts.config.clone(),
@@ -210,8 +213,10 @@ pub fn check_determinism(opts: &DeterminismOptions) -> anyhow::Result<Determinis
     })
 }
 
+/// A run's log read back: a regular file (no link, FIFO or device) of bounded size.
 fn read(p: &Path) -> anyhow::Result<String> {
-    std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))
+    cosim_common::formats::read_back_text(p, cosim_plant::output::csv_log::MAX_LOG_BYTES)
+        .with_context(|| format!("cannot read {}", p.display()))
 }
 
 /// The first cell in which log `b` (of run `b_name`) differs from log `a`, row by row and

@@ -244,3 +244,31 @@ fn a_replay_never_writes_through_a_link_planted_at_its_outputs() {
         .is_file());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_determinism_check_never_writes_a_run_through_a_link_planted_in_its_directory() {
+    let (dir, _) = scratch("planted-check");
+    let out = dir.join("out");
+    std::fs::create_dir(&out).unwrap();
+    let victim = dir.join("victim");
+    std::fs::create_dir(&victim).unwrap();
+    std::os::unix::fs::symlink(&victim, out.join("ipc-1")).unwrap();
+    let o = cosim(&[
+        "check",
+        "determinism",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--controller",
+        "clip",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("symbolic link"), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read_dir(&victim).unwrap().count(),
+        0,
+        "nothing written"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
