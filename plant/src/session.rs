@@ -471,8 +471,10 @@ impl Session {
         rec: &mut dyn Recorder,
     ) -> Result<(), PlantError> {
         self.begin_step(state);
-        self.complete(cmd)?;
-        self.flush(rec)
+        // A step whose integration fails (the state diverged) is still recorded.
+        let done = self.complete(cmd);
+        self.flush(rec)?;
+        done
     }
 
     /// Records and integrates step k with the torque of `policy` (no valid command).
@@ -484,8 +486,9 @@ impl Session {
         rec: &mut dyn Recorder,
     ) -> Result<(), PlantError> {
         self.begin_step(state);
-        self.complete_fallback(policy, reason, rec)?;
-        self.flush(rec)
+        let done = self.complete_fallback(policy, reason, rec);
+        self.flush(rec)?;
+        done
     }
 
     /// Starts the row of step k from `state`, the state just published: the task quantities
@@ -507,7 +510,7 @@ impl Session {
             .allocation_effect(&cmd.tau_raw[..n], &cmd.tau[..n]);
         self.record.set_allocation_effect(effect);
         self.compute_ns = cmd.compute_ns;
-        let at_limit = self.plant.advance(&cmd.tau[..n])?;
+        let at_limit = self.advance(&cmd.tau[..n])?;
         self.settle(at_limit);
         Ok(())
     }
@@ -542,11 +545,22 @@ impl Session {
         self.record.tau_cmd[..n].fill(f64::NAN);
         self.record.set_allocation_effect((f64::NAN, f64::NAN));
         self.compute_ns = 0;
-        let at_limit = self.plant.advance(&self.fallback[..n])?;
+        let tau = self.fallback;
+        let at_limit = self.advance(&tau[..n])?;
         self.stats.fallback_steps += 1;
         rec.event(&Event::Fallback { step: k, policy })?;
         self.settle(at_limit);
         Ok(())
+    }
+
+    /// Integrates the step with `tau`; when that fails (the state diverged), the row of the
+    /// step is completed with the torque the plant applied, so that it is recorded with the
+    /// state it started from.
+    fn advance(&mut self, tau: &[f64]) -> Result<u32, PlantError> {
+        self.plant.advance(tau).inspect_err(|_| {
+            let at_limit = self.plant.model().at_limit(self.plant.applied_torque());
+            self.settle(at_limit);
+        })
     }
 
     fn settle(&mut self, at_limit: u32) {
@@ -713,6 +727,10 @@ pub fn run(
         }
         s.flush(rec)
     })();
+    if result.is_err() {
+        // The row of a step whose integration failed (completed by `advance`).
+        let _ = s.flush(rec);
+    }
     let failure = result.as_ref().err().map(|e| format!("plant: {e}"));
     s.close(link, failure.as_deref(), true);
     result.map(|()| s.stats)

@@ -208,3 +208,55 @@ fn a_run_whose_controller_vanishes_keeps_every_step_completed_before() {
         }
     }
 }
+
+/// A law that commands 1e308 N·m on joint 1 from step 5 on.
+struct Runaway;
+
+impl cosim_controller::Controller for Runaway {
+    fn name(&self) -> &'static str {
+        "runaway"
+    }
+    fn reset(&mut self) {}
+    fn compute(
+        &mut self,
+        input: &cosim_controller::ControlInput<'_>,
+        out: &mut cosim_controller::ControlOutput,
+    ) -> Result<(), cosim_controller::ControlError> {
+        out.tau.fill(0.0);
+        if input.step >= 5 {
+            out.tau[0] = 1e308;
+        }
+        out.tau_raw.copy_from(&out.tau);
+        Ok(())
+    }
+}
+
+#[test]
+fn a_torque_that_drives_the_state_to_infinity_is_a_divergence_naming_the_joint_and_its_step_is_kept(
+) {
+    let mut c = cfg(1.0);
+    c.remove_torque_limits();
+    let model = c.model().unwrap();
+    let runtime = ControllerRuntime::with_controller(&c, &model, Box::new(Runaway));
+    let mut link = InProcessLink::new(runtime, "test");
+    let mut records: Vec<StepRecord> = Vec::new();
+    let e = run(&PlantSpec::new("test", c.clone()), &mut link, &mut records).unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.starts_with("step 5: the state diverged") && text.contains("joint "),
+        "{text}"
+    );
+    assert!(!text.contains("positive definite"), "{text}");
+    // Steps 0 to 5 are recorded, the last with the torque that made it diverge and the
+    // (finite) state it started from.
+    assert_eq!(
+        records.iter().map(|r| r.step).collect::<Vec<_>>(),
+        [0, 1, 2, 3, 4, 5]
+    );
+    let last = records.last().unwrap();
+    assert_eq!(last.tau[0], 1e308);
+    assert!(last.q[..3]
+        .iter()
+        .chain(&last.qd[..3])
+        .all(|x| x.is_finite()));
+}
