@@ -413,11 +413,23 @@ impl RunOutputs {
 
     /// Flushes every file and writes `summary.json` (with `error` for a failed run).
     pub fn finish(mut self, error: Option<String>, wall_time_s: f64) -> std::io::Result<RunReport> {
-        self.flush()?;
+        // A file that cannot be finished (a full disk) does not cost the summary: it is
+        // written all the same, with that error, and the error is returned after it.
+        let flushed = self.flush();
+        let error = match (&flushed, error) {
+            (Ok(()), error) => error,
+            (Err(e), None) => Some(format!("the outputs could not be finished: {e}")),
+            (Err(e), Some(error)) if error.contains(&e.to_string()) => Some(error),
+            (Err(e), Some(error)) => Some(format!(
+                "{error}; and the outputs could not be finished: {e}"
+            )),
+        };
         let summary = self
             .summary
             .summary(error, wall_time_s, self.timing.histograms());
-        write_summary(&self.dir.join(SUMMARY_FILE), &summary)?;
+        let written = write_summary(&self.dir.join(SUMMARY_FILE), &summary);
+        flushed?;
+        written?;
         Ok(RunReport {
             summary,
             timing: self.timing.into_histograms(),
@@ -544,6 +556,43 @@ mod tests {
         assert_eq!(written.steps, 3);
         assert_eq!(written.realtime.map(|r| r.latency.count), Some(1));
         assert_eq!(report.timing.map(|t| t.busy.count()), Some(1));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// An output that cannot be finished (its disk full, say): the summary is written all
+    /// the same, naming that error, and `finish` still reports it.
+    #[test]
+    fn a_file_that_cannot_be_finished_still_leaves_a_summary_naming_it() {
+        struct Full;
+        impl Recorder for Full {
+            fn record(&mut self, _rec: &StepRecord, _write_row: bool) -> std::io::Result<()> {
+                Ok(())
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Err(std::io::Error::other("log.mcap: no more room on its disk"))
+            }
+        }
+        let dir = temp_dir("unfinished");
+        let model = RobotModel::paper_3r();
+        let mut out = RunOutputs::create(&dir, "r1", "label", &model, 1e-3).unwrap();
+        out.add(Full);
+        out.record(&record(0, [0.0, 0.0], [1.0, 2.0, 3.0], 0), true)
+            .unwrap();
+        let e = out
+            .finish(None, 0.5)
+            .err()
+            .expect("the flush error is reported");
+        assert!(e.to_string().contains("no more room"), "{e}");
+        let written: Summary =
+            serde_json::from_str(&std::fs::read_to_string(dir.join(SUMMARY_FILE)).unwrap())
+                .unwrap();
+        assert_eq!(written.status, "failed");
+        assert!(
+            written.error.as_deref().unwrap().contains("no more room"),
+            "{:?}",
+            written.error
+        );
+        assert_eq!(written.steps, 1);
         std::fs::remove_dir_all(&dir).ok();
     }
 
