@@ -313,11 +313,14 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
                     },
                     Err(e) => {
                         // The plant's own error (a diverged state, a refused command) says
-                        // more than which process exited.
+                        // more than which process exited; but a plant the launcher stopped
+                        // (its controller failed) says only that it was interrupted, and the
+                        // launcher's error leads with the controller's own failure.
                         let summary = read_summary(&dir);
                         let why = summary
                             .as_ref()
                             .and_then(|s| s["error"].as_str().map(str::to_string))
+                            .filter(|plant| !plant.contains("interrupted"))
                             .unwrap_or_else(|| format!("{e:#}"));
                         (Outcome::Failed(why), summary)
                     }

@@ -341,3 +341,38 @@ fn a_controller_command_alone_replaces_the_default_law_and_an_empty_list_names_n
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_controller_that_dies_at_start_up_is_what_the_table_names_as_the_failure() {
+    let (dir, _) = scratch("sweep-dies");
+    let script = dir.join("fail.sh");
+    std::fs::write(
+        &script,
+        "#!/bin/sh\necho 'fail.sh: no licence' >&2\nexit 3\n",
+    )
+    .unwrap();
+    std::fs::set_permissions(&script, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    let out = dir.join("out");
+    let cmd = format!("dies={}", script.display());
+    let o = cosim(&[
+        "sweep",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--vary",
+        "controller.kappa=[20.0]",
+        "--controller-cmd",
+        &cmd,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    let rows = table(&out);
+    assert_eq!(rows[0]["status"], "failed");
+    assert!(
+        rows[0]["error"].contains("exit status: 3") && rows[0]["error"].contains("no licence"),
+        "{:?}",
+        rows[0]
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
