@@ -129,6 +129,9 @@ pub struct DeterminismArgs {
     /// Replace the outputs of an earlier check in the output directory.
     #[arg(long)]
     pub force: bool,
+    /// Configuration keys set for this invocation.
+    #[command(flatten)]
+    pub settings: Settings,
 }
 
 impl DeterminismArgs {
@@ -369,6 +372,9 @@ pub struct CompareArgs {
     /// No progress on stderr.
     #[arg(long)]
     pub quiet: bool,
+    /// Configuration keys set for this invocation.
+    #[command(flatten)]
+    pub settings: Settings,
 }
 
 impl CompareArgs {
@@ -451,6 +457,12 @@ pub struct PaperArgs {
     /// otherwise).
     #[arg(long)]
     pub force: bool,
+    /// Configuration keys set for this invocation.
+    #[command(flatten)]
+    pub settings: Settings,
+    /// Also write each scenario's log.mcap (as `output.mcap = true`).
+    #[arg(long)]
+    pub mcap: bool,
 }
 
 /// A `--controller-cmd` split as a shell splits words (quotes, backslashes), not empty.
@@ -499,6 +511,41 @@ pub struct RunArgs {
     /// Replace the outputs of an earlier run in the output directory (refused otherwise).
     #[arg(long)]
     pub force: bool,
+    /// Configuration keys set for this invocation.
+    #[command(flatten)]
+    pub settings: Settings,
+    /// Also write log.mcap, for Foxglove and PlotJuggler (as `output.mcap = true`).
+    #[arg(long)]
+    pub mcap: bool,
+    /// Also write arm.gif, the arm moving (as `output.animation = true`).
+    #[arg(long)]
+    pub animate: bool,
+}
+
+/// `--set KEY=VALUE`, for every command that runs a configuration.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct Settings {
+    /// Set a configuration key for this invocation, in the sweep's key syntax, e.g.
+    /// `--set sim.duration=1.0 --set controller.kappa=20.0` or `--set
+    /// 'robot.link[0].torque_limit=[-150.0, 150.0]'` (a value is TOML; a plain word is a
+    /// string). Repeatable. The configuration used is written to the output directory as
+    /// config.toml, with a relative urdf path made absolute.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl RunArgs {
+    /// The `--set` settings with the output switches (`--mcap`, `--animate`) among them.
+    pub fn settings(&self) -> Vec<String> {
+        let mut all = self.settings.set.clone();
+        if self.mcap {
+            all.push("output.mcap=true".into());
+        }
+        if self.animate {
+            all.push("output.animation=true".into());
+        }
+        all
+    }
 }
 
 impl PaperArgs {
@@ -515,6 +562,13 @@ impl PaperArgs {
                 .transpose()?,
             animate: self.animate,
             force: self.force,
+            settings: {
+                let mut all = self.settings.set.clone();
+                if self.mcap {
+                    all.push("output.mcap=true".into());
+                }
+                all
+            },
         })
     }
 }

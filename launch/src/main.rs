@@ -48,7 +48,13 @@ fn main() -> ExitCode {
 }
 
 fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
-    let spec = a.resolve()?;
+    let mut spec = a.resolve()?;
+    spec.config = supervisor::configuration_with_settings(
+        &spec.config,
+        &a.settings(),
+        &spec.out,
+        spec.force,
+    )?;
     let s = supervisor::run(&spec).with_context(|| format!("run {}", spec.run_id))?;
     println!(
         "run {}: {} steps; task velocity error RMS {:.3e} m/s, null velocity error RMS {:.3e} rad/s; outputs in {}",
@@ -64,7 +70,14 @@ fn run(a: &cosim_launch::cli::RunArgs) -> anyhow::Result<()> {
 fn check(a: &cosim_launch::cli::CheckArgs) -> anyhow::Result<()> {
     match &a.what {
         cosim_launch::cli::CheckCmd::Determinism(d) => {
-            let report = cosim_launch::check::check_determinism(&d.options()?)?;
+            let mut opts = d.options()?;
+            opts.config = supervisor::configuration_with_settings(
+                &opts.config,
+                &d.settings.set,
+                &opts.out,
+                opts.force,
+            )?;
+            let report = cosim_launch::check::check_determinism(&opts)?;
             print!("{report}");
             match report.outcome {
                 cosim_launch::check::Determinism::Identical { .. } => Ok(()),
@@ -116,7 +129,10 @@ fn sweep(a: &cosim_launch::cli::SweepArgs) -> anyhow::Result<()> {
 }
 
 fn compare(a: &cosim_launch::cli::CompareArgs) -> anyhow::Result<()> {
-    let opts = a.options()?;
+    let mut opts = a.options()?;
+    // The comparison's directory is resumable: its configuration is replaced each time.
+    opts.config =
+        supervisor::configuration_with_settings(&opts.config, &a.settings.set, &opts.out, true)?;
     let report = cosim_launch::compare::run_compare(&opts)?;
     print!("{}", report.table);
     for e in &report.figure_errors {
@@ -176,6 +192,7 @@ fn bench(a: &cosim_launch::cli::BenchArgs) -> anyhow::Result<()> {
             controller_cmd: None,
             animate: false,
             force: false,
+            settings: Vec::new(),
         };
         cosim_launch::paper::run_paper(&options).map(|r| r.figure_errors)
     };

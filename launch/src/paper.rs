@@ -73,6 +73,8 @@ pub struct PaperOptions {
     pub animate: bool,
     /// Replace the outputs of an earlier `cosim paper` in `out` (refused otherwise).
     pub force: bool,
+    /// `--set KEY=VALUE` settings applied to the configuration.
+    pub settings: Vec<String>,
 }
 
 /// What `cosim paper` produced.
@@ -159,8 +161,19 @@ pub fn run_paper(args: &PaperOptions) -> anyhow::Result<PaperReport> {
         .config
         .clone()
         .unwrap_or_else(|| PathBuf::from("configs/paper.toml"));
+    // `--set` keys first, as if the file had said them.
+    let text = if args.settings.is_empty() {
+        text
+    } else {
+        cosim_common::formats::sweep::apply_settings(&text, &source, &args.settings)
+            .map_err(anyhow::Error::msg)?
+    };
     let mut cfg = RunConfig::from_toml_str(&text, &source)?;
     let mut changes = Vec::new();
+    let set = args.settings.join(", ");
+    if !args.settings.is_empty() {
+        changes.push(set.as_str());
+    }
     if args.config.is_some() && cfg.robot.urdf.is_some() {
         changes.push("its URDF path resolved");
     }

@@ -136,6 +136,33 @@ pub fn fresh_run_id(prefix: &str) -> String {
     format!("{prefix}-{}-{nanos}", std::process::id())
 }
 
+/// The configuration a command runs with `settings` (`KEY=VALUE`, `--set`) applied: `config`
+/// itself when there are none; otherwise the configuration with them, checked, written to
+/// `out/config.toml` (the output directory checked as a run's first; an earlier
+/// `config.toml` is replaced only with `force`), and that file's path.
+pub fn configuration_with_settings(
+    config: &Path,
+    settings: &[String],
+    out: &Path,
+    force: bool,
+) -> anyhow::Result<PathBuf> {
+    if settings.is_empty() {
+        return Ok(config.to_path_buf());
+    }
+    let text = cosim_common::formats::read_text_file(
+        config,
+        cosim_common::formats::config::MAX_CONFIG_BYTES,
+    )
+    .with_context(|| format!("cannot read {}", config.display()))?;
+    let text = cosim_common::formats::sweep::apply_settings(&text, config, settings)
+        .map_err(anyhow::Error::msg)?;
+    let written = out.join("config.toml");
+    RunConfig::from_toml_str(&text, &written)?;
+    cosim_plant::out_dir::check(out, &["config.toml"], force)?;
+    cosim_plant::out_dir::replace_file(&written, text.as_bytes())?;
+    Ok(written)
+}
+
 /// Runs the spec and returns the plant's summary.
 pub fn run(spec: &RunSpec) -> anyhow::Result<Summary> {
     let mut cfg = RunConfig::from_file(&spec.config)?;

@@ -175,6 +175,63 @@ fn default_controllers() -> Vec<SweepController> {
     vec![SweepController::Builtin("reconstruct".into())]
 }
 
+/// A configuration's TOML `text` (read from `source`) with `settings` applied, each
+/// `KEY=VALUE` in the sweep's key syntax (`controller.kappa=20.0`, `robot.link[0].mass=2.5`,
+/// `output.mcap=true`): VALUE is TOML, or a plain word taken as a string (`task.type=circle`).
+/// A relative `urdf` path of `text` is made absolute from `source`'s directory, one set here
+/// from the current directory, so the result can be written anywhere. The first line is a
+/// comment naming `source` and the settings. Errors name the setting at fault; the result is
+/// not yet checked as a configuration ([`RunConfig::from_toml_str`] does that).
+pub fn apply_settings(text: &str, source: &Path, settings: &[String]) -> Result<String, String> {
+    let mut table: Table = toml::from_str(text)
+        .map_err(|e| format!("{}: {}", source.display(), e.to_string().trim_end()))?;
+    let absolute = |urdf: &mut String, from: &Path| {
+        let p = Path::new(urdf.as_str());
+        if p.is_relative() {
+            let joined = from.join(p);
+            *urdf = std::path::absolute(&joined)
+                .unwrap_or(joined)
+                .display()
+                .to_string();
+        }
+    };
+    if let Some(Value::String(urdf)) = table.get_mut("robot").and_then(|r| r.get_mut("urdf")) {
+        absolute(urdf, source.parent().unwrap_or(Path::new("")));
+    }
+    for setting in settings {
+        let (key, value) = setting.split_once('=').ok_or_else(|| {
+            format!("--set {setting:?}: write KEY=VALUE, e.g. controller.kappa=20.0")
+        })?;
+        let (key, value) = (key.trim(), value.trim());
+        let value = match toml::from_str::<Table>(&format!("v = {value}")) {
+            Ok(mut t) => t.remove("v").unwrap_or(Value::String(value.into())),
+            Err(_) if !value.is_empty() && !value.contains(['[', '{', '"', '\'', '\n']) => {
+                Value::String(value.into())
+            }
+            Err(e) => {
+                return Err(format!(
+                    "--set {setting:?}: the value is not TOML: {}",
+                    e.to_string().trim_end()
+                ))
+            }
+        };
+        set_key(&mut table, key, value).map_err(|p| format!("--set {setting:?}: {p}"))?;
+        if key == "robot.urdf" {
+            if let Some(Value::String(urdf)) =
+                table.get_mut("robot").and_then(|r| r.get_mut("urdf"))
+            {
+                absolute(urdf, Path::new(""));
+            }
+        }
+    }
+    let body = toml::to_string(&table).map_err(|e| e.to_string())?;
+    Ok(format!(
+        "# {} with {}.\n{body}",
+        source.display(),
+        settings.join(", ")
+    ))
+}
+
 /// One run of a sweep.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlannedRun {
@@ -717,6 +774,43 @@ name = "base"
         ] {
             let e = sweep(body).unwrap_err().to_string();
             assert!(e.contains(part), "{body}: {e}");
+        }
+    }
+
+    #[test]
+    fn settings_change_one_key_each_keep_the_urdf_found_and_name_a_bad_one() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let source = dir.join("panda.toml");
+        let text = std::fs::read_to_string(&source).unwrap();
+        let set = |s: &[&str]| {
+            apply_settings(
+                &text,
+                &source,
+                &s.iter().map(|x| x.to_string()).collect::<Vec<_>>(),
+            )
+        };
+        let out = set(&["sim.duration=1.5", "output.mcap=true", "controller.kappa=7"]).unwrap();
+        // Read as if written somewhere else entirely: the URDF is still found.
+        let cfg = RunConfig::from_toml_str(&out, Path::new("/elsewhere/config.toml")).unwrap();
+        assert_eq!(cfg.sim.duration, 1.5);
+        assert!(cfg.output.mcap);
+        assert!(cfg.robot.urdf.as_ref().unwrap().is_absolute());
+        assert!(
+            out.starts_with("# ") && out.contains("sim.duration=1.5"),
+            "{out}"
+        );
+        let base = RunConfig::from_file(&source).unwrap();
+        assert_eq!(cfg.task, base.task, "what was not set is kept");
+        // A plain word is a string.
+        let e = set(&["task.type=spiral"]).unwrap();
+        assert!(e.contains("type = \"spiral\""), "{e}");
+        for (bad, says) in [
+            ("sim.duration", "write KEY=VALUE"),
+            ("sim.duration=[1.0", "not TOML"),
+            ("robot.link[9].mass=1.0", "--set \"robot.link[9].mass=1.0\""),
+        ] {
+            let e = set(&[bad]).unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
         }
     }
 }
