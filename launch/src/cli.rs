@@ -59,11 +59,11 @@ pub enum Cmd {
     /// Print the robot model of a configuration as JSON (model.json: joints, bodies, limits,
     /// gravity, task, dt and the identity both sides compare; docs/protocol.md, section 3.1).
     Model(ModelArgs),
-    /// The plant process (same as `cosim-plant`).
-    #[command(hide = true)]
+    /// The plant process alone, to start by hand (as `cosim-plant`); `cosim run` starts it
+    /// for you.
     Plant(cosim_plant_cli::PlantArgs),
-    /// The controller process (same as `cosim-controller`).
-    #[command(hide = true)]
+    /// A controller process alone, to start by hand (as `cosim-controller`); `cosim run`
+    /// starts it for you.
     Controller(cosim_controller::cli::ControllerArgs),
 }
 
@@ -487,7 +487,7 @@ pub struct RunArgs {
     #[arg(long, value_name = "NAME", default_value = "ipc")]
     pub transport: RunTransport,
     /// Run id naming the iceoryx2 services [default: generated, unique per invocation].
-    #[arg(long = "run-id", value_name = "ID")]
+    #[arg(long = "run-id", visible_alias = "run", value_name = "ID")]
     pub run_id: Option<String>,
     /// Remove every actuator torque limit (the paper's Fig. 1 setting).
     #[arg(long)]

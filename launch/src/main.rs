@@ -24,10 +24,29 @@ fn main() -> ExitCode {
         supervisor::adopt_orphans();
     }
     let (who, result) = match &cli.cmd {
-        Cmd::Plant(a) => ("cosim plant", cosim_plant_cli::main_with(a).map(|_| ())),
+        Cmd::Plant(a) => (
+            "cosim plant",
+            cosim_plant_cli::main_with(a).map(|s| {
+                // Started by hand (not by a launcher), it ends as cosim-plant does.
+                if a.exit_with_parent.is_none() {
+                    eprintln!(
+                        "cosim plant: run {}: {} steps, outputs in {}",
+                        s.run,
+                        s.steps,
+                        a.out_dir().display()
+                    );
+                }
+            }),
+        ),
         Cmd::Controller(a) => (
             "cosim controller",
-            cosim_controller::cli::main_with(a).map(|_| ()),
+            cosim_controller::cli::main_with(a).map(|steps| {
+                // Started by hand at a terminal it ends as cosim-controller does; under a
+                // launcher its stderr is the launcher's, which says how the run ended.
+                if !a.list && std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+                    eprintln!("cosim controller: {} answered {steps} steps", a.controller);
+                }
+            }),
         ),
         Cmd::Run(a) => ("cosim run", run(a)),
         Cmd::Paper(a) => ("cosim paper", paper(a)),
