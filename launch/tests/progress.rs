@@ -78,16 +78,36 @@ fn a_long_run_shows_its_progress_on_a_terminal_and_not_through_a_pipe_or_when_qu
         "the run's result line:\n{shown}"
     );
 
+    // Through a pipe: no bar, but a line every five seconds (six seconds of real time).
     let piped_id = format!("{id}-p");
-    let args = run("piped", &["--run-id", &piped_id]);
+    let long = dir.join("long.toml");
+    std::fs::write(
+        &long,
+        std::fs::read_to_string(&config)
+            .unwrap()
+            .replacen("duration = 3.0", "duration = 6.0", 1),
+    )
+    .unwrap();
+    let out = dir.join("piped");
     let o = Command::new(COSIM)
-        .args(&args)
+        .args([
+            "run",
+            "--config",
+            long.to_str().unwrap(),
+            "--mode",
+            "realtime",
+        ])
+        .args(["--out", out.to_str().unwrap(), "--run-id", &piped_id])
         .stdin(Stdio::null())
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!err.contains("/3000 steps"), "a bar through a pipe:\n{err}");
+    assert!(!err.contains("/6000 steps"), "a bar through a pipe:\n{err}");
+    assert!(
+        err.contains(&format!("cosim plant: run {piped_id}: step ")) && err.contains(" of 6000 ("),
+        "no progress line through a pipe:\n{err}"
+    );
 }
 
 #[test]

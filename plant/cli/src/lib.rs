@@ -177,6 +177,10 @@ fn with_outputs(
     }
     if spec.cfg.output.animation && report.summary.steps > 0 {
         let gif = out.join(ANIMATION_FILE);
+        if !spec.quiet {
+            // Drawing the frames takes a while; say what the process is doing meanwhile.
+            eprintln!("cosim plant: run {run_id}: drawing {}", gif.display());
+        }
         if let Err(e) = animation_from_log(&out.join(LOG_FILE), label, &model)
             .and_then(|a| cosim_figures::animate_arm(&gif, &a).map_err(|e| e.to_string()))
         {

@@ -1,7 +1,8 @@
 //! What a running plant shows on stderr: a progress bar for a run that lasts longer than
-//! [`SHOW_AFTER`] (only where stderr is a terminal), and a line when it has waited
-//! [`cosim_common::transport::WAIT_NOTICE_AFTER`] for a controller (wherever stderr goes).
-//! `quiet` shows neither.
+//! [`SHOW_AFTER`] where stderr is a terminal, and elsewhere (a pipe, a file, a CI log) a line
+//! every [`LINE_EVERY`] (`cosim plant: run R: step 4000 of 20000 (20 %)`); and a line when it
+//! has waited [`cosim_common::transport::WAIT_NOTICE_AFTER`] for a controller (wherever
+//! stderr goes). `quiet` shows none of them.
 //!
 //! The step loop only stores the step number in an atomic: a thread of its own draws the bar
 //! ten times a second, so the loop neither allocates nor locks for it (the real-time plant
@@ -22,6 +23,10 @@ pub const SHOW_AFTER: Duration = Duration::from_secs(2);
 
 /// How often the bar is redrawn.
 const REDRAW: Duration = Duration::from_millis(100);
+
+/// How often a progress line is printed where stderr is no terminal (the first after as
+/// long).
+pub const LINE_EVERY: Duration = Duration::from_secs(5);
 
 #[derive(Debug, Default)]
 struct Shared {
@@ -45,15 +50,22 @@ pub struct Progress {
 
 impl Progress {
     /// The display of run `run` of `total` steps, its lines prefixed with `who` (e.g.
-    /// `cosim plant`). The bar is drawn where stderr is a terminal and `quiet` is not set.
+    /// `cosim plant`). Unless `quiet`: the bar where stderr is a terminal, lines elsewhere.
     pub fn new(run: &str, total: u64, who: &'static str, quiet: bool) -> Self {
         let shared = Arc::new(Shared::default());
-        let drawer = (!quiet && std::io::stderr().is_terminal()).then(|| {
+        let terminal = std::io::stderr().is_terminal();
+        let drawer = (!quiet).then(|| {
             let shared = Arc::clone(&shared);
             let prefix = format!("{who}: run {run}");
             std::thread::Builder::new()
                 .name("cosim-progress".into())
-                .spawn(move || draw(&shared, total, prefix))
+                .spawn(move || {
+                    if terminal {
+                        draw(&shared, total, prefix)
+                    } else {
+                        print_lines(&shared, total, &prefix, LINE_EVERY)
+                    }
+                })
                 .ok()
         });
         Self {
@@ -108,6 +120,38 @@ fn draw(shared: &Shared, total: u64, prefix: String) {
     bar.finish_and_clear();
 }
 
+/// The line-printing thread, where stderr is no terminal: any notice at once, and the step
+/// reached every `every`.
+fn print_lines(shared: &Shared, total: u64, prefix: &str, every: Duration) {
+    let mut next = Instant::now() + every;
+    loop {
+        if let Some(line) = shared.notice.lock().ok().and_then(|mut n| n.take()) {
+            eprintln!("{line}");
+        }
+        if shared.done.load(Ordering::Relaxed) {
+            break;
+        }
+        if Instant::now() >= next {
+            eprintln!(
+                "{}",
+                progress_line(prefix, shared.steps.load(Ordering::Relaxed), total)
+            );
+            next += every;
+        }
+        std::thread::sleep(REDRAW);
+    }
+}
+
+/// `PREFIX: step K of N (P %)`.
+fn progress_line(prefix: &str, steps: u64, total: u64) -> String {
+    let percent = if total == 0 {
+        100.0
+    } else {
+        100.0 * steps as f64 / total as f64
+    };
+    format!("{prefix}: step {steps} of {total} ({percent:.0} %)")
+}
+
 impl Recorder for Progress {
     fn record(&mut self, rec: &StepRecord, _write_row: bool) -> std::io::Result<()> {
         self.shared.steps.store(rec.step + 1, Ordering::Relaxed);
@@ -147,5 +191,19 @@ impl Recorder for Progress {
 impl Drop for Progress {
     fn drop(&mut self) {
         self.stop();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_progress_line_says_the_step_reached_of_how_many() {
+        assert_eq!(
+            progress_line("cosim plant: run r", 4000, 20000),
+            "cosim plant: run r: step 4000 of 20000 (20 %)"
+        );
+        assert_eq!(progress_line("p", 0, 0), "p: step 0 of 0 (100 %)");
     }
 }
