@@ -578,10 +578,9 @@ mod tests {
         out.add(Full);
         out.record(&record(0, [0.0, 0.0], [1.0, 2.0, 3.0], 0), true)
             .unwrap();
-        let e = out
-            .finish(None, 0.5)
-            .err()
-            .expect("the flush error is reported");
+        let Err(e) = out.finish(None, 0.5) else {
+            panic!("the flush error is reported");
+        };
         assert!(e.to_string().contains("no more room"), "{e}");
         let written: Summary =
             serde_json::from_str(&std::fs::read_to_string(dir.join(SUMMARY_FILE)).unwrap())
