@@ -604,13 +604,18 @@ fn figures(sweep: &SweepFile, metrics: &[String], rows: &[SweepRow], out: &Path)
     let mut errors = Vec::new();
     for (mi, m) in metrics.iter().enumerate() {
         let fig = SweepFigure {
-            title: format!(
-                "{m}: sweep {}",
-                sweep.source.file_name().map_or_else(
+            title: {
+                let source = sweep.source.file_name().map_or_else(
                     || sweep.source.display().to_string(),
-                    |f| f.to_string_lossy().into_owned()
-                )
-            ),
+                    |f| f.to_string_lossy().into_owned(),
+                );
+                // `cosim compare` (and `command line`) name no file: no "sweep" before them.
+                if sweep.source.extension().is_some() {
+                    format!("{m}: sweep {source}")
+                } else {
+                    format!("{m}: {source}")
+                }
+            },
             metric: m.clone(),
             axes: axes.clone(),
             points: rows

@@ -249,11 +249,12 @@ fn axis_labels() -> AxisLabels {
     } else {
         "dp/dt [m/s]"
     };
-    // No precomposed "q with dot above" exists and plotters does not position combining marks.
+    // No precomposed "q with dot above" exists and plotters does not position combining marks:
+    // the null panel says what it shows in words.
     AxisLabels {
         tau,
         task,
-        null: "dq_null/dt [rad/s]",
+        null: "null velocity [rad/s]",
     }
 }
 
@@ -557,10 +558,21 @@ fn padded_range(b: Option<(f64, f64)>) -> DrawResult<Range<f64>> {
 }
 
 /// Time axis range: the finite extent of `t` (±1 around a single instant), or `None` if `t`
-/// has no finite entry.
+/// has no finite entry. Evenly spaced samples (a log's rows) reach one spacing past the last:
+/// the last row's torque is held until then, and a run of 2 s ends its axis at the tick 2.
 fn time_range(t: &[f64]) -> Option<DrawResult<Range<f64>>> {
     let (lo, hi) = bounds(t.iter().copied())?;
     if hi > lo && (hi - lo).is_finite() {
+        let spacing = (hi - lo) / (t.len() - 1) as f64;
+        let end = t.len() > 2
+            && t.windows(2)
+                .all(|w| ((w[1] - w[0]) - spacing).abs() <= 1e-6 * spacing);
+        // Rounded to the nanosecond the clock counts in, so that 1.999 + 0.001 is 2.
+        let hi = if end {
+            ((hi + spacing) * 1e9).round() / 1e9
+        } else {
+            hi
+        };
         Some(Ok(lo..hi))
     } else {
         Some(padded_range(Some((lo, hi))))

@@ -80,29 +80,45 @@ pub fn plot_sweep(path: &Path, fig: &SweepFigure) -> Result<(), FigureError> {
     }
     let width = PANEL.0 * fig.axes.len() as u32;
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
-        let root = BitMapBackend::new(path, (width, PANEL.1 + 40)).into_drawing_area();
+        // The legend goes in rows of its own under the title, each entry as wide as its text
+        // measures in the font, so that neither the title nor another entry is drawn over.
+        let entry_font = (FONT_FAMILY, 15).into_font();
+        let mut rows: Vec<Vec<(usize, i32)>> = vec![Vec::new()];
+        let mut x = 14;
+        for (g, name) in groups.iter().enumerate() {
+            let (tw, _) = entry_font.box_size(name)?;
+            let w = 30 + tw as i32 + 18;
+            if x + w > width as i32 - 14 && !rows.last().is_some_and(Vec::is_empty) {
+                rows.push(Vec::new());
+                x = 14;
+            }
+            if let Some(row) = rows.last_mut() {
+                row.push((g, x));
+            }
+            x += w;
+        }
+        let strip = 36 + 22 * rows.len() as u32;
+        let root = BitMapBackend::new(path, (width, PANEL.1 + strip)).into_drawing_area();
         root.fill(&WHITE)?;
-        let (top, body) = root.split_vertically(40);
+        let (top, body) = root.split_vertically(strip);
         top.draw(&Text::new(
             fig.title.clone(),
-            (14, 10),
+            (14, 8),
             (FONT_FAMILY, 20).into_font(),
         ))?;
-        // The legend, right-aligned in the title strip: one colour per group.
-        let mut x = width as i32 - 14;
-        for (g, name) in groups.iter().enumerate().rev() {
-            let w = 40 + 8 * name.chars().count() as i32;
-            x -= w;
-            let c = color(g);
-            top.draw(&PathElement::new(
-                vec![(x, 20), (x + 24, 20)],
-                c.stroke_width(3),
-            ))?;
-            top.draw(&Text::new(
-                name.to_string(),
-                (x + 30, 12),
-                (FONT_FAMILY, 15).into_font(),
-            ))?;
+        for (r, row) in rows.iter().enumerate() {
+            let y = 36 + 22 * r as i32;
+            for &(g, x) in row {
+                top.draw(&PathElement::new(
+                    vec![(x, y + 8), (x + 24, y + 8)],
+                    color(g).stroke_width(3),
+                ))?;
+                top.draw(&Text::new(
+                    groups[g].to_string(),
+                    (x + 30, y),
+                    entry_font.clone(),
+                ))?;
+            }
         }
         let panels = body.split_evenly((1, fig.axes.len()));
         for (ai, (axis, area)) in fig.axes.iter().zip(&panels).enumerate() {
@@ -225,11 +241,28 @@ mod tests {
         // IHDR: width and height, big-endian, at bytes 16..24.
         let w = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
         let h = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
-        assert_eq!((w, h), (2 * PANEL.0, PANEL.1 + 40));
+        // The title, then one row of legend entries under it.
+        assert_eq!((w, h), (2 * PANEL.0, PANEL.1 + 36 + 22));
         assert!(matches!(
             plot_sweep(&dir.join("n.png"), &figure(&[f64::NAN])),
             Err(FigureError::Empty)
         ));
+        // Entries that do not fit beside each other go on further rows, never over each
+        // other or over the title.
+        let mut many = figure(&[1.0, 2.0]);
+        let base = many.points.clone();
+        for k in 0..8 {
+            for p in &base {
+                many.points.push(SweepPoint {
+                    group: format!("a controller of my own, number {k}"),
+                    ..p.clone()
+                });
+            }
+        }
+        plot_sweep(&p, &many).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let h = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
+        assert!(h >= PANEL.1 + 36 + 3 * 22, "10 long entries in 920 px: {h}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }
