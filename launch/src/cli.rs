@@ -67,6 +67,35 @@ pub enum Cmd {
     Controller(cosim_controller::cli::ControllerArgs),
 }
 
+/// The current time in UTC as `YYYYMMDD-HHMMSS`, for default directory names.
+fn utc_stamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    utc_stamp_of(secs)
+}
+
+/// [`utc_stamp`] of `secs` seconds since 1970-01-01 (the civil calendar from the day count,
+/// H. Hinnant's algorithm).
+fn utc_stamp_of(secs: u64) -> String {
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
+}
+
 /// `--controller NAME` or `--controller-cmd COMMAND`, for every command that runs one.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ControllerSelection {
@@ -123,7 +152,7 @@ pub struct DeterminismArgs {
     /// Remove every actuator torque limit.
     #[arg(long)]
     pub no_torque_limits: bool,
-    /// Directory of the runs' outputs [default: out/check-ID].
+    /// Directory of the runs' outputs [default: out/check-CONFIG-YYYYMMDD-HHMMSS, in UTC].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Replace the outputs of an earlier check in the output directory.
@@ -142,10 +171,13 @@ impl DeterminismArgs {
             controller: self.controller.choice()?,
             runs: self.runs,
             no_torque_limits: self.no_torque_limits,
-            out: self
-                .out
-                .clone()
-                .unwrap_or_else(|| PathBuf::from("out").join(fresh_run_id("check"))),
+            out: self.out.clone().unwrap_or_else(|| {
+                let stem = self
+                    .config
+                    .file_stem()
+                    .map_or_else(|| "config".into(), |s| s.to_string_lossy().into_owned());
+                PathBuf::from("out").join(format!("check-{stem}-{}", utc_stamp()))
+            }),
             force: self.force,
         })
     }
@@ -228,7 +260,9 @@ pub struct SweepArgs {
     /// `velocity_error.rms,saturated_fraction` (an array counts as its largest element).
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub metrics: Option<Vec<String>>,
-    /// Output directory [default: the file's `out`, else out/sweep-STEM].
+    /// Output directory [default: the file's `out`, else out/STEM for a file whose name
+    /// starts with "sweep", out/sweep-STEM for another, out/vary-STEM of the configuration
+    /// for a sweep made with --config and --vary].
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Runs at a time [default: the file's `parallel`, else one per CPU].
@@ -316,11 +350,18 @@ impl SweepArgs {
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "sweep".into());
+        // A sweep file's directory is named after it (once "sweep", not "sweep-sweep-…"); a
+        // sweep made on the command line after its configuration, as a variation of it.
+        let default_out = match &self.file {
+            Some(_) if stem.starts_with("sweep") => stem,
+            Some(_) => format!("sweep-{stem}"),
+            None => format!("vary-{stem}"),
+        };
         let out = self
             .out
             .clone()
             .or_else(|| sweep.out.clone())
-            .unwrap_or_else(|| PathBuf::from("out").join(format!("sweep-{stem}")));
+            .unwrap_or_else(|| PathBuf::from("out").join(default_out));
         let parallel = self
             .parallel
             .or(sweep.parallel)
@@ -704,6 +745,15 @@ impl BenchArgs {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_utc_stamp_is_the_calendar_date_and_time_of_its_second() {
+        assert_eq!(utc_stamp_of(0), "19700101-000000");
+        // 2000-02-29 (a leap day of a century leap year) 23:59:59.
+        assert_eq!(utc_stamp_of(951_868_799), "20000229-235959");
+        // 2026-12-24 15:16:43.
+        assert_eq!(utc_stamp_of(1_798_125_403), "20261224-151643");
+    }
 
     fn parse(args: &[&str]) -> Result<Cmd, clap::Error> {
         Cli::try_parse_from(std::iter::once("cosim").chain(args.iter().copied())).map(|c| c.cmd)

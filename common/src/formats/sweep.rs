@@ -9,7 +9,7 @@
 //! controllers = ["clip", "reconstruct",  # built-in names, or a command of your own:
 //!                { name = "mine", command = "python3 my_controller.py" }]
 //! metrics = ["velocity_error.rms", "null_velocity_error.rms"]  # summary.json fields
-//! # out = "out/sweep-paper"              # default: out/sweep-<file stem>
+//! # out = "out/sweep-paper"              # default: out/<file stem>, "sweep-" added unless it starts so
 //! # parallel = 2                         # runs at a time; default: one per CPU
 //!
 //! [[vary]]
@@ -150,7 +150,7 @@ pub struct SweepFile {
     /// `summary.json` fields to tabulate and plot (default [`DEFAULT_METRICS`]).
     #[serde(default)]
     pub metrics: Option<Vec<String>>,
-    /// Output directory (relative to the current directory; default `out/sweep-<stem>`).
+    /// Output directory (relative to the current directory; default `out/<stem>`, `out/sweep-<stem>` unless the stem starts with "sweep").
     #[serde(default)]
     pub out: Option<PathBuf>,
     /// Runs at a time (default: one per CPU this process may use).
