@@ -7,11 +7,38 @@ use common::*;
 use cosim_common::formats::config::RunConfig;
 
 /// Frames of a GIF: one graphic control extension (0x21 0xF9 0x04) precedes each image.
+/// The number of images in a GIF, found by walking its blocks (a byte pattern searched for
+/// would also match inside the compressed image data, whose bytes depend on the picture).
 fn gif_frames(bytes: &[u8]) -> usize {
-    bytes
-        .windows(3)
-        .filter(|w| w == &[0x21, 0xF9, 0x04])
-        .count()
+    // Colour table size of a packed-fields byte: 3 · 2^(n+1) bytes when its top bit is set.
+    let table = |packed: u8| {
+        if packed & 0x80 != 0 {
+            3 << ((packed & 0x07) + 1)
+        } else {
+            0
+        }
+    };
+    // Skips data sub-blocks (a size byte, then that many bytes) up to the empty one.
+    let skip_sub_blocks = |mut i: usize| {
+        while i < bytes.len() && bytes[i] != 0 {
+            i += 1 + bytes[i] as usize;
+        }
+        i + 1
+    };
+    let mut i = 13 + table(bytes[10]);
+    let mut frames = 0;
+    while i < bytes.len() {
+        match bytes[i] {
+            0x21 => i = skip_sub_blocks(i + 2),
+            0x2C => {
+                frames += 1;
+                i = skip_sub_blocks(i + 10 + table(bytes[i + 9]) + 1);
+            }
+            0x3B => break,
+            other => panic!("not a GIF block at byte {i}: {other:#04x}"),
+        }
+    }
+    frames
 }
 
 #[test]
