@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::*;
@@ -47,16 +47,27 @@ fn mkfifo(p: &Path) {
     assert!(o.status.success(), "mkfifo {}", p.display());
 }
 
-#[test]
-fn a_sweep_never_writes_through_a_link_planted_in_its_tree() {
-    let (dir, _) = scratch("planted-sweep");
+/// A scratch directory with a copy of the paper configuration swept once into `out`: the
+/// directory, the configuration, `out` and the names of the runs.
+fn swept_once(name: &str) -> (PathBuf, PathBuf, PathBuf, Vec<String>) {
+    let (dir, _) = scratch(name);
     let config = dir.join("base.toml");
     std::fs::copy(paper_toml(), &config).unwrap();
     let out = dir.join("out");
-    let (c, o) = (config.to_str().unwrap(), out.to_str().unwrap());
-    let first = cosim(&sweep_args(c, o, &[]));
+    let first = cosim(&sweep_args(
+        config.to_str().unwrap(),
+        out.to_str().unwrap(),
+        &[],
+    ));
     assert!(first.status.success(), "{}", stderr(&first));
     let names = run_names(&out);
+    (dir, config, out, names)
+}
+
+#[test]
+fn a_sweep_never_writes_through_a_link_planted_in_its_tree() {
+    let (dir, config, out, names) = swept_once("planted-sweep");
+    let (c, o) = (config.to_str().unwrap(), out.to_str().unwrap());
     assert_eq!(names.len(), 2, "{names:?}");
 
     // A run's directory replaced by a link to a directory outside the tree.
@@ -101,14 +112,8 @@ fn a_sweep_never_writes_through_a_link_planted_in_its_tree() {
 
 #[test]
 fn a_sweep_resumes_past_fifos_and_devices_planted_as_its_markers_and_summaries() {
-    let (dir, _) = scratch("planted-resume");
-    let config = dir.join("base.toml");
-    std::fs::copy(paper_toml(), &config).unwrap();
-    let out = dir.join("out");
+    let (dir, config, out, names) = swept_once("planted-resume");
     let (c, o) = (config.to_str().unwrap(), out.to_str().unwrap());
-    let first = cosim(&sweep_args(c, o, &[]));
-    assert!(first.status.success(), "{}", stderr(&first));
-    let names = run_names(&out);
     // One run's marker a FIFO (an open for reading would wait for a writer for ever), the
     // other's summary a link to /dev/zero (a read would never end).
     let marker = out.join("runs").join(&names[0]).join("sweep-run.json");

@@ -175,6 +175,21 @@ fn default_controllers() -> Vec<SweepController> {
     vec![SweepController::Builtin("reconstruct".into())]
 }
 
+/// Makes a relative `robot.urdf` of a configuration table absolute, taken from `dir` (the
+/// directory of the file that wrote it; empty for the current directory).
+fn resolve_urdf(table: &mut Table, dir: &Path) {
+    if let Some(Value::String(urdf)) = table.get_mut("robot").and_then(|r| r.get_mut("urdf")) {
+        let p = Path::new(urdf.as_str());
+        if p.is_relative() {
+            let joined = dir.join(p);
+            *urdf = std::path::absolute(&joined)
+                .unwrap_or(joined)
+                .display()
+                .to_string();
+        }
+    }
+}
+
 /// A configuration's TOML `text` (read from `source`) with `settings` applied, each
 /// `KEY=VALUE` in the sweep's key syntax (`controller.kappa=20.0`, `robot.link[0].mass=2.5`,
 /// `output.mcap=true`): VALUE is TOML, or a plain word taken as a string (`task.type=circle`).
@@ -185,19 +200,7 @@ fn default_controllers() -> Vec<SweepController> {
 pub fn apply_settings(text: &str, source: &Path, settings: &[String]) -> Result<String, String> {
     let mut table: Table = toml::from_str(text)
         .map_err(|e| format!("{}: {}", source.display(), e.to_string().trim_end()))?;
-    let absolute = |urdf: &mut String, from: &Path| {
-        let p = Path::new(urdf.as_str());
-        if p.is_relative() {
-            let joined = from.join(p);
-            *urdf = std::path::absolute(&joined)
-                .unwrap_or(joined)
-                .display()
-                .to_string();
-        }
-    };
-    if let Some(Value::String(urdf)) = table.get_mut("robot").and_then(|r| r.get_mut("urdf")) {
-        absolute(urdf, source.parent().unwrap_or(Path::new("")));
-    }
+    resolve_urdf(&mut table, source.parent().unwrap_or(Path::new("")));
     for setting in settings {
         let (key, value) = setting.split_once('=').ok_or_else(|| {
             format!("--set {setting:?}: write KEY=VALUE, e.g. controller.kappa=20.0")
@@ -217,11 +220,7 @@ pub fn apply_settings(text: &str, source: &Path, settings: &[String]) -> Result<
         };
         set_key(&mut table, key, value).map_err(|p| format!("--set {setting:?}: {p}"))?;
         if key == "robot.urdf" {
-            if let Some(Value::String(urdf)) =
-                table.get_mut("robot").and_then(|r| r.get_mut("urdf"))
-            {
-                absolute(urdf, Path::new(""));
-            }
+            resolve_urdf(&mut table, Path::new(""));
         }
     }
     let body = toml::to_string(&table).map_err(|e| e.to_string())?;
@@ -380,16 +379,7 @@ impl SweepFile {
                 format!("{}: {}", self.config.display(), e.to_string().trim_end()),
             )
         })?;
-        if let Some(Value::String(urdf)) = base.get_mut("robot").and_then(|r| r.get_mut("urdf")) {
-            let p = Path::new(urdf.as_str());
-            if p.is_relative() {
-                let joined = self.config.parent().unwrap_or(Path::new("")).join(p);
-                *urdf = std::path::absolute(&joined)
-                    .unwrap_or(joined)
-                    .display()
-                    .to_string();
-            }
-        }
+        resolve_urdf(&mut base, self.config.parent().unwrap_or(Path::new("")));
         let cases: Vec<Option<&Case>> = if self.cases.is_empty() {
             vec![None]
         } else {
@@ -432,18 +422,7 @@ impl SweepFile {
                         said.push(format!("{} = {v}", a.key));
                     }
                     // A URDF path set by the sweep is relative to the sweep file.
-                    if let Some(Value::String(urdf)) =
-                        table.get_mut("robot").and_then(|r| r.get_mut("urdf"))
-                    {
-                        let p = Path::new(urdf.as_str());
-                        if p.is_relative() {
-                            let joined = self.source.parent().unwrap_or(Path::new("")).join(p);
-                            *urdf = std::path::absolute(&joined)
-                                .unwrap_or(joined)
-                                .display()
-                                .to_string();
-                        }
-                    }
+                    resolve_urdf(&mut table, self.source.parent().unwrap_or(Path::new("")));
                     let name = parts.join("__");
                     if name.len() > MAX_NAME {
                         return Err(self.invalid(
