@@ -188,6 +188,186 @@ fn realtime_plant_takes_back_a_restarted_controller() {
     assert_eq!(log_rows(&out), 3000);
 }
 
+/// Runs the paper's circle in real time with the controller descheduled as a loaded machine
+/// would: stopped (SIGSTOP) for `stopped` out of every `stopped + running`, until the plant
+/// ends. The plant's output and its output directory.
+fn run_with_a_descheduled_controller(
+    name: &str,
+    edits: &[(&str, &str)],
+    stopped: Duration,
+    running: Duration,
+) -> (std::process::Output, std::path::PathBuf) {
+    use nix::sys::signal::{kill, Signal};
+    use nix::unistd::Pid;
+    let (dir, id) = scratch(name);
+    let cfg = config_with(&dir, edits);
+    let cfgs = cfg.to_str().unwrap();
+    let out = dir.join("out");
+    let mut pargs = plant_args(&id, cfgs, out.to_str().unwrap());
+    pargs.extend(["--mode", "realtime"]);
+    let mut plant = spawn(&pargs);
+    let mut ctrl = spawn(&ctrl_args(&id, cfgs, "reconstruct"));
+    let pid = Pid::from_raw(ctrl.id() as i32);
+    // Let the pair bind and drive a little before the load starts.
+    std::thread::sleep(Duration::from_millis(300));
+    let limit = Instant::now() + Duration::from_secs(30);
+    while plant.try_wait().unwrap().is_none() && Instant::now() < limit {
+        let _ = kill(pid, Signal::SIGSTOP);
+        std::thread::sleep(stopped);
+        let _ = kill(pid, Signal::SIGCONT);
+        std::thread::sleep(running);
+    }
+    let _ = kill(pid, Signal::SIGCONT);
+    let (o, _) = wait_bounded(plant, Duration::from_secs(10));
+    let _ = ctrl.kill();
+    let _ = ctrl.wait();
+    (o, out)
+}
+
+/// Largest |q̇| in the log.
+fn fastest_joint(out: &Path) -> f64 {
+    ["qd1", "qd2", "qd3"]
+        .iter()
+        .flat_map(|c| column(&out.join("log.csv"), c))
+        .fold(0.0, |m: f64, v| m.max(v.abs()))
+}
+
+/// A controller that keeps coming back late (descheduled 25 ms of every 31) is lost each time
+/// after `lost_after` missed steps and takes the run back when it runs again; the fourth loss,
+/// with `max_rejoins = 3`, ends the run with an error that says so, with every step up to it
+/// recorded — instead of the stale held torques driving the arm into divergence.
+#[test]
+fn a_controller_that_keeps_coming_back_late_ends_the_run_after_max_rejoins() {
+    let _alone = wall_clock_alone();
+    let (o, out) = run_with_a_descheduled_controller(
+        "rtlate",
+        &[("duration = 2.0      # s, a", "duration = 4.0      # s, a")],
+        Duration::from_millis(25),
+        Duration::from_millis(6),
+    );
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("lost for the 4th time") && err.contains("realtime.max_rejoins"),
+        "{err}"
+    );
+    assert!(!err.contains("diverged"), "{err}");
+    let s = summary(&out);
+    assert_eq!(s["status"], "failed");
+    let lost = s["realtime"]["controller_lost_at"].as_array().unwrap();
+    let back = s["realtime"]["controller_back_at"].as_array().unwrap();
+    assert_eq!((lost.len(), back.len()), (4, 3), "{}", s["realtime"]);
+    let last = lost[3].as_u64().unwrap();
+    assert_eq!(
+        log_rows(&out) as u64,
+        last,
+        "every step before the last loss is recorded"
+    );
+    assert!(
+        last < 2000,
+        "the run ended at step {last}, well before its 4000 steps"
+    );
+    let v = fastest_joint(&out);
+    eprintln!("fastest joint {v} rad/s");
+    assert!(v < 50.0, "the arm was still held: fastest joint {v} rad/s");
+}
+
+/// A controller that misses most steps but never `lost_after` in a row (here `lost_after` =
+/// 200, descheduled 10 ms of every 16) is lost by its share of answered steps: more than half
+/// of the last `on_time_window` steps missed.
+#[test]
+fn a_controller_answering_less_than_min_on_time_is_lost_though_never_lost_after_in_a_row() {
+    let _alone = wall_clock_alone();
+    let (o, out) = run_with_a_descheduled_controller(
+        "rtrate",
+        &[
+            ("duration = 2.0      # s, a", "duration = 4.0      # s, a"),
+            ("lost_after = 20 ", "lost_after = 200 "),
+        ],
+        Duration::from_millis(10),
+        Duration::from_millis(6),
+    );
+    let err = stderr(&o);
+    assert!(!o.status.success(), "{err}");
+    let ev = events(&out);
+    let first = ev
+        .lines()
+        .find(|l| l.contains("controller lost"))
+        .unwrap_or_else(|| panic!("no loss in\n{ev}"));
+    assert!(
+        first.contains("of the last 100 steps without a valid command in time"),
+        "{first}"
+    );
+    assert!(!err.contains("diverged"), "{err}");
+}
+
+/// The paper's circle in real time while busy threads compete for every CPU (twice as many as
+/// the machine has, spinning for the whole run): whatever the load does to the commands, the
+/// run either completes or ends with the lost controller named, every step up to its end
+/// recorded, and the arm never diverges.
+#[test]
+fn under_a_cpu_hog_a_realtime_run_completes_or_ends_on_a_lost_controller_never_diverging() {
+    let _alone = wall_clock_alone();
+    let (dir, id) = scratch("rthog");
+    let out = dir.join("out");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let cpus = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let hogs: Vec<_> = (0..2 * cpus)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    let o = cosim(&[
+        "run",
+        "--config",
+        paper_toml().to_str().unwrap(),
+        "--mode",
+        "realtime",
+        "--cpus",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+        "--run-id",
+        &id,
+    ]);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for h in hogs {
+        h.join().unwrap();
+    }
+    let err = stderr(&o);
+    assert!(!err.contains("diverged"), "{err}");
+    let s = summary(&out);
+    let rows = log_rows(&out) as u64;
+    if o.status.success() || !err.contains("realtime.max_rejoins") {
+        // Completed, or still lost at its end: every step ran.
+        assert!(
+            o.status.success() || err.contains("the controller is lost"),
+            "{err}"
+        );
+        assert_eq!(rows, 2000, "{err}");
+    } else {
+        // Ended at the loss after the last rejoin allowed: every step before it recorded.
+        let lost = s["realtime"]["controller_lost_at"].as_array().unwrap();
+        assert_eq!(Some(rows), lost.last().and_then(|l| l.as_u64()), "{err}");
+    }
+    let v = fastest_joint(&out);
+    eprintln!(
+        "fastest joint {v} rad/s over {rows} steps: {}",
+        s["realtime"]
+    );
+    assert!(
+        v < 100.0,
+        "fastest joint {v} rad/s; missed steps {}",
+        s["realtime"]["missed_steps"]
+    );
+}
+
 /// With two null coordinates (planar 4R, r = 2, gravity) a controller killed in real-time mode
 /// and restarted picks the arm up again after it sagged under the damping fallback: by the end
 /// of the run the tip is back on its point and the logged null velocity tracks the restarted

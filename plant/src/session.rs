@@ -134,6 +134,34 @@ pub enum Verdict {
     Foreign(String),
 }
 
+/// Whose a message is, by its two tokens (docs/protocol.md, "Run token"): the one rule the
+/// plant's loops, its hand-over and its waits for an acknowledgement apply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sender {
+    /// The controller bound to the run (token `controller`).
+    Bound,
+    /// Another controller of this run: a restarted one, or the next one of a hand-over.
+    Other,
+    /// Not a controller of this run: another run token, a controller token of 0 (never a
+    /// controller's), or the tag the plant sends (a copy of one of its own headers).
+    Foreign,
+}
+
+/// Who sent a message with header `h`, against the run's header `hello` (whose controller
+/// token is the plant's tag) and the token `controller` of the bound controller (0: none).
+pub fn sender(h: &Header, hello: &Header, controller: u64) -> Sender {
+    if h.run_token != hello.run_token
+        || h.controller_token == 0
+        || h.controller_token == hello.controller_token
+    {
+        Sender::Foreign
+    } else if h.controller_token == controller {
+        Sender::Bound
+    } else {
+        Sender::Other
+    }
+}
+
 /// Decides what a command received while step `k` is pending means, against the run's
 /// handshake header `hello` and the token `controller` of the controller bound at the
 /// handshake. A message without both tokens is [`Verdict::Foreign`] whatever its kind, so
@@ -141,7 +169,7 @@ pub enum Verdict {
 /// whatever the bytes.
 pub fn classify(cmd: &JointCommand, k: u64, hello: &Header, controller: u64) -> Verdict {
     let h = &cmd.header;
-    if h.run_token != hello.run_token || h.controller_token != controller {
+    if sender(h, hello, controller) != Sender::Bound {
         return Verdict::Foreign(foreign_detail(h));
     }
     match h.msg_kind() {
@@ -607,8 +635,7 @@ impl Session {
     /// the wait.
     fn linger(&self, link: &mut dyn PlantLink, deadline: Instant) {
         while let Ok(c) = link.recv_command(deadline) {
-            let own = c.header.run_token == self.hello.run_token
-                && c.header.controller_token == self.controller;
+            let own = sender(&c.header, &self.hello, self.controller) == Sender::Bound;
             if own && matches!(c.header.msg_kind(), Some(MsgKind::Abort | MsgKind::End)) {
                 return;
             }

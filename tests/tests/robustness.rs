@@ -217,6 +217,22 @@ fn safety_realtime_and_output_values_are_checked() {
         "lost_after = 0",
         &["realtime.lost_after"],
     );
+    refused(
+        "on_time_window = 100",
+        "on_time_window = 0",
+        &["realtime.on_time_window"],
+    );
+    refused(
+        "min_on_time = 0.5",
+        "min_on_time = 1.5",
+        &["realtime.min_on_time"],
+    );
+    refused(
+        "min_on_time = 0.5",
+        "min_on_time = nan",
+        &["realtime.min_on_time"],
+    );
+    refused("max_rejoins = 3", "max_rejoins = -1", &["max_rejoins"]);
     refused("on_lost = \"damp\"", "on_lost = \"explode\"", &["explode"]);
     refused("wait = \"hybrid\"", "wait = \"nap\"", &["nap"]);
     refused(

@@ -502,6 +502,16 @@ pub struct RealtimeConfig {
     /// Consecutive steps without a valid command after which the controller counts as lost
     /// (default 20).
     pub lost_after: u32,
+    /// Steps over which the share of answered steps is judged (default 100; see
+    /// `min_on_time`).
+    pub on_time_window: u32,
+    /// Least share of the last `on_time_window` steps (since the controller bound) that must
+    /// have had a valid command in time; below it the controller counts as lost, however its
+    /// misses are spread (default 0.5; 0 leaves only `lost_after`).
+    pub min_on_time: f64,
+    /// Times a lost controller may take the run back; the loss after that ends the run
+    /// (default 3).
+    pub max_rejoins: u32,
     /// Torque while the controller is lost (default "damp"; "stop" ends the run).
     pub on_lost: MissPolicy,
     /// Waiting strategy for the period (default "hybrid").
@@ -521,6 +531,9 @@ impl Default for RealtimeConfig {
         Self {
             command_budget: 0.5,
             lost_after: 20,
+            on_time_window: 100,
+            min_on_time: 0.5,
+            max_rejoins: 3,
             on_lost: MissPolicy::Damp,
             wait: WaitStrategy::Hybrid,
             spin_margin: 2e-4,
@@ -714,6 +727,15 @@ impl RunConfig {
         }
         if rt.lost_after == 0 {
             return Err(self.invalid("realtime.lost_after", "must be ≥ 1"));
+        }
+        if rt.on_time_window == 0 {
+            return Err(self.invalid("realtime.on_time_window", "must be ≥ 1 (steps)"));
+        }
+        if !(0.0..=1.0).contains(&rt.min_on_time) {
+            return Err(self.invalid(
+                "realtime.min_on_time",
+                format!("{} must be in [0, 1] (a share of steps)", rt.min_on_time),
+            ));
         }
         if !(rt.spin_margin.is_finite() && rt.spin_margin >= 0.0 && rt.spin_margin <= s.dt) {
             return Err(self.invalid(
