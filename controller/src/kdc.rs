@@ -10,9 +10,9 @@ use cosim_common::physics::null_space::NullSpace;
 use cosim_common::physics::trajectory::{TaskPoint, Trajectory};
 use nalgebra::{DVector, Matrix3};
 
+use crate::allocate::{Allocator, AllocatorKind};
 use crate::params::{BuiltinParams, NullGoal};
-use crate::reconstruct::Reconstruction;
-use crate::{ControlError, ControlInput, ControlOutput, Controller, ControllerKind};
+use crate::{ControlError, ControlInput, ControlOutput, Controller};
 
 /// Gains of the outer loops (diagonal matrices as vectors).
 #[derive(Debug, Clone, PartialEq)]
@@ -79,7 +79,8 @@ pub fn task_command(
 /// motion: κ (Ṅᵀ∇g + Nᵀ d/dt ∇g).
 ///
 /// Inputs: measured q, q̇ and time; the trajectory x_d(t). Output: τ (N·m).
-/// It computes τ with no consideration for actuator limits; [`Reconstruction`] handles those.
+/// It computes τ with no consideration for actuator limits; the allocator of
+/// [`KdcController`] handles those.
 /// Assumes a fully actuated fixed-base arm with n ≥ m, any r = n − m, and exact model
 /// knowledge. Stateful only through the propagated null basis (cleared by [`Kdc::reset`]).
 /// Allocates nothing per step.
@@ -292,43 +293,29 @@ pub fn initial_orientation(
         .map_err(|e| ControlError::Config(e.to_string()))
 }
 
-/// How [`KdcController`] treats actuator limits.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TorqueHandling {
-    /// Send eq. 5 unchanged and report which joints it drives past their limits.
-    Clip,
-    /// Reconstruct the torque under saturation (eqs. 14–21).
-    Reconstruct,
-    /// Saturation in the null space with task scaling ([`crate::allocate::sns`]).
-    Sns,
-    /// The quadratic program over the torque ([`crate::allocate::qp`]).
-    Qp,
-}
-
-/// [`Kdc`] composed with a [`TorqueHandling`]: the `clip`, `reconstruct`, `sns` and `qp`
-/// controllers.
+/// [`Kdc`] composed with an [`Allocator`]: the `clip`, `reconstruct`, `sns` and `qp`
+/// controllers, one per [`AllocatorKind`].
 pub struct KdcController {
     kdc: Kdc,
-    handling: TorqueHandling,
-    reconstruction: Reconstruction,
-    allocator: Option<Box<dyn crate::allocate::Allocator>>,
-    measure: crate::allocate::Measure,
+    kind: AllocatorKind,
+    allocator: Box<dyn Allocator>,
 }
 
 impl std::fmt::Debug for KdcController {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("KdcController")
-            .field("handling", &self.handling)
+            .field("allocator", &self.kind)
             .finish_non_exhaustive()
     }
 }
 
 impl KdcController {
-    /// Builds the controller from a run configuration.
+    /// Builds the controller from a run configuration, its torque brought to the limits by
+    /// the allocator `kind`.
     pub fn new(
         cfg: &RunConfig,
         model: &RobotModel,
-        handling: TorqueHandling,
+        kind: AllocatorKind,
     ) -> Result<Self, ControlError> {
         let params = BuiltinParams::from_config(cfg, model)
             .map_err(|e| ControlError::Config(e.to_string()))?;
@@ -336,17 +323,10 @@ impl KdcController {
         if model.task_space() == TaskSpace::Pose {
             kdc = kdc.with_orientation(initial_orientation(cfg, model)?);
         }
-        let allocator = match handling {
-            TorqueHandling::Sns => Some(crate::allocate::AllocatorKind::Sns.build(model)),
-            TorqueHandling::Qp => Some(crate::allocate::AllocatorKind::Qp.build(model)),
-            TorqueHandling::Clip | TorqueHandling::Reconstruct => None,
-        };
         Ok(Self {
             kdc,
-            handling,
-            reconstruction: Reconstruction::new(model),
-            allocator,
-            measure: crate::allocate::Measure::new(model),
+            kind,
+            allocator: kind.build(model),
         })
     }
 
@@ -358,68 +338,33 @@ impl KdcController {
 
 impl Controller for KdcController {
     fn name(&self) -> &'static str {
-        match self.handling {
-            TorqueHandling::Clip => ControllerKind::Clip.name(),
-            TorqueHandling::Reconstruct => ControllerKind::Reconstruct.name(),
-            TorqueHandling::Sns => ControllerKind::Sns.name(),
-            TorqueHandling::Qp => ControllerKind::Qp.name(),
-        }
+        self.kind.name()
     }
 
     fn reset(&mut self) {
         self.kdc.reset();
     }
 
+    /// Eq. 5 into `out.tau_raw`, the allocator's torque into `out.tau` and its report into
+    /// the diagnostics.
     fn compute(
         &mut self,
         input: &ControlInput<'_>,
         out: &mut ControlOutput,
     ) -> Result<(), ControlError> {
         self.kdc.nominal_torque(input, out)?;
-        out.task_not_held = false;
-        out.task_residual = 0.0;
-        out.task_scale = 1.0;
-        out.iterations = 0;
-        match self.handling {
-            TorqueHandling::Clip => {
-                out.tau.copy_from(&out.tau_raw);
-                out.saturated = self.kdc.model.limit_violations(out.tau.as_slice());
-            }
-            TorqueHandling::Reconstruct => {
-                let report = self
-                    .reconstruction
-                    .reconstruct_torque(&self.kdc.model, &self.kdc.data, &out.tau_raw, &mut out.tau)
-                    .map_err(|source| ControlError::Dynamics {
-                        step: input.step,
-                        source,
-                    })?;
-                out.saturated = report.saturated;
-                out.task_not_held = !report.task_held;
-                out.task_residual = report.task_residual;
-                out.iterations = report.passes;
-            }
-            TorqueHandling::Sns | TorqueHandling::Qp => {
-                let err = |source| ControlError::Dynamics {
-                    step: input.step,
-                    source,
-                };
-                let allocator = self
-                    .allocator
-                    .as_mut()
-                    .expect("built with the controller for these handlings");
-                let mut a = allocator
-                    .allocate(&self.kdc.model, &self.kdc.data, &out.tau_raw, &mut out.tau)
-                    .map_err(err)?;
-                self.measure
-                    .measure(&self.kdc.data, &out.tau_raw, &out.tau, &mut a)
-                    .map_err(err)?;
-                out.saturated = a.saturated;
-                out.task_not_held = !a.task_held;
-                out.task_residual = a.task_residual;
-                out.task_scale = a.task_scale;
-                out.iterations = a.iterations;
-            }
-        }
+        let a = self
+            .allocator
+            .allocate(&self.kdc.model, &self.kdc.data, &out.tau_raw, &mut out.tau)
+            .map_err(|source| ControlError::Dynamics {
+                step: input.step,
+                source,
+            })?;
+        out.saturated = a.saturated;
+        out.task_not_held = !a.task_held;
+        out.task_residual = a.task_residual;
+        out.task_scale = a.task_scale;
+        out.iterations = a.iterations;
         Ok(())
     }
 }

@@ -1,13 +1,16 @@
 //! cosim controllers: pure control laws behind one [`Controller`] trait, and the runtime that
 //! connects a controller to a plant through a [`cosim_common::transport::ControllerLink`].
 //!
-//! Built-in controllers ([`ControllerKind`]):
-//! - `clip`: the kinematically decomposed dynamic controller (eq. 5 with eqs. 22–24), sent as
-//!   computed and flagged where it exceeds a limit; the plant's actuators clip it (the paper's
-//!   Fig. 2; with the limits removed it is the paper's Fig. 1);
+//! Built-in controllers ([`ControllerKind`]): the kinematically decomposed dynamic controller
+//! (eq. 5 with eqs. 22–24, [`kdc`]) with each torque allocator of [`allocate`], named after it:
+//! - `clip`: eq. 5 sent as computed and flagged where it exceeds a limit; the plant's
+//!   actuators clip it (the paper's Fig. 2; with the limits removed it is the paper's Fig. 1);
 //! - `reconstruct`: eq. 5 followed by the torque reconstruction of eqs. 14–21 (Fig. 3);
-//! - `resolved-acceleration`: a conventional resolved-acceleration controller with joint damping
-//!   of the null motion, to compare against.
+//! - `sns`, `qp`: eq. 5 followed by saturation in the null space, or by the torque QP
+//!   (docs/allocation.md);
+//!
+//! and `resolved-acceleration`, a conventional resolved-acceleration controller with joint
+//! damping of the null motion, to compare against.
 //!
 //! Controllers are deterministic functions of their state and input: no clocks, no I/O.
 #![warn(missing_docs)]
@@ -18,7 +21,6 @@ pub mod inprocess;
 pub mod kdc;
 pub mod params;
 pub mod rac;
-pub mod reconstruct;
 pub mod runtime;
 
 use cosim_common::formats::config::RunConfig;
@@ -27,9 +29,10 @@ use cosim_common::physics::dynamics::DynamicsError;
 use cosim_common::physics::model::RobotModel;
 use nalgebra::DVector;
 
+pub use allocate::reconstruct::{Reconstruction, SaturationReport};
+use allocate::AllocatorKind;
 pub use kdc::Kdc;
 pub use rac::ResolvedAcceleration;
-pub use reconstruct::{Reconstruction, SaturationReport};
 
 /// What a controller sees at control step k.
 #[derive(Debug, Clone, Copy)]
@@ -136,22 +139,30 @@ pub trait Controller: Send {
 /// The built-in controllers, selectable by name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ControllerKind {
-    /// Kinematically decomposed dynamic controller (eq. 5) sent as computed; the plant's
-    /// actuator limits clip it (saturation flagged).
-    Clip,
-    /// Eq. 5, then the saturated torque is reconstructed with the redundancy (eqs. 14–21).
-    Reconstruct,
+    /// The kinematically decomposed dynamic controller (eq. 5) with this torque allocator
+    /// ([`kdc::KdcController`]); named after the allocator.
+    Kdc(AllocatorKind),
     /// Resolved-acceleration control with joint damping of the null motion (baseline).
     ResolvedAcceleration,
-    /// Eq. 5, then saturation in the null space with task scaling ([`allocate::sns`]).
-    Sns,
-    /// Eq. 5, then the torque QP: least null degradation with the task held and the limits
-    /// met ([`allocate::qp`]).
-    Qp,
+}
+
+/// The KDC controllers by their command-line names, as the rest of the workspace spells them.
+#[allow(non_upper_case_globals)]
+impl ControllerKind {
+    /// `clip`: eq. 5 sent as computed; the plant's actuator limits clip it.
+    pub const Clip: Self = Self::Kdc(AllocatorKind::Clip);
+    /// `reconstruct`: eq. 5, the saturated torque reconstructed with the redundancy (eqs. 14–21).
+    pub const Reconstruct: Self = Self::Kdc(AllocatorKind::Reconstruct);
+    /// `sns`: eq. 5, then saturation in the null space with task scaling ([`allocate::sns`]).
+    pub const Sns: Self = Self::Kdc(AllocatorKind::Sns);
+    /// `qp`: eq. 5, then the torque QP: least null degradation with the task held and the
+    /// limits met ([`allocate::qp`]).
+    pub const Qp: Self = Self::Kdc(AllocatorKind::Qp);
 }
 
 impl ControllerKind {
-    /// All built-in controllers.
+    /// All built-in controllers, in the order `--list` and the help texts give them. Holds
+    /// `Kdc(a)` for every `a` of [`AllocatorKind::ALL`] (tested).
     pub const ALL: [ControllerKind; 5] = [
         Self::Clip,
         Self::Reconstruct,
@@ -160,25 +171,22 @@ impl ControllerKind {
         Self::Qp,
     ];
 
-    /// Command-line name.
+    /// Command-line name: the allocator's for the KDC controllers.
     pub fn name(self) -> &'static str {
         match self {
-            Self::Clip => "clip",
-            Self::Reconstruct => "reconstruct",
+            Self::Kdc(a) => a.name(),
             Self::ResolvedAcceleration => "resolved-acceleration",
-            Self::Sns => "sns",
-            Self::Qp => "qp",
         }
     }
 
     /// One-line description for `--list`.
     pub fn describe(self) -> &'static str {
         match self {
-            Self::Clip => "kinematically decomposed dynamic controller (eq. 5, eqs. 22-24) sent as computed; the plant's actuator limits clip it (paper Fig. 2; Fig. 1 with --no-torque-limits)",
-            Self::Reconstruct => "eq. 5 with the saturated torque reconstructed through the redundancy (eqs. 14-21, paper Fig. 3)",
+            Self::Kdc(AllocatorKind::Clip) => "kinematically decomposed dynamic controller (eq. 5, eqs. 22-24) sent as computed; the plant's actuator limits clip it (paper Fig. 2; Fig. 1 with --no-torque-limits)",
+            Self::Kdc(AllocatorKind::Reconstruct) => "eq. 5 with the saturated torque reconstructed through the redundancy (eqs. 14-21, paper Fig. 3)",
             Self::ResolvedAcceleration => "resolved-acceleration control, null motion only damped (baseline)",
-            Self::Sns => "eq. 5 with saturation in the null space: the most critical joint saturated in turn, the task acceleration scaled when it cannot be met (docs/allocation.md)",
-            Self::Qp => "eq. 5 with the torque QP: least null-space degradation subject to the task identity and the limits, clarabel (docs/allocation.md)",
+            Self::Kdc(AllocatorKind::Sns) => "eq. 5 with saturation in the null space: the most critical joint saturated in turn, the task acceleration scaled when it cannot be met (docs/allocation.md)",
+            Self::Kdc(AllocatorKind::Qp) => "eq. 5 with the torque QP: least null-space degradation subject to the task identity and the limits, clarabel (docs/allocation.md)",
         }
     }
 
@@ -201,9 +209,12 @@ impl ControllerKind {
     }
 
     /// Whether its `compute` allocates nothing (the contract of [`Controller`]): all but
-    /// `qp`, whose solver sets itself up, with allocations, at every cycle it solves.
+    /// `qp` ([`AllocatorKind::allocation_free`]).
     pub fn allocation_free(self) -> bool {
-        self != Self::Qp
+        match self {
+            Self::Kdc(a) => a.allocation_free(),
+            Self::ResolvedAcceleration => true,
+        }
     }
 
     /// Builds the controller for a configuration.
@@ -213,27 +224,38 @@ impl ControllerKind {
         model: &RobotModel,
     ) -> Result<Box<dyn Controller>, ControlError> {
         Ok(match self {
-            Self::Clip => Box::new(kdc::KdcController::new(
-                cfg,
-                model,
-                kdc::TorqueHandling::Clip,
-            )?),
-            Self::Reconstruct => Box::new(kdc::KdcController::new(
-                cfg,
-                model,
-                kdc::TorqueHandling::Reconstruct,
-            )?),
+            Self::Kdc(a) => Box::new(kdc::KdcController::new(cfg, model, a)?),
             Self::ResolvedAcceleration => Box::new(ResolvedAcceleration::new(cfg, model)?),
-            Self::Sns => Box::new(kdc::KdcController::new(
-                cfg,
-                model,
-                kdc::TorqueHandling::Sns,
-            )?),
-            Self::Qp => Box::new(kdc::KdcController::new(
-                cfg,
-                model,
-                kdc::TorqueHandling::Qp,
-            )?),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_allocator_is_a_built_in_controller_of_its_name() {
+        let cfg = RunConfig::from_file(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/paper.toml"),
+        )
+        .unwrap();
+        let model = cfg.model().unwrap();
+        for a in AllocatorKind::ALL {
+            let kind = ControllerKind::Kdc(a);
+            assert!(
+                ControllerKind::ALL.contains(&kind),
+                "{} not listed",
+                a.name()
+            );
+            assert_eq!(ControllerKind::from_name(a.name()), Some(kind));
+            assert_eq!(kind.build(&cfg, &model).unwrap().name(), a.name());
+            assert_eq!(kind.allocation_free(), a.allocation_free());
+        }
+        let names: Vec<_> = ControllerKind::ALL.map(ControllerKind::name).into();
+        let mut unique = names.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), names.len(), "{names:?}");
     }
 }

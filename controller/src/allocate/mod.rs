@@ -1,21 +1,29 @@
 //! Torque allocation under actuator limits: given the nominal torque τ_kdc of eq. 5 at a
-//! state, a torque within the limits that keeps as much of the task, and then of the null
-//! motion, as the method can. One trait, [`Allocator`], one factory, [`AllocatorKind::build`];
-//! each method is one file.
+//! state, the torque to command. One trait, [`Allocator`], one factory, [`AllocatorKind::build`];
+//! each method is one file. Every KDC controller holds one: `--controller NAME` is the KDC
+//! with the allocator of that name ([`crate::ControllerKind::Kdc`]).
 //!
 //! | name | method | guarantees |
 //! |---|---|---|
-//! | `clip` | τ_kdc clamped to the limits | within the limits; nothing else |
-//! | `reconstruct` | the paper's reconstruction (eqs. 14–21), extended to joints it pushes past a limit ([`crate::Reconstruction`]) | task identity J M⁻¹ τ = J M⁻¹ τ_kdc where n − s ≥ m and the constraint is consistent; null degradation minimal for the saturated set it ends with |
+//! | `clip` | τ_kdc sent as computed, the joints past a limit flagged; the plant's actuators clip it ([`clip::Clip`]) | none: the only allocator that leaves the limits to the plant |
+//! | `reconstruct` | the paper's reconstruction (eqs. 14–21), extended to joints it pushes past a limit ([`crate::Reconstruction`]) | within the limits; task identity J M⁻¹ τ = J M⁻¹ τ_kdc where n − s ≥ m and the constraint is consistent; null degradation minimal for the saturated set it ends with |
 //! | `sns` | saturation in the null space: saturate the most critical joint, repeat; scale the task acceleration when it cannot be met ([`sns::Sns`]) | within the limits; the task direction kept, scaled by the largest s ∈ [0, 1] it finds; s = 1 and the reconstruction's result where the one-shot reconstruction is within the limits |
-//! | `qp` | the quadratic program over τ: least null degradation subject to the task identity and the limits; where the identity is infeasible, the least task change first ([`qp::Qp`], clarabel) | the optimum of that program, to the solver's tolerance; the reference the others are measured against |
+//! | `qp` | the quadratic program over τ: least null degradation subject to the task identity and the limits; where the identity is infeasible, the least task change first ([`qp::Qp`], clarabel) | within the limits; the optimum of that program, to the solver's tolerance; the reference the others are measured against |
 //!
 //! Every allocator reports per cycle ([`Allocation`]): the joints left at a limit, its
-//! iterations and the task scale s; [`measure`] adds what the result costs, computed the same
-//! way for all: the task-acceleration residual |J M⁻¹ (τ − τ_kdc)| and the null-space
-//! degradation |Nᵀ M⁻¹ (τ − τ_kdc)|.
+//! iterations, the task scale s, and what the result costs: the task-acceleration residual
+//! |J M⁻¹ (τ − τ_kdc)| and the null-space degradation |Nᵀ M⁻¹ (τ − τ_kdc)|. `sns` and `qp`
+//! compute these with [`Measure`]; `reconstruct` reports the residuals of its own LSE
+//! problem, which are the same quantities (eqs. 18–19); `clip` changes nothing and reports 0.
+//! The tests every allocator runs (`tests.rs`) hold each of them to these definitions.
+//!
+//! A new allocator: a file here with a type implementing [`Allocator`], a variant of
+//! [`AllocatorKind`] (its name, and an arm in each of its matches), and its entry in
+//! [`crate::ControllerKind::ALL`] with a description.
 
+pub mod clip;
 pub mod qp;
+pub mod reconstruct;
 pub mod sns;
 
 use cosim_common::physics::dynamics::{DynamicsError, RobotData};
@@ -28,7 +36,7 @@ use crate::Reconstruction;
 /// What an allocator did at one cycle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Allocation {
-    /// Joints at a torque limit in the result, bit i = joint i+1.
+    /// Joints at a torque limit in the result (for `clip`: past one), bit i = joint i+1.
     pub saturated: u32,
     /// Iterations of the method (active-set passes, SNS iterations, solver iterations; 0 when
     /// τ_kdc was within the limits).
@@ -59,16 +67,17 @@ impl Allocation {
     }
 }
 
-/// A way to bring τ_kdc within the actuator limits.
+/// What to command in place of τ_kdc, given the actuator limits.
 ///
 /// `data` holds the quantities of the state the nominal torque was computed at: M
 /// (`data.m`), h (`data.h`), J (`data.jac`), J̇ q̇ (`data.jdot_qdot`) and the null basis N
-/// (`data.null`). The result goes into `tau`; it must be within the limits whatever the input.
+/// (`data.null`). The result goes into `tau`: finite, and within the limits whatever the
+/// input for every allocator whose [`AllocatorKind::within_limits`] says so. Deterministic
+/// (the same input gives the same bits, whatever came before) and, but for the ones
+/// [`AllocatorKind::allocation_free`] names, allocation-free.
 pub trait Allocator: Send {
-    /// The name it is selected by.
-    fn name(&self) -> &'static str;
-    /// Writes the allocated torque into `tau` and says what it did ([`measure`] fills the
-    /// residuals).
+    /// Writes the torque to command into `tau` and says what it did, every field of
+    /// [`Allocation`] filled.
     fn allocate(
         &mut self,
         model: &RobotModel,
@@ -78,10 +87,10 @@ pub trait Allocator: Send {
     ) -> Result<Allocation, DynamicsError>;
 }
 
-/// The allocators, selectable by name.
+/// The allocators, selectable by name; each is the KDC controller of that name.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AllocatorKind {
-    /// τ_kdc clamped to the limits.
+    /// τ_kdc as computed; the plant's actuators clip it.
     Clip,
     /// The paper's reconstruction (eqs. 14–21) with its extension.
     Reconstruct,
@@ -95,7 +104,7 @@ impl AllocatorKind {
     /// Every allocator.
     pub const ALL: [AllocatorKind; 4] = [Self::Clip, Self::Reconstruct, Self::Sns, Self::Qp];
 
-    /// Its name.
+    /// Its name, which is also the name of its controller on the command line.
     pub fn name(self) -> &'static str {
         match self {
             Self::Clip => "clip",
@@ -105,70 +114,32 @@ impl AllocatorKind {
         }
     }
 
+    /// Whether every torque it returns is within the limits: all but `clip`, which leaves
+    /// them to the plant.
+    pub fn within_limits(self) -> bool {
+        match self {
+            Self::Clip => false,
+            Self::Reconstruct | Self::Sns | Self::Qp => true,
+        }
+    }
+
+    /// Whether [`Allocator::allocate`] allocates nothing: all but `qp`, whose solver sets
+    /// itself up, with allocations, at every cycle it solves.
+    pub fn allocation_free(self) -> bool {
+        match self {
+            Self::Qp => false,
+            Self::Clip | Self::Reconstruct | Self::Sns => true,
+        }
+    }
+
     /// Buffers and solver for `model`.
     pub fn build(self, model: &RobotModel) -> Box<dyn Allocator> {
         match self {
-            Self::Clip => Box::new(Clamp),
-            Self::Reconstruct => Box::new(ReconstructAllocator(Reconstruction::new(model))),
+            Self::Clip => Box::new(clip::Clip),
+            Self::Reconstruct => Box::new(Reconstruction::new(model)),
             Self::Sns => Box::new(sns::Sns::new(model)),
             Self::Qp => Box::new(qp::Qp::new(model)),
         }
-    }
-}
-
-/// τ_kdc clamped to the limits: what the plant's actuators do to it anyway.
-#[derive(Debug, Clone, Copy)]
-pub struct Clamp;
-
-impl Allocator for Clamp {
-    fn name(&self) -> &'static str {
-        "clip"
-    }
-
-    fn allocate(
-        &mut self,
-        model: &RobotModel,
-        _data: &RobotData,
-        tau_kdc: &DVector<f64>,
-        tau: &mut DVector<f64>,
-    ) -> Result<Allocation, DynamicsError> {
-        tau.copy_from(tau_kdc);
-        let clamped = model.clamp_torque_mut(tau.as_mut_slice());
-        Ok(Allocation {
-            saturated: clamped | model.at_limit(tau.as_slice()),
-            task_held: clamped == 0,
-            ..Allocation::untouched()
-        })
-    }
-}
-
-/// [`Reconstruction`] as an allocator. Where it cannot hold the task its least-squares torque
-/// may leave the limits; it is clamped then, and the report says the task was not held.
-#[derive(Debug, Clone)]
-pub struct ReconstructAllocator(pub Reconstruction);
-
-impl Allocator for ReconstructAllocator {
-    fn name(&self) -> &'static str {
-        "reconstruct"
-    }
-
-    fn allocate(
-        &mut self,
-        model: &RobotModel,
-        data: &RobotData,
-        tau_kdc: &DVector<f64>,
-        tau: &mut DVector<f64>,
-    ) -> Result<Allocation, DynamicsError> {
-        let r = self.0.reconstruct_torque(model, data, tau_kdc, tau)?;
-        let clamped = model.clamp_torque_mut(tau.as_mut_slice());
-        Ok(Allocation {
-            saturated: r.saturated | clamped | model.at_limit(tau.as_slice()),
-            iterations: r.passes,
-            task_scale: 1.0,
-            task_held: r.task_held && clamped == 0,
-            task_residual: 0.0,
-            null_degradation: 0.0,
-        })
     }
 }
 

@@ -34,7 +34,7 @@ use cosim_common::physics::dynamics::{DynamicsError, RobotData};
 use cosim_common::physics::model::RobotModel;
 use nalgebra::{DMatrix, DVector};
 
-use super::{inverse_inertia, Allocation, Allocator};
+use super::{inverse_inertia, Allocation, Allocator, Measure};
 
 /// Relative distance to a bound within which the solver's torque is put on the bound.
 pub const ON_BOUND: f64 = 1e-7;
@@ -74,6 +74,7 @@ pub struct Qp {
     chol: DMatrix<f64>,
     m_inv: DMatrix<f64>,
     col: DVector<f64>,
+    measure: Measure,
 }
 
 impl Qp {
@@ -84,6 +85,7 @@ impl Qp {
             chol: DMatrix::zeros(n, n),
             m_inv: DMatrix::zeros(n, n),
             col: DVector::zeros(n),
+            measure: Measure::new(model),
         }
     }
 
@@ -216,12 +218,9 @@ pub fn solve(problem: &QpProblem) -> Option<QpSolution> {
     })
 }
 
-impl Allocator for Qp {
-    fn name(&self) -> &'static str {
-        "qp"
-    }
-
-    fn allocate(
+impl Qp {
+    /// The allocated torque and what the method did, the residuals not yet measured.
+    fn allocate_unmeasured(
         &mut self,
         model: &RobotModel,
         data: &RobotData,
@@ -291,5 +290,19 @@ impl Allocator for Qp {
             task_residual: 0.0,
             null_degradation: 0.0,
         })
+    }
+}
+
+impl Allocator for Qp {
+    fn allocate(
+        &mut self,
+        model: &RobotModel,
+        data: &RobotData,
+        tau_kdc: &DVector<f64>,
+        tau: &mut DVector<f64>,
+    ) -> Result<Allocation, DynamicsError> {
+        let mut a = self.allocate_unmeasured(model, data, tau_kdc, tau)?;
+        self.measure.measure(data, tau_kdc, tau, &mut a)?;
+        Ok(a)
     }
 }

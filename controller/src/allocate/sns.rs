@@ -34,7 +34,7 @@ use cosim_common::physics::linalg::{resolve_lse, solve_lse, LseWorkspace, Mat, R
 use cosim_common::physics::model::RobotModel;
 use nalgebra::{DMatrix, DVector};
 
-use super::{inverse_inertia, Allocation, Allocator};
+use super::{inverse_inertia, Allocation, Allocator, Measure};
 use crate::Reconstruction;
 
 /// The SNS allocator (see the module documentation).
@@ -61,6 +61,7 @@ pub struct Sns {
     stack: Vec<(u32, [f64; MAX_DOF])>,
     visited: Vec<u64>,
     candidates: Vec<(u8, f64, usize, f64)>,
+    measure: Measure,
 }
 
 impl Sns {
@@ -88,16 +89,12 @@ impl Sns {
             stack: Vec::with_capacity(n * n * n + 1),
             visited: Vec::with_capacity(n * n + 1),
             candidates: Vec::with_capacity(n),
+            measure: Measure::new(model),
         }
     }
-}
 
-impl Allocator for Sns {
-    fn name(&self) -> &'static str {
-        "sns"
-    }
-
-    fn allocate(
+    /// The allocated torque and what the method did, the residuals not yet measured.
+    fn allocate_unmeasured(
         &mut self,
         model: &RobotModel,
         data: &RobotData,
@@ -302,5 +299,19 @@ impl Allocator for Sns {
             task_residual: 0.0,
             null_degradation: 0.0,
         })
+    }
+}
+
+impl Allocator for Sns {
+    fn allocate(
+        &mut self,
+        model: &RobotModel,
+        data: &RobotData,
+        tau_kdc: &DVector<f64>,
+        tau: &mut DVector<f64>,
+    ) -> Result<Allocation, DynamicsError> {
+        let mut a = self.allocate_unmeasured(model, data, tau_kdc, tau)?;
+        self.measure.measure(data, tau_kdc, tau, &mut a)?;
+        Ok(a)
     }
 }

@@ -1,5 +1,6 @@
-//! Tests every allocator must pass, run for each [`AllocatorKind`], and the properties that
-//! single out SNS and the QP; the QP's result is checked against its own KKT conditions.
+//! Tests every allocator must pass, run for each [`AllocatorKind`] as the controllers build
+//! it, and the properties that single out each one; the QP's result is checked against its
+//! own KKT conditions.
 
 use super::qp::{solve, Qp};
 use super::*;
@@ -75,9 +76,69 @@ fn residuals(c: &Case, tau: &DVector<f64>) -> (f64, f64) {
     (a.task_residual, a.null_degradation)
 }
 
+/// The same case with every limit wide enough for τ_kdc.
+fn within_limits(c: &Case) -> Case {
+    let limits = (0..c.model.dof())
+        .map(|k| {
+            c.model.torque_limits()[k].map(|_| TorqueLimit {
+                lower: -2.0 * c.tau_kdc[k].abs() - 1.0,
+                upper: 2.0 * c.tau_kdc[k].abs() + 1.0,
+            })
+        })
+        .collect();
+    Case {
+        model: c.model.with_torque_limits(limits).unwrap(),
+        data: c.data.clone(),
+        tau_kdc: c.tau_kdc.clone(),
+    }
+}
+
+fn bits(v: &DVector<f64>) -> Vec<u64> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
 #[test]
-fn no_allocator_ever_returns_a_torque_outside_the_limits() {
+fn every_allocator_returns_a_finite_torque_and_s_in_0_1_and_all_but_clip_stay_within_the_limits() {
     let mut rng = ChaCha8Rng::seed_from_u64(12);
+    for base in models() {
+        for kind in AllocatorKind::ALL {
+            let mut alloc = kind.build(&base);
+            let mut outside = 0;
+            for _ in 0..300 {
+                let c = case(&base, &mut rng);
+                let mut tau = DVector::zeros(base.dof());
+                let a = alloc
+                    .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+                    .unwrap();
+                let violations = c.model.limit_violations(tau.as_slice());
+                if kind.within_limits() {
+                    assert_eq!(
+                        violations,
+                        0,
+                        "{} on {}: {tau} outside the limits",
+                        kind.name(),
+                        base.name()
+                    );
+                }
+                outside += usize::from(violations != 0);
+                assert!(tau.iter().all(|x| x.is_finite()));
+                assert!((0.0..=1.0).contains(&a.task_scale), "{}", a.task_scale);
+            }
+            // The cases do saturate: `clip`, which leaves the limits to the plant, leaves them.
+            if !kind.within_limits() {
+                assert!(
+                    outside > 200,
+                    "{}: only {outside} cases outside",
+                    kind.name()
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn every_allocator_flags_exactly_the_joints_at_a_limit_or_for_clip_past_one() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
     for base in models() {
         for kind in AllocatorKind::ALL {
             let mut alloc = kind.build(&base);
@@ -87,15 +148,103 @@ fn no_allocator_ever_returns_a_torque_outside_the_limits() {
                 let a = alloc
                     .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
                     .unwrap();
+                let want = if kind.within_limits() {
+                    c.model.at_limit(tau.as_slice())
+                } else {
+                    c.model.limit_violations(tau.as_slice())
+                };
                 assert_eq!(
-                    c.model.limit_violations(tau.as_slice()),
-                    0,
-                    "{} on {}: {tau} outside the limits",
+                    a.saturated,
+                    want,
+                    "{} on {}: flagged {:b}, τ {tau}",
                     kind.name(),
-                    base.name()
+                    base.name(),
+                    a.saturated
                 );
-                assert!(tau.iter().all(|x| x.is_finite()));
-                assert!((0.0..=1.0).contains(&a.task_scale), "{}", a.task_scale);
+            }
+        }
+    }
+}
+
+#[test]
+fn every_allocator_reports_the_task_residual_and_null_degradation_that_measure_computes() {
+    let mut rng = ChaCha8Rng::seed_from_u64(14);
+    let mut worst = 0.0f64;
+    for base in models() {
+        for kind in AllocatorKind::ALL {
+            let mut alloc = kind.build(&base);
+            for _ in 0..300 {
+                let c = case(&base, &mut rng);
+                let mut tau = DVector::zeros(base.dof());
+                let a = alloc
+                    .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+                    .unwrap();
+                let (t, nd) = residuals(&c, &tau);
+                // Relative to the task and null accelerations the nominal torque commands.
+                let (ts, ns) = residuals(&c, &DVector::zeros(base.dof()));
+                let (dt, dn) = (
+                    (a.task_residual - t).abs() / ts.max(1.0),
+                    (a.null_degradation - nd).abs() / ns.max(1.0),
+                );
+                worst = worst.max(dt).max(dn);
+                assert!(
+                    dt <= 1e-9 && dn <= 1e-9,
+                    "{} on {}: reported ({}, {}), measured ({t}, {nd})",
+                    kind.name(),
+                    base.name(),
+                    a.task_residual,
+                    a.null_degradation
+                );
+            }
+        }
+    }
+    eprintln!("largest relative difference to the measure: {worst:e}");
+}
+
+#[test]
+fn every_allocator_returns_the_nominal_torque_bit_for_bit_and_reports_nothing_done_within_the_limits(
+) {
+    let mut rng = ChaCha8Rng::seed_from_u64(15);
+    for base in models() {
+        for kind in AllocatorKind::ALL {
+            let mut alloc = kind.build(&base);
+            for _ in 0..100 {
+                let c = within_limits(&case(&base, &mut rng));
+                assert_eq!(c.model.limit_violations(c.tau_kdc.as_slice()), 0);
+                let mut tau = DVector::zeros(base.dof());
+                let a = alloc
+                    .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+                    .unwrap();
+                assert_eq!(bits(&tau), bits(&c.tau_kdc), "{}", kind.name());
+                assert_eq!(a, Allocation::untouched(), "{}", kind.name());
+            }
+        }
+    }
+}
+
+#[test]
+fn every_allocator_gives_the_same_bits_for_the_same_input_whatever_it_allocated_before() {
+    let mut rng = ChaCha8Rng::seed_from_u64(16);
+    for base in models() {
+        let n = base.dof();
+        let cases: Vec<Case> = (0..60).map(|_| case(&base, &mut rng)).collect();
+        for kind in AllocatorKind::ALL {
+            let mut used = kind.build(&base);
+            for c in cases.iter().rev() {
+                used.allocate(&c.model, &c.data, &c.tau_kdc, &mut DVector::zeros(n))
+                    .unwrap();
+            }
+            for c in &cases {
+                let (mut a, mut b) = (DVector::zeros(n), DVector::zeros(n));
+                let ra = used
+                    .allocate(&c.model, &c.data, &c.tau_kdc, &mut a)
+                    .unwrap();
+                let rb = kind
+                    .build(&base)
+                    .allocate(&c.model, &c.data, &c.tau_kdc, &mut b)
+                    .unwrap();
+                assert_eq!(bits(&a), bits(&b), "{} on {}", kind.name(), base.name());
+                assert_eq!(ra, rb, "{} on {}", kind.name(), base.name());
             }
         }
     }
@@ -319,36 +468,61 @@ fn the_qp_solution_satisfies_its_kkt_conditions_to_1e_8() {
 }
 
 #[test]
-fn the_clamp_and_the_reconstruction_keep_their_meaning_as_allocators() {
+fn clip_sends_the_nominal_torque_unchanged_and_reports_nothing_lost() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let base = RobotModel::paper_3r();
-    let mut rec = Reconstruction::new(&base);
-    let (mut clamp, mut recon) = (
-        AllocatorKind::Clip.build(&base),
-        AllocatorKind::Reconstruct.build(&base),
-    );
-    for _ in 0..100 {
-        let c = case(&base, &mut rng);
-        let mut tau = DVector::zeros(3);
-        clamp
-            .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
-            .unwrap();
-        let mut clamped = c.tau_kdc.clone();
-        c.model.clamp_torque_mut(clamped.as_mut_slice());
-        assert_eq!(tau, clamped);
-        let r = recon
-            .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
-            .unwrap();
-        let mut direct = DVector::zeros(3);
-        let d = rec
-            .reconstruct_torque(&c.model, &c.data, &c.tau_kdc, &mut direct)
-            .unwrap();
-        if d.task_held && c.model.limit_violations(direct.as_slice()) == 0 {
+    for base in models() {
+        let mut clip = AllocatorKind::Clip.build(&base);
+        for _ in 0..100 {
+            let c = case(&base, &mut rng);
+            let mut tau = DVector::zeros(base.dof());
+            let a = clip
+                .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+                .unwrap();
+            assert_eq!(bits(&tau), bits(&c.tau_kdc));
             assert_eq!(
-                tau, direct,
-                "the paper's result where it is within the limits"
+                a,
+                Allocation {
+                    saturated: c.model.limit_violations(c.tau_kdc.as_slice()),
+                    ..Allocation::untouched()
+                }
             );
-            assert!(r.task_held);
         }
     }
+}
+
+#[test]
+fn reconstruct_as_an_allocator_is_the_papers_reconstruction_bit_for_bit_with_its_report() {
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let (mut passes, mut not_held) = (0, 0);
+    for base in models() {
+        let mut rec = Reconstruction::new(&base);
+        let mut alloc = AllocatorKind::Reconstruct.build(&base);
+        for _ in 0..100 {
+            let c = case(&base, &mut rng);
+            let n = base.dof();
+            let (mut tau, mut direct) = (DVector::zeros(n), DVector::zeros(n));
+            let a = alloc
+                .allocate(&c.model, &c.data, &c.tau_kdc, &mut tau)
+                .unwrap();
+            let r = rec
+                .reconstruct_torque(&c.model, &c.data, &c.tau_kdc, &mut direct)
+                .unwrap();
+            assert_eq!(bits(&tau), bits(&direct));
+            assert_eq!(
+                a,
+                Allocation {
+                    saturated: r.saturated,
+                    iterations: r.passes,
+                    task_scale: 1.0,
+                    task_held: r.task_held,
+                    task_residual: r.task_residual,
+                    null_degradation: r.null_residual,
+                }
+            );
+            passes += usize::from(r.passes > 1);
+            not_held += usize::from(!r.task_held);
+        }
+    }
+    // Both the extension's further passes and the least-squares fallback are among the cases.
+    assert!(passes > 10 && not_held > 10, "{passes} {not_held}");
 }

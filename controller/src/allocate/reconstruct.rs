@@ -1,10 +1,13 @@
-//! Reconstruction of a saturated control torque using the redundancy (eqs. 14–21).
+//! `reconstruct`: reconstruction of a saturated control torque using the redundancy
+//! (eqs. 14–21).
 
 use cosim_common::msg::MAX_DOF;
 use cosim_common::physics::dynamics::{DynamicsError, RobotData};
 use cosim_common::physics::linalg::{solve_lse, LseWorkspace, Mat, RANK_TOL};
 use cosim_common::physics::model::RobotModel;
 use nalgebra::{DMatrix, DVector};
+
+use super::{inverse_inertia, Allocation, Allocator};
 
 /// What the reconstruction did at one step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -39,8 +42,9 @@ pub struct SaturationReport {
 /// inconsistent, the task cannot be held: τ̃ is then the least-squares choice of the solver
 /// (minimal |J M̂⁻¹ τ̃ − d|, then minimal length) and the report says so; the result is never NaN.
 ///
-/// Inputs: τ and M, J, N at the current state (from [`crate::Kdc`]). Output: τ*.
-/// Allocates nothing per step.
+/// Inputs: τ and M, J, N at the current state (from [`crate::Kdc`]). Output: τ*, within the
+/// limits: every pass leaves the saturated joints at a bound, and the loop ends only when no
+/// free joint is past one (or none is free). Allocates nothing per step.
 #[derive(Debug, Clone)]
 pub struct Reconstruction {
     m_inv: DMatrix<f64>,
@@ -103,7 +107,7 @@ impl Reconstruction {
             return Ok(report);
         }
         // M⁻¹ by Cholesky, then J M⁻¹ and Nᵀ M⁻¹.
-        crate::allocate::inverse_inertia(data, &mut self.chol, &mut self.col, &mut self.m_inv)?;
+        inverse_inertia(data, &mut self.chol, &mut self.col, &mut self.m_inv)?;
         self.jm.gemm(1.0, &data.jac, &self.m_inv, 0.0);
         if r > 0 {
             self.nm.gemm_tr(1.0, &data.null, &self.m_inv, 0.0);
@@ -190,5 +194,29 @@ impl Reconstruction {
             report.task_held = false;
         }
         Ok(report)
+    }
+}
+
+/// The `reconstruct` allocator: τ* as [`Reconstruction::reconstruct_torque`] computes it, with
+/// its report: the passes as iterations, and the LSE problem's residuals, |J M̂⁻¹ τ̃ − d| =
+/// |J M⁻¹ (τ* − τ)| and |Nᵀ M̂⁻¹ τ̃ − f| = |Nᵀ M⁻¹ (τ* − τ)|, as the task residual and the null
+/// degradation. It does not scale the task (s = 1).
+impl Allocator for Reconstruction {
+    fn allocate(
+        &mut self,
+        model: &RobotModel,
+        data: &RobotData,
+        tau_kdc: &DVector<f64>,
+        tau: &mut DVector<f64>,
+    ) -> Result<Allocation, DynamicsError> {
+        let r = self.reconstruct_torque(model, data, tau_kdc, tau)?;
+        Ok(Allocation {
+            saturated: r.saturated,
+            iterations: r.passes,
+            task_scale: 1.0,
+            task_held: r.task_held,
+            task_residual: r.task_residual,
+            null_degradation: r.null_residual,
+        })
     }
 }
