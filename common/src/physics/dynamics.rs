@@ -20,6 +20,26 @@
 //! recursive Newton–Euler algorithm with world-frame velocities and accelerations (O(n)); the
 //! joint-space inertia by the composite-rigid-body algorithm with composite inertias summed
 //! about the world origin (O(n²)); forward dynamics by a Cholesky factorisation of M.
+//!
+//! A controller builds its [`RobotData`] once, from the run's model, and calls the algorithms
+//! on it at each step. Gravity compensation with joint damping, τ = g(q) − K_d q̇, on a
+//! vertical 4-link arm:
+//!
+//! ```
+//! use cosim_common::physics::dynamics::{rnea, RobotData};
+//! use cosim_common::physics::model::RobotModel;
+//! use nalgebra::DVector;
+//!
+//! // In a controller the model comes from the run (`cfg.model()`, or `serve`'s argument).
+//! let model = RobotModel::uniform_chain(4).unwrap(); // planar, g = (0, −9.81) m/s²
+//! let mut data = RobotData::new(&model); // every buffer, allocated here and only here
+//! let zero = DVector::zeros(model.dof());
+//! let (q, qd) = (DVector::from_vec(vec![0.3, 0.6, 0.6, 0.4]), DVector::from_element(4, 0.1));
+//! let g = rnea(&model, &mut data, &q, &zero, &zero); // q̇ = q̈ = 0: the gravity torque
+//! let tau: Vec<f64> = (0..4).map(|i| g[i] - 2.0 * qd[i]).collect();
+//! // Joint 1 carries the whole arm: at q1 = 0.3 rad its weight pulls it down (τ1 > 0 holds it).
+//! assert!(tau[0] > 50.0, "{tau:?}");
+//! ```
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
@@ -56,6 +76,23 @@ macro_rules! with_small_dof {
 }
 
 /// Per-step buffers for the algorithms of this module, sized for one model.
+///
+/// Each algorithm writes its result into its field here and returns a reference to it, so a
+/// result is read either from the return value or later from the field (`data.m` after
+/// [`crba`], `data.jac` after [`task_kinematics`]) until the next call overwrites it.
+///
+/// ```
+/// use cosim_common::physics::dynamics::{crba, RobotData};
+/// use cosim_common::physics::model::RobotModel;
+/// use nalgebra::DVector;
+///
+/// let model = RobotModel::paper_3r();
+/// let mut data = RobotData::new(&model);
+/// assert!(data.is_compatible(&model));
+/// let m00 = crba(&model, &mut data, &DVector::zeros(3))[(0, 0)];
+/// assert_eq!(data.m[(0, 0)], m00); // the same matrix, kept in `data`
+/// assert!(!data.is_compatible(&RobotModel::uniform_chain(4).unwrap()));
+/// ```
 #[derive(Debug, Clone)]
 pub struct RobotData {
     dof: usize,
@@ -296,6 +333,23 @@ fn world_inertia(r: &Matrix3<f64>, inertia: &Matrix3<f64>) -> Matrix3<f64> {
 
 /// Positions: body frames, joint axes, centres of mass, world inertias and the tip p(q) with
 /// its orientation.
+///
+/// Returns the tip position p (also `data.p`; its rotation is `data.tip_rot`, the body frame
+/// origins `data.origin`).
+///
+/// ```
+/// use cosim_common::physics::dynamics::{forward_kinematics, RobotData};
+/// use cosim_common::physics::model::RobotModel;
+/// use nalgebra::DVector;
+///
+/// let model = RobotModel::paper_3r(); // links of 0.3, 0.25 and 0.2 m
+/// let mut data = RobotData::new(&model);
+/// let p = *forward_kinematics(&model, &mut data, &DVector::zeros(3));
+/// assert!((p.x - 0.75).abs() < 1e-15 && p.y.abs() < 1e-15); // stretched along x
+/// let half_pi = std::f64::consts::FRAC_PI_2;
+/// let p = *forward_kinematics(&model, &mut data, &DVector::from_vec(vec![half_pi, -half_pi, 0.0]));
+/// assert!((p.x - 0.45).abs() < 1e-12 && (p.y - 0.3).abs() < 1e-12); // up 0.3 m, then along x
+/// ```
 pub fn forward_kinematics<'d>(
     model: &RobotModel,
     data: &'d mut RobotData,
@@ -355,6 +409,33 @@ pub fn forward_kinematics<'d>(
 
 /// Task kinematics at (q, q̇): p, ṗ, the tip's angular velocity, the geometric Jacobian and
 /// its derivative, the task rows J, J̇, J q̇ and J̇ q̇ (all stored in `data`).
+///
+/// The fields: `data.p`, `data.pdot`, `data.tip_omega`, `data.jac6`, `data.jac6_dot`, and
+/// for the task's m rows `data.jac` (m × n), `data.jac_dot`, `data.xdot` (J q̇) and
+/// `data.jdot_qdot` (J̇ q̇).
+///
+/// ```
+/// use cosim_common::physics::dynamics::{forward_kinematics, task_kinematics, RobotData};
+/// use cosim_common::physics::model::RobotModel;
+/// use nalgebra::DVector;
+///
+/// let model = RobotModel::paper_3r(); // a planar task: m = 2 rows (x, y)
+/// let mut data = RobotData::new(&model);
+/// let q = DVector::from_vec(vec![-0.95, 1.2, 0.89]);
+/// let qd = DVector::from_vec(vec![0.4, -0.3, 0.2]);
+/// task_kinematics(&model, &mut data, &q, &qd);
+/// let (jac, xdot) = (data.jac.clone(), data.xdot.clone());
+/// assert_eq!(jac.shape(), (2, 3));
+/// // J q̇ is the tip's velocity: the tip's motion over a short time, by central differences.
+/// let h = 1e-6;
+/// let ahead = *forward_kinematics(&model, &mut data, &(&q + &qd * h));
+/// let behind = *forward_kinematics(&model, &mut data, &(&q - &qd * h));
+/// for r in 0..2 {
+///     let fd = (ahead[r] - behind[r]) / (2.0 * h);
+///     assert!((xdot[r] - fd).abs() < 1e-8, "row {r}: {} vs {fd}", xdot[r]);
+///     assert!((xdot[r] - (jac.row(r) * &qd)[0]).abs() < 1e-14);
+/// }
+/// ```
 pub fn task_kinematics(
     model: &RobotModel,
     data: &mut RobotData,
@@ -429,6 +510,33 @@ pub fn task_kinematics(
 
 /// Recursive Newton–Euler inverse dynamics: τ = M(q) q̈ + h(q, q̇), gravity included, stored
 /// in `data.tau`. O(n).
+///
+/// The torque that gives the arm the acceleration q̈ at (q, q̇): a computed-torque law is one
+/// call with its reference acceleration as q̈, and with q̇ = q̈ = 0 it is the gravity torque
+/// g(q), the gradient of the potential energy (checked here against [`energy`] at q̇ = 0):
+///
+/// ```
+/// use cosim_common::physics::dynamics::{energy, rnea, RobotData};
+/// use cosim_common::physics::model::RobotModel;
+/// use nalgebra::DVector;
+///
+/// let model = RobotModel::uniform_chain(4).unwrap(); // vertical: g = (0, −9.81) m/s²
+/// let mut data = RobotData::new(&model);
+/// let zero = DVector::zeros(4);
+/// let q = DVector::from_vec(vec![0.3, 0.6, 0.6, 0.4]);
+/// let g = rnea(&model, &mut data, &q, &zero, &zero).clone();
+/// let h = 1e-6;
+/// for i in 0..4 {
+///     let mut up = q.clone();
+///     up[i] += h;
+///     let mut down = q.clone();
+///     down[i] -= h;
+///     let dv = (energy(&model, &mut data, &up, &zero) - energy(&model, &mut data, &down, &zero))
+///         / (2.0 * h);
+///     assert!((g[i] - dv).abs() < 1e-6, "joint {i}: g = {}, dV/dq = {dv}", g[i]);
+/// }
+/// assert!(g[0] > 50.0); // joint 1 carries the arm's weight (40 kg) against gravity
+/// ```
 pub fn rnea<'d>(
     model: &RobotModel,
     data: &'d mut RobotData,
@@ -515,6 +623,8 @@ fn rnea_passes(
 }
 
 /// Nonlinear effects h(q, q̇) (Coriolis, centrifugal and gravity torque), stored in `data.h`.
+/// The same as [`rnea`] with q̈ = 0; with [`crba`], τ = M q̈ + h for a law that needs M and h
+/// apart.
 pub fn nonlinear_effects<'d>(
     model: &RobotModel,
     data: &'d mut RobotData,
@@ -540,6 +650,30 @@ pub fn nonlinear_effects_from_kinematics<'d>(
 }
 
 /// Composite-rigid-body inertia matrix M(q), stored in `data.m`. O(n²).
+///
+/// M is symmetric positive definite, and column i is the torque that accelerates joint i
+/// alone at 1 rad/s² from rest, gravity taken off: M e_i = rnea(q, 0, e_i) − rnea(q, 0, 0).
+///
+/// ```
+/// use cosim_common::physics::dynamics::{crba, rnea, RobotData};
+/// use cosim_common::physics::model::RobotModel;
+/// use nalgebra::DVector;
+///
+/// let model = RobotModel::uniform_chain(4).unwrap();
+/// let mut data = RobotData::new(&model);
+/// let q = DVector::from_vec(vec![0.3, 0.6, 0.6, 0.4]);
+/// let m = crba(&model, &mut data, &q).clone();
+/// assert_eq!(m, m.transpose());
+/// assert!(m.clone().cholesky().is_some(), "positive definite");
+/// let zero = DVector::zeros(4);
+/// let g = rnea(&model, &mut data, &q, &zero, &zero).clone();
+/// for i in 0..4 {
+///     let mut e = DVector::zeros(4);
+///     e[i] = 1.0;
+///     let column = rnea(&model, &mut data, &q, &zero, &e) - &g;
+///     assert!((column - m.column(i)).amax() < 1e-12, "column {i}");
+/// }
+/// ```
 pub fn crba<'d>(model: &RobotModel, data: &'d mut RobotData, q: &DVector<f64>) -> &'d DMatrix<f64> {
     forward_kinematics(model, data, q);
     crba_from_kinematics(model, data)
@@ -592,6 +726,24 @@ fn crba_body(model: &RobotModel, data: &mut RobotData, n: usize) {
 /// Forward dynamics q̈ = M(q)⁻¹ (τ − h(q, q̇)), stored in `data.qdd` (also leaves M, its
 /// Cholesky factor and h in `data`). The same as [`forward_dynamics_prepare`] followed by
 /// [`forward_dynamics_solve`]. O(n³) (the factorisation), O(n²) without it.
+///
+/// The inverse of [`rnea`] (what the plant integrates; a law can use it to predict the
+/// motion its torque gives):
+///
+/// ```
+/// use cosim_common::physics::dynamics::{forward_dynamics, rnea, RobotData};
+/// use cosim_common::physics::model::RobotModel;
+/// use nalgebra::DVector;
+///
+/// let model = RobotModel::uniform_chain(4).unwrap();
+/// let mut data = RobotData::new(&model);
+/// let q = DVector::from_vec(vec![0.3, 0.6, 0.6, 0.4]);
+/// let qd = DVector::from_vec(vec![0.5, -0.2, 0.1, 0.3]);
+/// let qdd = DVector::from_vec(vec![1.0, -2.0, 0.5, 3.0]);
+/// let tau = rnea(&model, &mut data, &q, &qd, &qdd).clone();
+/// let back = forward_dynamics(&model, &mut data, &q, &qd, &tau).unwrap();
+/// assert!((back - &qdd).amax() < 1e-10);
+/// ```
 pub fn forward_dynamics<'d>(
     model: &RobotModel,
     data: &'d mut RobotData,
