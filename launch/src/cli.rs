@@ -56,6 +56,10 @@ pub enum Cmd {
     /// steps not held, steps commanded outside the limits) and comparison.png. A sweep over
     /// the controllers, resumable like one. See docs/allocation.md.
     Compare(CompareArgs),
+    /// Start a controller of your own: `cosim new controller NAME` writes a Rust crate with a
+    /// model-based law to edit, which builds against this cosim checkout and reuses what its
+    /// build compiled. See docs/controllers.md.
+    New(NewArgs),
     /// Print the robot model of a configuration as JSON (model.json: joints, bodies, limits,
     /// gravity, task, dt and the identity both sides compare; docs/protocol.md, section 3.1).
     Model(ModelArgs),
@@ -115,6 +119,57 @@ impl ControllerSelection {
         Ok(match &self.controller_cmd {
             None => ControllerChoice::Builtin(cosim_controller::cli::parse_kind(&self.controller)?),
             Some(cmd) => ControllerChoice::Command(split_command(cmd)?),
+        })
+    }
+}
+
+/// Arguments of `cosim new`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct NewArgs {
+    /// What to write.
+    #[command(subcommand)]
+    pub what: NewCmd,
+}
+
+/// What `cosim new` writes.
+#[derive(Debug, Clone, Subcommand)]
+pub enum NewCmd {
+    /// A crate for a controller of your own (Cargo.toml, Cargo.lock, .cargo/config.toml,
+    /// src/main.rs): computed-torque joint control to replace with your law, depending on the
+    /// cosim crates of a checkout by path and building into its target directory, so that
+    /// only the cosim crates and yours are compiled. Prints the commands to build and run it.
+    Controller(NewControllerArgs),
+}
+
+/// Arguments of `cosim new controller`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct NewControllerArgs {
+    /// The crate's name, also its binary's and its parameter table's
+    /// (`[controller.NAME]`): lower-case letters, digits, '-' and '_'.
+    #[arg(value_name = "NAME")]
+    pub name: String,
+    /// The crate's directory, which must not exist [default: ./NAME].
+    #[arg(long, value_name = "DIR")]
+    pub dir: Option<PathBuf>,
+    /// The cosim checkout to build against [default: the one this cosim was built from].
+    #[arg(long, value_name = "PATH")]
+    pub cosim: Option<PathBuf>,
+}
+
+impl NewControllerArgs {
+    /// The options of [`crate::new::new_controller`]: the default directory and checkout
+    /// filled in.
+    pub fn options(&self) -> anyhow::Result<crate::new::NewControllerOptions> {
+        Ok(crate::new::NewControllerOptions {
+            name: self.name.clone(),
+            dir: self
+                .dir
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(&self.name)),
+            cosim: match &self.cosim {
+                Some(p) => p.clone(),
+                None => crate::new::default_checkout()?,
+            },
         })
     }
 }

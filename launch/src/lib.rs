@@ -10,12 +10,13 @@
 //! [`cli`] parses the arguments into the plain types of [`supervisor`] (one run), [`paper`]
 //! (the paper's three scenarios), [`sweep`] (a family of runs), [`compare`] (controllers side
 //! by side) and `cosim_bench`; it is the
-//! only module that knows clap.
+//! only module that knows clap. [`new`] writes a controller crate of one's own.
 #![warn(missing_docs)]
 
 pub mod check;
 pub mod cli;
 pub mod compare;
+pub mod new;
 pub mod paper;
 pub mod replay;
 pub mod supervisor;

@@ -52,6 +52,7 @@ fn main() -> ExitCode {
         Cmd::Paper(a) => ("cosim paper", paper(a)),
         Cmd::Bench(a) => ("cosim bench", bench(a)),
         Cmd::Model(a) => ("cosim model", model(a)),
+        Cmd::New(a) => ("cosim new", new(a)),
         Cmd::Check(a) => ("cosim check", check(a)),
         Cmd::Replay(a) => ("cosim replay", replay(a)),
         Cmd::Sweep(a) => ("cosim sweep", sweep(a)),
@@ -169,6 +170,49 @@ fn compare(a: &cosim_launch::cli::CompareArgs) -> anyhow::Result<()> {
             report.rows.len()
         );
     }
+    Ok(())
+}
+
+fn new(a: &cosim_launch::cli::NewArgs) -> anyhow::Result<()> {
+    let cosim_launch::cli::NewCmd::Controller(c) = &a.what;
+    // The name is checked before the checkout is looked for, so that a bad name is the error.
+    cosim_launch::new::check_crate_name(&c.name)?;
+    let written = cosim_launch::new::new_controller(&c.options()?)?;
+    let quote = |p: &std::path::Path| {
+        let s = p.display().to_string();
+        shlex::try_quote(&s).map_or(s.clone(), |q| q.into_owned())
+    };
+    let dir = &written.dir;
+    println!(
+        "wrote {}, a controller crate building against the cosim checkout {}:",
+        dir.display(),
+        written.cosim.display()
+    );
+    let width = written
+        .files
+        .iter()
+        .map(|(p, _)| p.display().to_string().len())
+        .max()
+        .unwrap_or(0);
+    for (p, what) in &written.files {
+        println!("  {:width$}  {what}", p.display().to_string());
+    }
+    let cosim = std::env::current_exe()
+        .ok()
+        .filter(|p| p.exists())
+        .unwrap_or_else(|| written.target_dir.join("release/cosim"));
+    println!("build it (in its directory, where .cargo/config.toml applies), then run it:");
+    println!("  cd {} && cargo build --release", quote(dir));
+    println!(
+        "  {} run --config {} --controller-cmd {}",
+        quote(&cosim),
+        quote(&written.cosim.join("configs/planar-4r.toml")),
+        // The command is split as a shell splits words: quoted for it, then for the shell.
+        {
+            let bin = quote(&written.binary(&c.name));
+            shlex::try_quote(&bin).map_or(bin.clone(), |q| q.into_owned())
+        }
+    );
     Ok(())
 }
 
