@@ -614,9 +614,29 @@ impl RunConfig {
         }
     }
 
-    /// Checks every rule that parsing alone does not.
+    /// Checks every rule that parsing alone does not, table by table (the first rule broken
+    /// is the error).
     pub fn validate(&self) -> Result<(), ConfigError> {
         let model = self.model()?;
+        self.check_model_fits(&model)?;
+        let steps = self.check_sim()?;
+        self.task
+            .validate(model.task_space() == TaskSpace::Planar)
+            .map_err(|e| self.invalid("task", e))?;
+        self.check_transport()?;
+        self.check_initial(model.dof())?;
+        self.check_plant()?;
+        self.check_realtime()?;
+        self.check_handovers(steps)?;
+        self.check_effects()?;
+        if self.output.log_every == 0 {
+            return Err(self.invalid("output.log_every", "must be ≥ 1"));
+        }
+        self.check_start(&model)
+    }
+
+    /// The arm fits the wire protocol and its task space.
+    fn check_model_fits(&self, model: &RobotModel) -> Result<(), ConfigError> {
         let (n, m) = (model.dof(), model.task_dim());
         if n > crate::msg::MAX_DOF {
             return Err(self.invalid(
@@ -636,6 +656,11 @@ impl RunConfig {
                 ),
             ));
         }
+        Ok(())
+    }
+
+    /// `[sim]`: a period of whole nanoseconds, a duration of whole periods; the step count.
+    fn check_sim(&self) -> Result<f64, ConfigError> {
         let s = &self.sim;
         if !(s.dt.is_finite() && s.dt > 0.0) {
             return Err(self.invalid("sim.dt", format!("{} must be finite and > 0", s.dt)));
@@ -672,9 +697,11 @@ impl RunConfig {
                 format!("{} must be in 1..=1000", s.substeps),
             ));
         }
-        self.task
-            .validate(model.task_space() == TaskSpace::Planar)
-            .map_err(|e| self.invalid("task", e))?;
+        Ok(steps)
+    }
+
+    /// `[transport]`: timeouts a wait can resolve.
+    fn check_transport(&self) -> Result<(), ConfigError> {
         let t = &self.transport;
         for (name, v) in [
             ("transport.step_timeout", t.step_timeout),
@@ -690,6 +717,11 @@ impl RunConfig {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// `[initial]`: the explicit vectors have one finite entry per joint (`n`).
+    fn check_initial(&self, n: usize) -> Result<(), ConfigError> {
         if let Some(seed) = &self.initial.seed {
             if seed.len() != n || seed.iter().any(|x| !x.is_finite()) {
                 return Err(self.invalid("initial.seed", format!("needs {n} finite entries")));
@@ -700,6 +732,11 @@ impl RunConfig {
                 return Err(self.invalid("initial.qd", format!("needs {n} finite entries")));
             }
         }
+        Ok(())
+    }
+
+    /// `[plant]`: the safety limits and the damping of the `damp` policy.
+    fn check_plant(&self) -> Result<(), ConfigError> {
         let pc = &self.plant;
         for (name, v) in [
             ("plant.max_joint_velocity", pc.max_joint_velocity),
@@ -715,6 +752,11 @@ impl RunConfig {
                 format!("{} must be finite and ≥ 0", pc.damping),
             ));
         }
+        Ok(())
+    }
+
+    /// `[realtime]`: shares, counts and the OS knobs' ranges.
+    fn check_realtime(&self) -> Result<(), ConfigError> {
         let rt = &self.realtime;
         if !(rt.command_budget > 0.0 && rt.command_budget <= 1.0) {
             return Err(self.invalid(
@@ -737,10 +779,10 @@ impl RunConfig {
                 format!("{} must be in [0, 1] (a share of steps)", rt.min_on_time),
             ));
         }
-        if !(rt.spin_margin.is_finite() && rt.spin_margin >= 0.0 && rt.spin_margin <= s.dt) {
+        if !(rt.spin_margin.is_finite() && rt.spin_margin >= 0.0 && rt.spin_margin <= self.sim.dt) {
             return Err(self.invalid(
                 "realtime.spin_margin",
-                format!("{} s must be in [0, dt = {}]", rt.spin_margin, s.dt),
+                format!("{} s must be in [0, dt = {}]", rt.spin_margin, self.sim.dt),
             ));
         }
         if let Some(p) = rt.fifo_priority {
@@ -750,6 +792,13 @@ impl RunConfig {
                 );
             }
         }
+        Ok(())
+    }
+
+    /// `[[handover]]`: each at a whole period, in order, inside the run of `steps` steps, naming
+    /// one controller.
+    fn check_handovers(&self, steps: f64) -> Result<(), ConfigError> {
+        let s = &self.sim;
         let mut previous = 0;
         for (i, h) in self.handover.iter().enumerate() {
             let key = format!("handover[{i}]");
@@ -767,7 +816,8 @@ impl RunConfig {
                 return Err(self.invalid(
                     format!("{key}.at"),
                     format!(
-                        "{} s must be after 0 s and the previous hand-over, and before the end                          ({} s)",
+                        "{} s must be after 0 s and the previous hand-over, and before the end \
+                         ({} s)",
                         h.at, s.duration
                     ),
                 ));
@@ -780,6 +830,11 @@ impl RunConfig {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// `[effects]`: probabilities and a bounded delay.
+    fn check_effects(&self) -> Result<(), ConfigError> {
         let fx = &self.effects;
         if fx.delay_steps > 1000 {
             return Err(self.invalid(
@@ -798,13 +853,17 @@ impl RunConfig {
                 format!("loss + late = {} must be at most 1", fx.loss + fx.late),
             ));
         }
-        if self.output.log_every == 0 {
-            return Err(self.invalid("output.log_every", "must be ≥ 1"));
-        }
-        let q0 = self.initial_q(&model)?;
+        Ok(())
+    }
+
+    /// The start sits on the path (the controller's first error would otherwise be a jump)
+    /// and is not singular.
+    fn check_start(&self, model: &RobotModel) -> Result<(), ConfigError> {
+        let n = model.dof();
+        let q0 = self.initial_q(model)?;
         // The start must sit on the path: the controller's first error would otherwise be a jump.
-        let mut data = crate::physics::dynamics::RobotData::new(&model);
-        let p = *crate::physics::dynamics::forward_kinematics(&model, &mut data, &q0);
+        let mut data = crate::physics::dynamics::RobotData::new(model);
+        let p = *crate::physics::dynamics::forward_kinematics(model, &mut data, &q0);
         let pd = self.task.sample(0.0).p;
         let dims = if model.task_space() == TaskSpace::Planar {
             2
@@ -822,8 +881,8 @@ impl RunConfig {
             ));
         }
         let qd0 = nalgebra::DVector::zeros(n);
-        crate::physics::dynamics::task_kinematics(&model, &mut data, &q0, &qd0);
-        let w = crate::physics::dynamics::manipulability(&model, &mut data, &qd0).unwrap_or(0.0);
+        crate::physics::dynamics::task_kinematics(model, &mut data, &q0, &qd0);
+        let w = crate::physics::dynamics::manipulability(model, &mut data, &qd0).unwrap_or(0.0);
         if w < MIN_START_MANIPULABILITY {
             return Err(self.invalid(
                 "initial.q",

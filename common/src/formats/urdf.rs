@@ -191,19 +191,109 @@ pub fn load(path: &Path, chain: &UrdfChain<'_>) -> Result<RobotModel, UrdfError>
     from_str(&text, path, chain)
 }
 
+/// Why a URDF cannot be built: the element, and what is wrong with it.
+type Problem = (String, String);
+
 /// Builds the chain `chain` from URDF text; `path` is used in messages only.
 pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotModel, UrdfError> {
     let robot = urdf_rs::read_from_string(text).map_err(|e| UrdfError::Parse {
         path: path.to_owned(),
         message: e.to_string(),
     })?;
-    let unsupported = |element: String, problem: String| UrdfError::Unsupported {
+    let parts =
+        chain_parts(&robot, chain).map_err(|(element, problem)| UrdfError::Unsupported {
+            path: path.to_owned(),
+            element,
+            problem,
+        })?;
+    RobotModel::from_parts(parts).map_err(|source| UrdfError::Model {
         path: path.to_owned(),
-        element,
-        problem,
-    };
-    // Names are keys: a second link or joint of one name would silently replace the first
-    // (and drop its inertia).
+        source,
+    })
+}
+
+/// The parts of the model of `chain` in `robot`, after every check a URDF needs here: names
+/// of their own, physical inertias, a tree, a serial chain from the base to the tip.
+fn chain_parts(robot: &urdf_rs::Robot, chain: &UrdfChain<'_>) -> Result<ModelParts, Problem> {
+    check_names(robot)?;
+    check_inertias(robot)?;
+    let links: HashMap<&str, &urdf_rs::Link> =
+        robot.links.iter().map(|l| (l.name.as_str(), l)).collect();
+    check_chain_ends(robot, &links, chain)?;
+    let by_child: HashMap<&str, &urdf_rs::Joint> = robot
+        .joints
+        .iter()
+        .map(|j| (j.child.link.as_str(), j))
+        .collect();
+    let mut children: HashMap<&str, Vec<&urdf_rs::Joint>> = HashMap::new();
+    for j in &robot.joints {
+        children.entry(j.parent.link.as_str()).or_default().push(j);
+    }
+    check_tree(robot, &by_child)?;
+    let path_joints = chain_joints(robot, &by_child, chain)?;
+    let on_chain: std::collections::HashSet<&str> = path_joints
+        .iter()
+        .map(|j| j.child.link.as_str())
+        .chain([chain.base])
+        .collect();
+
+    let mut joints = Vec::new();
+    let mut torque_limits = Vec::new();
+    let mut bodies_pieces: Vec<Vec<Piece>> = Vec::new();
+    // Placement of the current link in the current body's frame (world for the base).
+    let mut in_body = Iso::identity();
+    for j in &path_joints {
+        let origin = in_body.then(&Iso::from_pose(&j.origin));
+        if matches!(j.joint_type, urdf_rs::JointType::Fixed) {
+            in_body = origin;
+            if let Some(pieces) = bodies_pieces.last_mut() {
+                add_rigid_subtree(
+                    &links,
+                    &children,
+                    &on_chain,
+                    j.child.link.as_str(),
+                    &origin,
+                    pieces,
+                )?;
+            }
+            continue;
+        }
+        let (joint, limit) = movable_joint(j, &origin)?;
+        joints.push(joint);
+        torque_limits.push(limit);
+        let mut pieces = Vec::new();
+        add_rigid_subtree(
+            &links,
+            &children,
+            &on_chain,
+            j.child.link.as_str(),
+            &Iso::identity(),
+            &mut pieces,
+        )?;
+        bodies_pieces.push(pieces);
+        in_body = Iso::identity();
+    }
+    if joints.is_empty() {
+        return Err((
+            format!("links {:?} to {:?}", chain.base, chain.tip),
+            "the chain has no movable joint".into(),
+        ));
+    }
+    Ok(ModelParts {
+        name: robot.name.clone(),
+        joints,
+        bodies: bodies_pieces.iter().map(|p| combine(p)).collect(),
+        tip_rotation: in_body.rot,
+        tip_translation: in_body.pos,
+        gravity: chain.gravity,
+        task: chain.task,
+        torque_limits,
+    })
+}
+
+/// Names are keys: a second link or joint of one name would silently replace the first (and
+/// drop its inertia).
+fn check_names(robot: &urdf_rs::Robot) -> Result<(), Problem> {
     let link_names = robot.links.iter().map(|l| l.name.as_str());
     let joint_names = robot.joints.iter().map(|j| j.name.as_str());
     for (what, names) in [
@@ -212,25 +302,37 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
     ] {
         let mut seen = std::collections::HashSet::new();
         if let Some(name) = names.into_iter().find(|n| !seen.insert(*n)) {
-            return Err(unsupported(
+            return Err((
                 format!("{what} {name:?}"),
                 format!("appears twice; every {what} needs a name of its own"),
             ));
         }
     }
+    Ok(())
+}
+
+/// Every link's inertia is physical.
+fn check_inertias(robot: &urdf_rs::Robot) -> Result<(), Problem> {
     for l in &robot.links {
         let i = &l.inertial.inertia;
         let tensor = Matrix3::new(
             i.ixx, i.ixy, i.ixz, i.ixy, i.iyy, i.iyz, i.ixz, i.iyz, i.izz,
         );
         crate::physics::model::check_inertia(l.inertial.mass.value, &tensor)
-            .map_err(|problem| unsupported(format!("link {:?} <inertial>", l.name), problem))?;
+            .map_err(|problem| (format!("link {:?} <inertial>", l.name), problem))?;
     }
-    let links: HashMap<&str, &urdf_rs::Link> =
-        robot.links.iter().map(|l| (l.name.as_str(), l)).collect();
+    Ok(())
+}
+
+/// The chain's base and tip are links of the file.
+fn check_chain_ends(
+    robot: &urdf_rs::Robot,
+    links: &HashMap<&str, &urdf_rs::Link>,
+    chain: &UrdfChain<'_>,
+) -> Result<(), Problem> {
     for name in [chain.base, chain.tip] {
         if !links.contains_key(name) {
-            return Err(unsupported(
+            return Err((
                 format!("link {name:?}"),
                 format!(
                     "no such link (links: {})",
@@ -244,23 +346,21 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
             ));
         }
     }
-    let by_child: HashMap<&str, &urdf_rs::Joint> = robot
-        .joints
-        .iter()
-        .map(|j| (j.child.link.as_str(), j))
-        .collect();
-    let mut children: HashMap<&str, Vec<&urdf_rs::Joint>> = HashMap::new();
-    for j in &robot.joints {
-        children.entry(j.parent.link.as_str()).or_default().push(j);
-    }
-    // A URDF is a tree: each link the child of one joint at most, and no walk up the parents
-    // comes back to where it started (a fixed joint from the tip back to the base, say).
+    Ok(())
+}
+
+/// A URDF is a tree: each link the child of one joint at most, and no walk up the parents
+/// comes back to where it started (a fixed joint from the tip back to the base, say).
+fn check_tree(
+    robot: &urdf_rs::Robot,
+    by_child: &HashMap<&str, &urdf_rs::Joint>,
+) -> Result<(), Problem> {
     for j in &robot.joints {
         if by_child
             .get(j.child.link.as_str())
             .is_some_and(|k| k.name != j.name)
         {
-            return Err(unsupported(
+            return Err((
                 format!("link {:?}", j.child.link),
                 format!(
                     "is the child of two joints ({:?} and {:?}); a URDF describes a tree",
@@ -278,7 +378,7 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
             at = j.parent.link.as_str();
             if at == start {
                 walked.reverse();
-                return Err(unsupported(
+                return Err((
                     "joints".into(),
                     format!(
                         "the kinematic tree has a loop through link {start:?} (joints {}); a \
@@ -296,12 +396,20 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
             }
         }
     }
-    // Walk up from the tip to the base.
+    Ok(())
+}
+
+/// The joints from the base to the tip, walked up from the tip.
+fn chain_joints<'r>(
+    robot: &'r urdf_rs::Robot,
+    by_child: &HashMap<&str, &'r urdf_rs::Joint>,
+    chain: &UrdfChain<'_>,
+) -> Result<Vec<&'r urdf_rs::Joint>, Problem> {
     let mut path_joints = Vec::new();
     let mut at = chain.tip;
     while at != chain.base {
         let Some(j) = by_child.get(at) else {
-            return Err(unsupported(
+            return Err((
                 format!("link {:?}", chain.tip),
                 format!("is not below the base link {:?}", chain.base),
             ));
@@ -309,153 +417,99 @@ pub fn from_str(text: &str, path: &Path, chain: &UrdfChain<'_>) -> Result<RobotM
         path_joints.push(*j);
         at = j.parent.link.as_str();
         if path_joints.len() > robot.joints.len() {
-            return Err(unsupported(
-                "joints".into(),
-                "the kinematic tree has a cycle".into(),
-            ));
+            return Err(("joints".into(), "the kinematic tree has a cycle".into()));
         }
     }
     path_joints.reverse();
-    let on_chain: std::collections::HashSet<&str> = path_joints
-        .iter()
-        .map(|j| j.child.link.as_str())
-        .chain([chain.base])
-        .collect();
+    Ok(path_joints)
+}
 
-    let mut joints = Vec::new();
-    let mut torque_limits = Vec::new();
-    let mut bodies_pieces: Vec<Vec<Piece>> = Vec::new();
-    // Placement of the current link in the current body's frame (world for the base).
-    let mut in_body = Iso::identity();
-    for j in &path_joints {
-        let element = format!("joint {:?}", j.name);
-        if j.mimic.is_some() {
-            return Err(unsupported(
-                element,
-                "mimic joints are not supported".into(),
-            ));
-        }
-        if let Some(d) = &j.dynamics {
-            if d.damping != 0.0 || d.friction != 0.0 {
-                return Err(unsupported(
+/// The model's joint for the movable URDF joint `j` at `origin` in its parent body's frame,
+/// and its torque limit.
+fn movable_joint(
+    j: &urdf_rs::Joint,
+    origin: &Iso,
+) -> Result<(Joint, Option<TorqueLimit>), Problem> {
+    let element = format!("joint {:?}", j.name);
+    if j.mimic.is_some() {
+        return Err((element, "mimic joints are not supported".into()));
+    }
+    if let Some(d) = &j.dynamics {
+        if d.damping != 0.0 || d.friction != 0.0 {
+            return Err((
                     element,
                     format!(
                         "joint damping {} / friction {} is not simulated; remove <dynamics> or set both to 0",
                         d.damping, d.friction
                     ),
                 ));
-            }
         }
-        let origin = in_body.then(&Iso::from_pose(&j.origin));
-        let kind = match &j.joint_type {
-            urdf_rs::JointType::Fixed => {
-                in_body = origin;
-                if let Some(pieces) = bodies_pieces.last_mut() {
-                    add_rigid_subtree(&links, &children, &on_chain, j.child.link.as_str(), &origin, pieces)
-                        .map_err(|(e, p)| unsupported(e, p))?;
-                }
-                continue;
-            }
+    }
+    let kind = match &j.joint_type {
             urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => JointKind::Revolute,
             urdf_rs::JointType::Prismatic => JointKind::Prismatic,
             other => {
-                return Err(unsupported(
+                return Err((
                     element,
                     format!("{other:?} joints are not supported (serial chains of revolute, continuous, prismatic and fixed joints only)"),
                 ))
             }
         };
-        let axis = Vector3::from(j.axis.xyz.0);
-        let norm = axis.norm();
-        if !(norm > 0.0 && norm.is_finite()) {
-            return Err(unsupported(
-                element,
-                "axis must be a non-zero vector".into(),
-            ));
-        }
-        let axis = if (norm - 1.0).abs() <= 1e-12 {
-            axis
-        } else {
-            axis / norm
-        };
-        let lim = &j.limit;
-        let continuous = matches!(j.joint_type, urdf_rs::JointType::Continuous);
-        for (what, v) in [("effort", lim.effort), ("velocity", lim.velocity)] {
-            // NaN fails this too: it must not read as "unlimited".
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(unsupported(
-                    element,
-                    format!("<limit {what}=\"{v}\"> must be a finite number ≥ 0 (0: unlimited)"),
-                ));
-            }
-        }
-        if !(lim.lower.is_finite() && lim.upper.is_finite()) {
-            return Err(unsupported(
-                element,
-                format!(
-                    "<limit lower=\"{}\" upper=\"{}\"> must be finite",
-                    lim.lower, lim.upper
-                ),
-            ));
-        }
-        let position_limit = if continuous || lim.lower == lim.upper {
-            None
-        } else if lim.lower < lim.upper {
-            Some([lim.lower, lim.upper])
-        } else {
-            return Err(unsupported(
-                element,
-                format!("limit lower {} > upper {}", lim.lower, lim.upper),
-            ));
-        };
-
-        joints.push(Joint {
-            name: j.name.clone(),
-            kind,
-            rotation: origin.rot,
-            translation: origin.pos,
-            axis,
-            position_limit,
-            velocity_limit: (lim.velocity > 0.0).then_some(lim.velocity),
-        });
-        torque_limits.push((lim.effort > 0.0).then_some(TorqueLimit {
-            lower: -lim.effort,
-            upper: lim.effort,
-        }));
-        let mut pieces = Vec::new();
-        add_rigid_subtree(
-            &links,
-            &children,
-            &on_chain,
-            j.child.link.as_str(),
-            &Iso::identity(),
-            &mut pieces,
-        )
-        .map_err(|(e, p)| unsupported(e, p))?;
-        bodies_pieces.push(pieces);
-        in_body = Iso::identity();
+    let axis = Vector3::from(j.axis.xyz.0);
+    let norm = axis.norm();
+    if !(norm > 0.0 && norm.is_finite()) {
+        return Err((element, "axis must be a non-zero vector".into()));
     }
-    if joints.is_empty() {
-        return Err(unsupported(
-            format!("links {:?} to {:?}", chain.base, chain.tip),
-            "the chain has no movable joint".into(),
+    let axis = if (norm - 1.0).abs() <= 1e-12 {
+        axis
+    } else {
+        axis / norm
+    };
+    let lim = &j.limit;
+    let continuous = matches!(j.joint_type, urdf_rs::JointType::Continuous);
+    for (what, v) in [("effort", lim.effort), ("velocity", lim.velocity)] {
+        // NaN fails this too: it must not read as "unlimited".
+        if !(v.is_finite() && v >= 0.0) {
+            return Err((
+                element,
+                format!("<limit {what}=\"{v}\"> must be a finite number ≥ 0 (0: unlimited)"),
+            ));
+        }
+    }
+    if !(lim.lower.is_finite() && lim.upper.is_finite()) {
+        return Err((
+            element,
+            format!(
+                "<limit lower=\"{}\" upper=\"{}\"> must be finite",
+                lim.lower, lim.upper
+            ),
         ));
     }
-    let bodies = bodies_pieces.iter().map(|p| combine(p)).collect();
-    RobotModel::from_parts(ModelParts {
-        name: robot.name.clone(),
-        joints,
-        bodies,
-        tip_rotation: in_body.rot,
-        tip_translation: in_body.pos,
-        gravity: chain.gravity,
-        task: chain.task,
-        torque_limits,
-    })
-    .map_err(|source| UrdfError::Model {
-        path: path.to_owned(),
-        source,
-    })
+    let position_limit = if continuous || lim.lower == lim.upper {
+        None
+    } else if lim.lower < lim.upper {
+        Some([lim.lower, lim.upper])
+    } else {
+        return Err((
+            element,
+            format!("limit lower {} > upper {}", lim.lower, lim.upper),
+        ));
+    };
+
+    let joint = Joint {
+        name: j.name.clone(),
+        kind,
+        rotation: origin.rot,
+        translation: origin.pos,
+        axis,
+        position_limit,
+        velocity_limit: (lim.velocity > 0.0).then_some(lim.velocity),
+    };
+    let limit = (lim.effort > 0.0).then_some(TorqueLimit {
+        lower: -lim.effort,
+        upper: lim.effort,
+    });
+    Ok((joint, limit))
 }
 
 /// Adds `link` and every link hanging off it by fixed joints (not on the chain) as pieces of
