@@ -9,12 +9,40 @@ pub fn parse_named<T: Copy>(
     all: &[T],
     name: impl Fn(T) -> &'static str,
 ) -> Result<T, String> {
+    parse_named_or_alias(s, what, all, name, &[])
+}
+
+/// As [`parse_named`], with other spellings accepted for some members (`aliases`: spelling,
+/// member); the error lists the names, then the aliases with what they stand for:
+/// `unknown WHAT "s"; known: a, b, c (also: x = a)`.
+pub fn parse_named_or_alias<T: Copy>(
+    s: &str,
+    what: &str,
+    all: &[T],
+    name: impl Fn(T) -> &'static str,
+    aliases: &[(&str, T)],
+) -> Result<T, String> {
+    let s = s.trim();
     all.iter()
         .copied()
-        .find(|&v| name(v).eq_ignore_ascii_case(s.trim()))
+        .find(|&v| name(v).eq_ignore_ascii_case(s))
+        .or_else(|| {
+            aliases
+                .iter()
+                .find(|(a, _)| a.eq_ignore_ascii_case(s))
+                .map(|&(_, v)| v)
+        })
         .ok_or_else(|| {
             let known: Vec<&str> = all.iter().map(|&v| name(v)).collect();
-            format!("unknown {what} {s:?}; known: {}", known.join(", "))
+            let mut e = format!("unknown {what} {s:?}; known: {}", known.join(", "));
+            if !aliases.is_empty() {
+                let also: Vec<String> = aliases
+                    .iter()
+                    .map(|&(a, v)| format!("{a} = {}", name(v)))
+                    .collect();
+                e.push_str(&format!(" (also: {})", also.join(", ")));
+            }
+            e
         })
 }
 
@@ -30,6 +58,25 @@ mod tests {
         assert_eq!(
             parse_named("three", "number", &all, name),
             Err("unknown number \"three\"; known: one, two".to_string())
+        );
+    }
+
+    #[test]
+    fn an_alias_stands_for_its_member_and_the_error_lists_it_after_the_names() {
+        let all = [1u8, 2];
+        let name = |v: u8| if v == 1 { "one" } else { "two" };
+        let aliases = [("uno", 1u8)];
+        assert_eq!(
+            parse_named_or_alias("UNO", "number", &all, name, &aliases),
+            Ok(1)
+        );
+        assert_eq!(
+            parse_named_or_alias("two", "number", &all, name, &aliases),
+            Ok(2)
+        );
+        assert_eq!(
+            parse_named_or_alias("tres", "number", &all, name, &aliases),
+            Err("unknown number \"tres\"; known: one, two (also: uno = one)".to_string())
         );
     }
 }

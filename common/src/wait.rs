@@ -56,12 +56,16 @@ impl std::fmt::Display for WaitStrategy {
 impl std::str::FromStr for WaitStrategy {
     type Err = String;
 
-    /// Parses `spin`, `hybrid` or `block` (case-insensitive).
+    /// Parses `spin`, `hybrid` or `block` (case-insensitive; `sleep` for `block`, as in a
+    /// configuration file).
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::ALL
-            .into_iter()
-            .find(|w| w.as_str().eq_ignore_ascii_case(s.trim()))
-            .ok_or_else(|| format!("unknown wait strategy {s:?}; use spin, hybrid or block"))
+        crate::named::parse_named_or_alias(
+            s,
+            "wait strategy",
+            &Self::ALL,
+            Self::as_str,
+            &[("sleep", WaitStrategy::Block)],
+        )
     }
 }
 
@@ -75,9 +79,10 @@ mod tests {
             assert_eq!(w.as_str().parse::<WaitStrategy>(), Ok(w));
             assert_eq!(w.as_str().to_uppercase().parse::<WaitStrategy>(), Ok(w));
         }
+        assert_eq!("sleep".parse::<WaitStrategy>(), Ok(WaitStrategy::Block));
         let e = "nap".parse::<WaitStrategy>().unwrap_err();
         assert!(
-            e.contains("\"nap\"") && e.contains("spin, hybrid or block"),
+            e.contains("\"nap\"") && e.contains("known: spin, hybrid, block"),
             "{e}"
         );
     }

@@ -18,7 +18,7 @@ use crate::{ControlError, Controller, ControllerKind};
 #[derive(Debug, Clone, clap::Args)]
 pub struct ProcessArgs {
     /// Run id shared with the plant (letters, digits, '-' and '_'; at most 64; required).
-    #[arg(long = "run", value_name = "ID")]
+    #[arg(long = "run", visible_alias = "run-id", value_name = "ID")]
     pub run: Option<String>,
     /// Run configuration (TOML), the same file the plant uses (required).
     #[arg(long, value_name = "FILE")]
@@ -91,25 +91,16 @@ pub fn main_with(args: &ControllerArgs) -> anyhow::Result<u64> {
     run_process(&args.process, |cfg, model| kind.build(cfg, model))
 }
 
-/// Sets [`STOP`](cosim_common::transport::STOP) on SIGINT and SIGTERM: the controller's wait
-/// for the next state ends within one wait slice, and [`crate::runtime::run`] tells the plant with an `Abort`
-/// that the controller was stopped, so the plant ends the run and keeps its outputs.
-pub fn install_stop_handler() {
-    // A second installation (tests, embedding) is not an error worth reporting.
-    let _ = ctrlc::set_handler(|| {
-        cosim_common::transport::STOP.store(true, std::sync::atomic::Ordering::Relaxed)
-    });
-}
-
 /// The controller process around the controller `build` makes from the run's configuration
 /// and model: reads the configuration, opens the link, answers the plant until it ends the
-/// run. A stop signal ends it with an `Abort` to the plant ([`install_stop_handler`]).
+/// run. A stop signal ends it with an `Abort` to the plant
+/// ([`cosim_common::transport::install_stop_handler`]).
 /// Returns the number of steps answered.
 pub fn run_process<F>(args: &ProcessArgs, build: F) -> anyhow::Result<u64>
 where
     F: FnOnce(&RunConfig, &RobotModel) -> Result<Box<dyn Controller>, ControlError>,
 {
-    install_stop_handler();
+    cosim_common::transport::install_stop_handler();
     let (Some(run_id), Some(config)) = (&args.run, &args.config) else {
         bail!("--run and --config are required");
     };

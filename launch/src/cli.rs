@@ -1,6 +1,12 @@
 //! Command-line interface of `cosim`: parses the arguments and turns them into the plain
 //! types of [`crate::supervisor`], [`crate::paper`] and [`cosim_bench`]; it runs nothing
 //! itself.
+//!
+//! One file for every subcommand's arguments, though it is long (about 600 lines of clap
+//! structures and their `resolve`, 400 of tests): the flags several commands share (`--set`,
+//! `--transport`, `--cpus`, `--out`, `--force`) are defined and resolved the same way side by
+//! side, and the help texts the docs are checked against (launch/tests/docs_commands.rs) read
+//! as one.
 
 use std::path::PathBuf;
 
@@ -812,6 +818,28 @@ mod tests {
 
     fn parse(args: &[&str]) -> Result<Cmd, clap::Error> {
         Cli::try_parse_from(std::iter::once("cosim").chain(args.iter().copied())).map(|c| c.cmd)
+    }
+
+    #[test]
+    fn every_command_takes_the_run_id_as_run_id_and_as_run() {
+        for flag in ["--run", "--run-id"] {
+            let Cmd::Plant(p) =
+                parse(&["plant", flag, "r1", "--config", "c.toml", "--out", "o"]).unwrap()
+            else {
+                panic!("not the plant command")
+            };
+            assert_eq!(p.run, "r1", "{flag}");
+            let Cmd::Controller(c) =
+                parse(&["controller", flag, "r2", "--config", "c.toml"]).unwrap()
+            else {
+                panic!("not the controller command")
+            };
+            assert_eq!(c.process.run.as_deref(), Some("r2"), "{flag}");
+            let Cmd::Run(r) = parse(&["run", flag, "r3", "--config", "c.toml"]).unwrap() else {
+                panic!("not the run command")
+            };
+            assert_eq!(r.run_id.as_deref(), Some("r3"), "{flag}");
+        }
     }
 
     #[test]

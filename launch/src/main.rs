@@ -19,7 +19,7 @@ fn main() -> ExitCode {
             | Cmd::Compare(_)
     ) {
         // The launcher forwards Ctrl-C/SIGTERM to its children and waits for their outputs.
-        cosim_plant_cli::install_stop_handler();
+        cosim_common::transport::install_stop_handler();
         // What a controller detaches from itself stays the launcher's, to end with its run.
         supervisor::adopt_orphans();
     }

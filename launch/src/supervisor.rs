@@ -52,20 +52,15 @@ impl std::fmt::Display for RunTransport {
 impl std::str::FromStr for RunTransport {
     type Err = String;
 
-    /// `in-process`, `ipc` (the default inter-process transport) or a transport's name.
+    /// `in-process`, or a transport between two processes by its name (`ipc`: the default
+    /// one), as the plant and controller processes parse it.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s.trim().to_ascii_lowercase().as_str() {
             "in-process" | "inprocess" => Ok(RunTransport::InProcess),
-            "ipc" => Ok(RunTransport::default()),
-            other => other
+            _ => s
                 .parse()
                 .map(RunTransport::Processes)
-                .map_err(|e: String| {
-                    format!(
-                        "{e}, in-process (one process) or ipc (the default, {})",
-                        TransportKind::default()
-                    )
-                }),
+                .map_err(|e: String| format!("{e}; or in-process (one process)")),
         }
     }
 }

@@ -62,10 +62,13 @@ impl std::str::FromStr for Mode {
     /// Parses a mode's name (case-insensitive, `real-time` accepted); the error lists the
     /// known ones.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        if s.trim().eq_ignore_ascii_case("real-time") {
-            return Ok(Mode::Realtime);
-        }
-        cosim_common::named::parse_named(s, "mode", &Self::ALL, Self::as_str)
+        cosim_common::named::parse_named_or_alias(
+            s,
+            "mode",
+            &Self::ALL,
+            Self::as_str,
+            &[("real-time", Mode::Realtime)],
+        )
     }
 }
 
@@ -546,7 +549,9 @@ impl Plant {
     }
 }
 
-pub use session::{classify, run, PlantSpec, Rejection, RunStats, Verdict, STOP};
+#[doc(hidden)]
+pub use session::run_lockstep as run;
+pub use session::{classify, run_lockstep, PlantSpec, Rejection, RunStats, Verdict, STOP};
 
 #[cfg(test)]
 mod tests {

@@ -698,7 +698,7 @@ const LINGER: Duration = Duration::from_secs(2);
 /// ended. A rejected command (see [`classify`]) is counted, logged as an event and replaced by
 /// the `plant.on_miss` policy for that step; silence beyond the step timeout is an error.
 /// Every recorded step stays recorded when the run fails.
-pub fn run(
+pub fn run_lockstep(
     spec: &PlantSpec,
     link: &mut dyn PlantLink,
     rec: &mut dyn Recorder,

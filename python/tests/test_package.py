@@ -368,5 +368,31 @@ class Parameters(unittest.TestCase):
         self.assertEqual(step_time(1000, 1_000_000), 1.0)
 
 
+
+class Flags(unittest.TestCase):
+    """The flags the launcher appends, spelled as the plant and the launcher spell them."""
+
+    def parse(self, *extra):
+        from cosim_controller.serve import _parser
+
+        return _parser("t").parse_args(["--config", "c.toml", *extra])
+
+    def test_run_and_run_id_name_the_same_flag(self):
+        self.assertEqual(self.parse("--run", "r1").run, "r1")
+        self.assertEqual(self.parse("--run-id", "r2").run, "r2")
+
+    def test_ipc_is_iceoryx2_and_zenoh_or_in_process_are_refused_by_name(self):
+        self.assertEqual(self.parse("--run", "r", "--transport", "ipc").transport, "iceoryx2")
+        self.assertEqual(self.parse("--run", "r", "--transport", "IceOryx2").transport, "iceoryx2")
+        import contextlib
+        import io
+
+        for name, says in [("zenoh", "iceoryx2 only"), ("in-process", "process of its own"), ("tcp", "unknown transport")]:
+            err = io.StringIO()
+            with self.assertRaises(SystemExit), contextlib.redirect_stderr(err):
+                self.parse("--run", "r", "--transport", name)
+            self.assertIn(says, err.getvalue(), name)
+
+
 if __name__ == "__main__":
     unittest.main()

@@ -200,7 +200,7 @@ fn the_plant_measures_what_limit_handling_costs_as_a_second_library_does() {
     use cosim_controller::runtime::ControllerRuntime;
     use cosim_controller::ControllerKind;
     use cosim_plant::output::StepRecord;
-    use cosim_plant::{run, PlantSpec};
+    use cosim_plant::{run_lockstep, PlantSpec};
 
     let cfg = cosim_common::formats::config::RunConfig::from_file(&workspace_file(
         "configs/panda-two-limited.toml",
@@ -216,7 +216,7 @@ fn the_plant_measures_what_limit_handling_costs_as_a_second_library_does() {
         let runtime = ControllerRuntime::new(&cfg, &model, kind).unwrap();
         let mut link = InProcessLink::new(runtime, "allocation-effect");
         let mut records: Vec<StepRecord> = Vec::new();
-        run(
+        run_lockstep(
             &PlantSpec::new("allocation-effect", cfg.clone()),
             &mut link,
             &mut records,

@@ -8,7 +8,7 @@ use cosim_controller::inprocess::InProcessLink;
 use cosim_controller::runtime::ControllerRuntime;
 use cosim_controller::ControllerKind;
 use cosim_plant::output::StepRecord;
-use cosim_plant::{run, PlantSpec};
+use cosim_plant::{run_lockstep, PlantSpec};
 use cosim_tests::paper_config as cfg;
 
 fn lockstep(cfg: &RunConfig, kind: ControllerKind) -> Vec<StepRecord> {
@@ -16,7 +16,7 @@ fn lockstep(cfg: &RunConfig, kind: ControllerKind) -> Vec<StepRecord> {
     let runtime = ControllerRuntime::new(cfg, &model, kind).unwrap();
     let mut link = InProcessLink::new(runtime, "test");
     let mut records = Vec::new();
-    let stats = run(
+    let stats = run_lockstep(
         &PlantSpec::new("test", cfg.clone()),
         &mut link,
         &mut records,
@@ -193,7 +193,8 @@ fn a_run_whose_controller_vanishes_keeps_every_step_completed_before() {
             last_sent: None,
         };
         let mut records: Vec<StepRecord> = Vec::new();
-        let err = run(&PlantSpec::new("test", c.clone()), &mut link, &mut records).unwrap_err();
+        let err =
+            run_lockstep(&PlantSpec::new("test", c.clone()), &mut link, &mut records).unwrap_err();
         assert!(err.to_string().contains("vanished in the test"), "{err}");
         assert_eq!(
             records.len() as u64,
@@ -240,7 +241,7 @@ fn a_torque_that_drives_the_state_to_infinity_is_a_divergence_naming_the_joint_a
     let runtime = ControllerRuntime::with_controller(&c, &model, Box::new(Runaway));
     let mut link = InProcessLink::new(runtime, "test");
     let mut records: Vec<StepRecord> = Vec::new();
-    let e = run(&PlantSpec::new("test", c.clone()), &mut link, &mut records).unwrap_err();
+    let e = run_lockstep(&PlantSpec::new("test", c.clone()), &mut link, &mut records).unwrap_err();
     let text = e.to_string();
     assert!(
         text.starts_with("step 5: the state diverged") && text.contains("joint "),

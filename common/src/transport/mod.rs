@@ -33,6 +33,14 @@ use crate::wait::WaitStrategy;
 /// strategy, so a stop request is never stuck behind a silent peer.
 pub static STOP: AtomicBool = AtomicBool::new(false);
 
+/// Makes SIGINT and SIGTERM set [`STOP`], in the plant's, the controller's and the launcher's
+/// process alike: the plant stops at its next step with its outputs flushed, a controller ends
+/// its wait for the next state within one wait slice and tells the plant with an `Abort`. A
+/// second installation (tests, embedding) is not an error worth reporting.
+pub fn install_stop_handler() {
+    let _ = ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed));
+}
+
 /// Whether [`STOP`] has been set.
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::Relaxed)
@@ -281,9 +289,29 @@ impl std::fmt::Display for TransportKind {
 impl std::str::FromStr for TransportKind {
     type Err = String;
 
-    /// Parses a transport's name (case-insensitive); the error lists the known ones.
+    /// Parses a transport's name (case-insensitive; `ipc` for the default shared-memory one,
+    /// as the launcher's `--transport` says); the error lists the known ones. `in-process`
+    /// gets an error of its own: it is the launcher's one-process run, not a transport
+    /// between processes.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        crate::named::parse_named(s, "transport", &Self::ALL, Self::as_str)
+        if matches!(
+            s.trim().to_ascii_lowercase().as_str(),
+            "in-process" | "inprocess"
+        ) {
+            return Err(format!(
+                "transport {:?} runs plant and controller in one process, a choice of the \
+                 launcher (cosim run --transport in-process); between processes use {}",
+                s.trim(),
+                Self::ALL.map(Self::as_str).join(" or ")
+            ));
+        }
+        crate::named::parse_named_or_alias(
+            s,
+            "transport",
+            &Self::ALL,
+            Self::as_str,
+            &[("ipc", TransportKind::Iceoryx2)],
+        )
     }
 }
 
@@ -492,6 +520,20 @@ mod tests {
         let e = "carrier-pigeon".parse::<TransportKind>().unwrap_err();
         assert!(
             e.contains("carrier-pigeon") && e.contains("iceoryx2"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_process_takes_the_launchers_ipc_for_iceoryx2_and_refuses_in_process_saying_whose_it_is() {
+        assert_eq!("ipc".parse::<TransportKind>(), Ok(TransportKind::Iceoryx2));
+        assert_eq!(
+            " IPC ".parse::<TransportKind>(),
+            Ok(TransportKind::Iceoryx2)
+        );
+        let e = "in-process".parse::<TransportKind>().unwrap_err();
+        assert!(
+            e.contains("cosim run --transport in-process") && e.contains("iceoryx2 or zenoh"),
             "{e}"
         );
     }

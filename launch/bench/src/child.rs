@@ -144,10 +144,10 @@ fn measure(spec: &ChildSpec) -> anyhow::Result<ChildResult> {
                 let plant = PlantSpec::new(id, cfg.clone());
                 if spec.timed_links {
                     let mut timed = TimedPlantLink::new(link, cfg.steps());
-                    cosim_plant::run(&plant, &mut timed, &mut rec)?;
+                    cosim_plant::run_lockstep(&plant, &mut timed, &mut rec)?;
                     result.busy_ns.extend(timed.busy_ns);
                 } else {
-                    cosim_plant::run(&plant, link, &mut rec)?;
+                    cosim_plant::run_lockstep(&plant, link, &mut rec)?;
                 }
                 result.samples_ns.extend(rec.samples_ns);
             }

@@ -5,7 +5,7 @@
 //! Sections ([`Section`], `--only`):
 //!
 //! - `lockstep`: the paper scenario (by default `reconstruct`, 2000 steps) through the real
-//!   plant loop ([`cosim_plant::run`]) and controller runtime, in one process
+//!   plant loop ([`cosim_plant::run_lockstep`]) and controller runtime, in one process
 //!   ([`cosim_controller::inprocess::InProcessLink`]) and as two processes over iceoryx2 with
 //!   each waiting strategy ([`WaitStrategy`]), unpinned and with the two processes pinned to
 //!   two CPUs. Every step is timed (the time between two consecutive recorded steps); the

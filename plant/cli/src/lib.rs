@@ -5,7 +5,6 @@
 #![warn(missing_docs)]
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -18,7 +17,7 @@ use cosim_figures::{plot_latency, plot_run, FigureData, HistogramSeries};
 use cosim_plant::out_dir::{self, OutDirClaim};
 use cosim_plant::output::{read_log, Histogram, RunOutputs, RunReport, Summary, LOG_FILE};
 use cosim_plant::realtime::run_realtime;
-use cosim_plant::session::{run, PlantSpec, STOP};
+use cosim_plant::session::{run_lockstep, PlantSpec};
 
 pub use cosim_plant::Mode;
 
@@ -26,7 +25,7 @@ pub use cosim_plant::Mode;
 #[derive(Debug, Clone, clap::Args)]
 pub struct PlantArgs {
     /// Run id shared with the controller (letters, digits, '-' and '_'; at most 64).
-    #[arg(long = "run", value_name = "ID")]
+    #[arg(long = "run", visible_alias = "run-id", value_name = "ID")]
     pub run: String,
     /// Run configuration (TOML).
     #[arg(long, value_name = "FILE")]
@@ -100,7 +99,7 @@ pub fn run_with_outputs(
     spec.quiet = quiet;
     let claim = claim_out(out, replace)?;
     with_outputs(&spec, label, &claim, |spec, outputs| {
-        run(spec, link, outputs).map(|_| ())
+        run_lockstep(spec, link, outputs).map(|_| ())
     })
 }
 
@@ -356,16 +355,10 @@ pub fn write_figures(
     errors
 }
 
-/// Makes SIGINT and SIGTERM stop the plant at its next step, outputs flushed.
-pub fn install_stop_handler() {
-    // A second installation (tests, embedding) is not an error worth reporting.
-    let _ = ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed));
-}
-
 /// Runs the plant process: waits for the controller of run `--run` over `--transport`, steps the
 /// dynamics with it (lockstep or real time) and writes the outputs.
 pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
-    install_stop_handler();
+    cosim_common::transport::install_stop_handler();
     let cfg = load_config(&args.config, args.no_torque_limits)?;
     if args.mode == Mode::Realtime && cfg.effects.is_active() {
         anyhow::bail!(
@@ -397,7 +390,7 @@ pub fn main_with(args: &PlantArgs) -> anyhow::Result<Summary> {
         Mode::Lockstep => {
             let mut link = open().with_context(|| format!("plant of run {}", args.run))?;
             with_outputs(&spec, &label, &claim, |spec, outputs| {
-                run(spec, link.as_mut(), outputs).map(|_| ())
+                run_lockstep(spec, link.as_mut(), outputs).map(|_| ())
             })
         }
         Mode::Realtime => {

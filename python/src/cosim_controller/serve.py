@@ -55,13 +55,37 @@ def _parser(name: str) -> argparse.ArgumentParser:
         prog=name,
         description=f"cosim controller {name!r}: answers the plant of run ID over iceoryx2.",
     )
-    p.add_argument("--run", metavar="ID", required=True, help="run id shared with the plant")
+    p.add_argument("--run", "--run-id", dest="run", metavar="ID", required=True, help="run id shared with the plant")
     p.add_argument("--config", metavar="FILE", required=True, help="run configuration (TOML), the plant's")
     p.add_argument("--no-torque-limits", action="store_true", help="the limits are removed (must match the plant)")
     p.add_argument("--wait", choices=["spin", "hybrid", "block"], default="hybrid", help="how to wait for each state")
-    p.add_argument("--transport", choices=["iceoryx2"], default="iceoryx2", help="transport to the plant")
+    p.add_argument(
+        "--transport",
+        type=_transport,
+        default="iceoryx2",
+        help="transport to the plant: iceoryx2 (or ipc, the same); this package speaks no other",
+    )
     p.add_argument("--model", metavar="FILE", help="model.json of the run (default: ask `cosim model`)")
     return p
+
+
+def _transport(value: str) -> str:
+    """The transport named as the plant and the launcher name it: iceoryx2, or ipc for it. Zenoh
+    and in-process are refused by name: this package speaks iceoryx2 only."""
+    v = value.strip().lower()
+    if v in ("iceoryx2", "ipc"):
+        return "iceoryx2"
+    if v == "zenoh":
+        raise argparse.ArgumentTypeError(
+            "zenoh: this package speaks iceoryx2 only; run the plant on this host with --transport iceoryx2 "
+            "(or use the Rust controller runtime, which speaks Zenoh)"
+        )
+    if v in ("in-process", "inprocess"):
+        raise argparse.ArgumentTypeError(
+            "in-process runs a built-in controller inside the launcher's process; a Python controller "
+            "is a process of its own: use --transport iceoryx2"
+        )
+    raise argparse.ArgumentTypeError(f"unknown transport {value!r}; known: iceoryx2 (also: ipc = iceoryx2)")
 
 
 def load_model(config: str, no_torque_limits: bool, model_json: Optional[str]) -> Model:
