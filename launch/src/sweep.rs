@@ -214,64 +214,14 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
     let metrics = sweep.metrics();
     let first = RunConfig::from_toml_str(&plan[0].config_text, Path::new("sweep run"))?;
     check_metrics(&metrics, &first)?;
-    let choices: Vec<ControllerChoice> = sweep
-        .controllers
-        .iter()
-        .map(|c| match c {
-            SweepController::Builtin(name) => Ok(ControllerChoice::Builtin(
-                cosim_controller::cli::parse_kind(name)
-                    .with_context(|| format!("sweep {}: controllers", sweep.source.display()))?,
-            )),
-            SweepController::Command { name, command } => Ok(ControllerChoice::Command(
-                supervisor::split_command(&format!("controller {name}: command"), command)?,
-            )),
-        })
-        .collect::<anyhow::Result<_>>()?;
-    // The controllers' own checks of their parameters, for every run, before any starts.
-    for run in &plan {
-        if let ControllerChoice::Builtin(kind) = choices[run.controller] {
-            let cfg = RunConfig::from_toml_str(&run.config_text, Path::new(&run.name))?;
-            let model = cfg.model()?;
-            kind.build(&cfg, &model)
-                .with_context(|| format!("run {}: controller {}", run.name, kind.name()))?;
-        }
-    }
-    if opts.transport == RunTransport::InProcess
-        && choices
-            .iter()
-            .any(|c| matches!(c, ControllerChoice::Command(_)))
-    {
-        bail!("a controller command runs as a process of its own: drop --transport in-process");
-    }
+    let choices = controller_choices(sweep)?;
+    check_controllers(&plan, &choices, opts.transport)?;
     let out = &opts.out;
     // One sweep at a time in a directory; its table and figures are written anew each time.
     let _claim = out_dir::claim(out, &SWEEP_FILES, true)?;
     let runs_dir = out_dir::subdir(out, "runs")?;
 
-    let mut rows: Vec<SweepRow> = plan
-        .iter()
-        .map(|run| SweepRow {
-            run: run.clone(),
-            outcome: Outcome::NotRun,
-            summary: None,
-            metrics: vec![f64::NAN; metrics.len()],
-        })
-        .collect();
-    let mut todo = Vec::new();
-    for (i, row) in rows.iter_mut().enumerate() {
-        let marker = Marker {
-            name: row.run.name.clone(),
-            controller: sweep.controllers[row.run.controller].name().into(),
-            digest: digest(&row.run, &sweep.controllers[row.run.controller]),
-        };
-        match is_done(&runs_dir.join(&row.run.name), &marker) {
-            Some(s) if !opts.redo => {
-                row.outcome = Outcome::Done;
-                row.summary = Some(s);
-            }
-            _ => todo.push((i, marker)),
-        }
-    }
+    let (mut rows, todo) = rows_and_todo(sweep, &plan, metrics.len(), &runs_dir, opts.redo);
     let total = rows.len();
     let skipped = total - todo.len();
     let progress = Progress::new(total, skipped, opts.quiet);
@@ -285,55 +235,17 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
     // One pair per CPU at a time: with more than one run at a time each pair shares one CPU,
     // blocking (docs/performance.md, "Many runs at once").
     let wait = opts.wait.or((parallel > 1).then_some(WaitStrategy::Block));
-    let queue = Mutex::new(todo.into_iter());
-    let results: Mutex<Vec<(usize, Outcome, Option<serde_json::Value>)>> = Mutex::new(Vec::new());
-    std::thread::scope(|scope| {
-        for _ in 0..parallel {
-            scope.spawn(|| loop {
-                if cosim_plant::STOP.load(Ordering::Relaxed) {
-                    return;
-                }
-                let Some((i, marker)) = queue.lock().map(|mut q| q.next()).ok().flatten() else {
-                    return;
-                };
-                let run = &plan[i];
-                let dir = runs_dir.join(&run.name);
-                let t0 = Instant::now();
-                let result = run_one(i, run, &dir, &marker, &choices[run.controller], wait, opts);
-                let stopped = cosim_plant::STOP.load(Ordering::Relaxed);
-                let (outcome, summary) = match result {
-                    Ok(s) => (Outcome::Ran, Some(s)),
-                    // A run that ended as the stop came is complete (an interrupted
-                    // plant records status "failed"), and a resumed sweep will skip it.
-                    Err(_) if stopped => match read_summary(&dir) {
-                        Some(s) if s["status"] == "ok" && write_marker(&dir, &marker).is_ok() => {
-                            (Outcome::Ran, Some(s))
-                        }
-                        s => (Outcome::NotRun, s),
-                    },
-                    Err(e) => {
-                        // The plant's own error (a diverged state, a refused command) says
-                        // more than which process exited; but a plant the launcher stopped
-                        // (its controller failed) says only that it was interrupted, and the
-                        // launcher's error leads with the controller's own failure.
-                        let summary = read_summary(&dir);
-                        let why = summary
-                            .as_ref()
-                            .and_then(|s| s["error"].as_str().map(str::to_string))
-                            .filter(|plant| !plant.contains("interrupted"))
-                            .unwrap_or_else(|| format!("{e:#}"));
-                        (Outcome::Failed(why), summary)
-                    }
-                };
-                progress.finished(&run.name, &outcome, t0.elapsed().as_secs_f64());
-                if let Ok(mut r) = results.lock() {
-                    r.push((i, outcome, summary));
-                }
-            });
-        }
-    });
+    let batch = Batch {
+        plan: &plan,
+        runs_dir: &runs_dir,
+        choices: &choices,
+        wait,
+        opts,
+        progress: &progress,
+    };
+    let results = batch.run(todo, parallel);
     progress.done();
-    for (i, outcome, summary) in results.into_inner().unwrap_or_default() {
+    for (i, outcome, summary) in results {
         rows[i].outcome = outcome;
         rows[i].summary = summary;
     }
@@ -342,15 +254,7 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
             row.metrics = metrics.iter().map(|m| metric(s, m)).collect();
         }
     }
-    let mut counts = [0usize; 4];
-    for row in &rows {
-        counts[match row.outcome {
-            Outcome::Ran => 0,
-            Outcome::Done => 1,
-            Outcome::Failed(_) => 2,
-            Outcome::NotRun => 3,
-        }] += 1;
-    }
+    let counts = counts(&rows);
     let interrupted = cosim_plant::STOP.load(Ordering::Relaxed);
     let wall_time_s = start.elapsed().as_secs_f64();
     let csv = table_csv(sweep, &metrics, &rows);
@@ -371,6 +275,184 @@ pub fn run_sweep(opts: &SweepOptions) -> anyhow::Result<SweepReport> {
         figure_errors,
         interrupted,
     })
+}
+
+/// The sweep's controllers as the supervisor runs them: a built-in one by its name, a
+/// program by its command line.
+fn controller_choices(sweep: &SweepFile) -> anyhow::Result<Vec<ControllerChoice>> {
+    sweep
+        .controllers
+        .iter()
+        .map(|c| match c {
+            SweepController::Builtin(name) => Ok(ControllerChoice::Builtin(
+                cosim_controller::cli::parse_kind(name)
+                    .with_context(|| format!("sweep {}: controllers", sweep.source.display()))?,
+            )),
+            SweepController::Command { name, command } => Ok(ControllerChoice::Command(
+                supervisor::split_command(&format!("controller {name}: command"), command)?,
+            )),
+        })
+        .collect()
+}
+
+/// The controllers' own checks of their parameters, for every run, before any starts; and
+/// no controller program in process.
+fn check_controllers(
+    plan: &[PlannedRun],
+    choices: &[ControllerChoice],
+    transport: RunTransport,
+) -> anyhow::Result<()> {
+    for run in plan {
+        if let ControllerChoice::Builtin(kind) = choices[run.controller] {
+            let cfg = RunConfig::from_toml_str(&run.config_text, Path::new(&run.name))?;
+            let model = cfg.model()?;
+            kind.build(&cfg, &model)
+                .with_context(|| format!("run {}: controller {}", run.name, kind.name()))?;
+        }
+    }
+    if transport == RunTransport::InProcess
+        && choices
+            .iter()
+            .any(|c| matches!(c, ControllerChoice::Command(_)))
+    {
+        bail!("a controller command runs as a process of its own: drop --transport in-process");
+    }
+    Ok(())
+}
+
+/// A row per planned run, those done before (and not to be redone) with their summary; and
+/// the plan indices of the others with the marker each is to leave.
+fn rows_and_todo(
+    sweep: &SweepFile,
+    plan: &[PlannedRun],
+    metrics: usize,
+    runs_dir: &Path,
+    redo: bool,
+) -> (Vec<SweepRow>, Vec<(usize, Marker)>) {
+    let mut rows: Vec<SweepRow> = plan
+        .iter()
+        .map(|run| SweepRow {
+            run: run.clone(),
+            outcome: Outcome::NotRun,
+            summary: None,
+            metrics: vec![f64::NAN; metrics],
+        })
+        .collect();
+    let mut todo = Vec::new();
+    for (i, row) in rows.iter_mut().enumerate() {
+        let marker = Marker {
+            name: row.run.name.clone(),
+            controller: sweep.controllers[row.run.controller].name().into(),
+            digest: digest(&row.run, &sweep.controllers[row.run.controller]),
+        };
+        match is_done(&runs_dir.join(&row.run.name), &marker) {
+            Some(s) if !redo => {
+                row.outcome = Outcome::Done;
+                row.summary = Some(s);
+            }
+            _ => todo.push((i, marker)),
+        }
+    }
+    (rows, todo)
+}
+
+/// Runs now, done before (skipped), failed, not run.
+fn counts(rows: &[SweepRow]) -> [usize; 4] {
+    let mut counts = [0usize; 4];
+    for row in rows {
+        counts[match row.outcome {
+            Outcome::Ran => 0,
+            Outcome::Done => 1,
+            Outcome::Failed(_) => 2,
+            Outcome::NotRun => 3,
+        }] += 1;
+    }
+    counts
+}
+
+/// What the runs of one invocation share.
+struct Batch<'a> {
+    plan: &'a [PlannedRun],
+    runs_dir: &'a Path,
+    choices: &'a [ControllerChoice],
+    wait: Option<WaitStrategy>,
+    opts: &'a SweepOptions,
+    progress: &'a Progress,
+}
+
+/// How a run of the sweep went: its plan index, outcome and summary.
+type RunResult = (usize, Outcome, Option<serde_json::Value>);
+
+impl Batch<'_> {
+    /// Runs `todo` on `parallel` threads, each taking the next run until none is left or a
+    /// stop is requested; the results in the order the runs finished.
+    fn run(&self, todo: Vec<(usize, Marker)>, parallel: usize) -> Vec<RunResult> {
+        let queue = Mutex::new(todo.into_iter());
+        let results: Mutex<Vec<RunResult>> = Mutex::new(Vec::new());
+        std::thread::scope(|scope| {
+            for _ in 0..parallel {
+                scope.spawn(|| loop {
+                    if cosim_plant::STOP.load(Ordering::Relaxed) {
+                        return;
+                    }
+                    let Some((i, marker)) = queue.lock().map(|mut q| q.next()).ok().flatten()
+                    else {
+                        return;
+                    };
+                    let result = self.run_planned(i, &marker);
+                    if let Ok(mut r) = results.lock() {
+                        r.push(result);
+                    }
+                });
+            }
+        });
+        results.into_inner().unwrap_or_default()
+    }
+
+    /// Runs the planned run `i` and judges how it went.
+    fn run_planned(&self, i: usize, marker: &Marker) -> RunResult {
+        let opts = self.opts;
+        let run = &self.plan[i];
+        let dir = self.runs_dir.join(&run.name);
+        let t0 = Instant::now();
+        let result = run_one(
+            i,
+            run,
+            &dir,
+            marker,
+            &self.choices[run.controller],
+            self.wait,
+            opts,
+        );
+        let stopped = cosim_plant::STOP.load(Ordering::Relaxed);
+        let (outcome, summary) = match result {
+            Ok(s) => (Outcome::Ran, Some(s)),
+            // A run that ended as the stop came is complete (an interrupted
+            // plant records status "failed"), and a resumed sweep will skip it.
+            Err(_) if stopped => match read_summary(&dir) {
+                Some(s) if s["status"] == "ok" && write_marker(&dir, marker).is_ok() => {
+                    (Outcome::Ran, Some(s))
+                }
+                s => (Outcome::NotRun, s),
+            },
+            Err(e) => {
+                // The plant's own error (a diverged state, a refused command) says
+                // more than which process exited; but a plant the launcher stopped
+                // (its controller failed) says only that it was interrupted, and the
+                // launcher's error leads with the controller's own failure.
+                let summary = read_summary(&dir);
+                let why = summary
+                    .as_ref()
+                    .and_then(|s| s["error"].as_str().map(str::to_string))
+                    .filter(|plant| !plant.contains("interrupted"))
+                    .unwrap_or_else(|| format!("{e:#}"));
+                (Outcome::Failed(why), summary)
+            }
+        };
+        self.progress
+            .finished(&run.name, &outcome, t0.elapsed().as_secs_f64());
+        (i, outcome, summary)
+    }
 }
 
 /// Most bytes read back from a file of a run's directory (a marker, a summary).

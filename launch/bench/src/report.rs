@@ -326,58 +326,10 @@ pub fn render_markdown(r: &BenchReport) -> String {
         transport_table(&mut s, &r.defaults, "steps", true);
     }
     if !r.many.is_empty() {
-        let _ = writeln!(
-            s,
-            "### Many runs (each pair placed as `cosim run --wait block` places it)\n"
-        );
-        let mut t = Table::new([
-            ("pairs", true),
-            ("at once", true),
-            ("CPUs", true),
-            ("steps per run", true),
-            ("median wall [s]", true),
-            ("runs/s", true),
-            ("× one pair", true),
-        ]);
-        for x in &r.many {
-            t.row([
-                x.pairs.to_string(),
-                x.at_once.to_string(),
-                x.cpus.to_string(),
-                x.steps_per_run.to_string(),
-                format!("{:.3}", x.median_s),
-                format!("{:.2}", x.runs_per_s),
-                format!("{:.2}", x.speedup),
-            ]);
-        }
-        t.render(&mut s);
+        many_table(&mut s, &r.many);
     }
     if !r.breakdown.is_empty() {
-        let _ = writeln!(
-            s,
-            "### Where a lockstep step goes (medians [µs]; each side timed between its receive and its send)\n"
-        );
-        let mut t = Table::new([
-            ("transport", false),
-            ("wait", false),
-            ("pinned", false),
-            ("step", true),
-            ("plant busy", true),
-            ("controller busy", true),
-            ("transport and waking", true),
-        ]);
-        for x in &r.breakdown {
-            t.row([
-                x.transport.clone(),
-                x.wait.clone(),
-                yes_no(x.pinned),
-                us(x.step_ns),
-                us(x.plant_ns),
-                us(x.controller_ns),
-                us(x.transport_ns),
-            ]);
-        }
-        t.render(&mut s);
+        breakdown_table(&mut s, &r.breakdown);
     }
     if !r.pingpong.is_empty() {
         let _ = writeln!(
@@ -387,90 +339,167 @@ pub fn render_markdown(r: &BenchReport) -> String {
         transport_table(&mut s, &r.pingpong, "round trips", false);
     }
     if !r.steps.is_empty() {
-        let _ = writeln!(
-            s,
-            "### Per-step work per arm (median and p99 of batch means)\n"
-        );
-        let mut t = Table::new([
-            ("arm", false),
-            ("step", false),
-            ("median [µs]", true),
-            ("p99 [µs]", true),
-        ]);
-        for x in &r.steps {
-            t.row([
-                x.arm.clone(),
-                x.name.clone(),
-                us(x.stats.median_ns),
-                us(x.stats.p99_ns),
-            ]);
-        }
-        t.render(&mut s);
+        steps_table(&mut s, &r.steps);
     }
     if !r.scaling.is_empty() {
-        let _ = writeln!(
-            s,
-            "### Scaling with n, planar chains (median per call [µs]; exponent p of t ∝ nᵖ)\n"
-        );
-        let mut ns: Vec<usize> = r
-            .scaling
-            .iter()
-            .flat_map(|x| x.points.iter().map(|p| p.0))
-            .collect();
-        ns.sort_unstable();
-        ns.dedup();
-        let mut columns = vec![("quantity".to_string(), false)];
-        columns.extend(ns.iter().map(|n| (format!("n = {n}"), true)));
-        columns.extend([
-            ("p (n = 7..28)".into(), true),
-            ("p (n ≥ 14)".into(), true),
-            ("expected".into(), true),
-        ]);
-        let mut t = Table::new(columns);
-        for x in &r.scaling {
-            let mut cells = vec![x.name.clone()];
-            cells.extend(ns.iter().map(|n| {
-                x.points
-                    .iter()
-                    .find(|p| p.0 == *n)
-                    .map_or("–".into(), |p| us(p.1))
-            }));
-            cells.extend([
-                format!("{:.2}", x.exponent_7_28),
-                format!("{:.2}", x.exponent_large),
-                x.expected.to_string(),
-            ]);
-            t.row(cells);
-        }
-        t.render(&mut s);
+        scaling_table(&mut s, &r.scaling);
     }
     if let Some(p) = &r.paper {
-        let _ = writeln!(
-            s,
-            "### `cosim paper` end to end (three scenarios, six processes, figures)\n"
-        );
-        let mut t = Table::new([("runs", true), ("median [s]", true), ("each [s]", false)]);
-        let each: Vec<String> = p.wall_s.iter().map(|w| format!("{w:.3}")).collect();
-        t.row([
-            p.wall_s.len().to_string(),
-            format!("{:.3}", p.median_s),
-            each.join(", "),
-        ]);
-        t.render(&mut s);
+        paper_table(&mut s, p);
     }
     if !r.targets.is_empty() {
-        let _ = writeln!(s, "### Targets\n");
-        let mut t = Table::new([("target", false), ("measured", false), ("", false)]);
-        for x in &r.targets {
-            t.row([
-                x.target.clone(),
-                x.measured.clone(),
-                if x.met { "met" } else { "missed" }.into(),
-            ]);
-        }
-        t.render(&mut s);
+        targets_table(&mut s, &r.targets);
     }
     s
+}
+
+/// The section of many runs at once, with its heading.
+fn many_table(s: &mut String, rows: &[ManyRow]) {
+    let _ = writeln!(
+        s,
+        "### Many runs (each pair placed as `cosim run --wait block` places it)\n"
+    );
+    let mut t = Table::new([
+        ("pairs", true),
+        ("at once", true),
+        ("CPUs", true),
+        ("steps per run", true),
+        ("median wall [s]", true),
+        ("runs/s", true),
+        ("× one pair", true),
+    ]);
+    for x in rows {
+        t.row([
+            x.pairs.to_string(),
+            x.at_once.to_string(),
+            x.cpus.to_string(),
+            x.steps_per_run.to_string(),
+            format!("{:.3}", x.median_s),
+            format!("{:.2}", x.runs_per_s),
+            format!("{:.2}", x.speedup),
+        ]);
+    }
+    t.render(s);
+}
+
+/// The section of where a lockstep step goes, with its heading.
+fn breakdown_table(s: &mut String, rows: &[BreakdownRow]) {
+    let _ = writeln!(
+        s,
+        "### Where a lockstep step goes (medians [µs]; each side timed between its receive and its send)\n"
+    );
+    let mut t = Table::new([
+        ("transport", false),
+        ("wait", false),
+        ("pinned", false),
+        ("step", true),
+        ("plant busy", true),
+        ("controller busy", true),
+        ("transport and waking", true),
+    ]);
+    for x in rows {
+        t.row([
+            x.transport.clone(),
+            x.wait.clone(),
+            yes_no(x.pinned),
+            us(x.step_ns),
+            us(x.plant_ns),
+            us(x.controller_ns),
+            us(x.transport_ns),
+        ]);
+    }
+    t.render(s);
+}
+
+/// The section of per-step work per arm, with its heading.
+fn steps_table(s: &mut String, rows: &[FnRow]) {
+    let _ = writeln!(
+        s,
+        "### Per-step work per arm (median and p99 of batch means)\n"
+    );
+    let mut t = Table::new([
+        ("arm", false),
+        ("step", false),
+        ("median [µs]", true),
+        ("p99 [µs]", true),
+    ]);
+    for x in rows {
+        t.row([
+            x.arm.clone(),
+            x.name.clone(),
+            us(x.stats.median_ns),
+            us(x.stats.p99_ns),
+        ]);
+    }
+    t.render(s);
+}
+
+/// The scaling section, with its heading: one column per n any quantity was timed at.
+fn scaling_table(s: &mut String, rows: &[ScalingRow]) {
+    let _ = writeln!(
+        s,
+        "### Scaling with n, planar chains (median per call [µs]; exponent p of t ∝ nᵖ)\n"
+    );
+    let mut ns: Vec<usize> = rows
+        .iter()
+        .flat_map(|x| x.points.iter().map(|p| p.0))
+        .collect();
+    ns.sort_unstable();
+    ns.dedup();
+    let mut columns = vec![("quantity".to_string(), false)];
+    columns.extend(ns.iter().map(|n| (format!("n = {n}"), true)));
+    columns.extend([
+        ("p (n = 7..28)".into(), true),
+        ("p (n ≥ 14)".into(), true),
+        ("expected".into(), true),
+    ]);
+    let mut t = Table::new(columns);
+    for x in rows {
+        let mut cells = vec![x.name.clone()];
+        cells.extend(ns.iter().map(|n| {
+            x.points
+                .iter()
+                .find(|p| p.0 == *n)
+                .map_or("–".into(), |p| us(p.1))
+        }));
+        cells.extend([
+            format!("{:.2}", x.exponent_7_28),
+            format!("{:.2}", x.exponent_large),
+            x.expected.to_string(),
+        ]);
+        t.row(cells);
+    }
+    t.render(s);
+}
+
+/// The section of `cosim paper` end to end, with its heading.
+fn paper_table(s: &mut String, p: &PaperRow) {
+    let _ = writeln!(
+        s,
+        "### `cosim paper` end to end (three scenarios, six processes, figures)\n"
+    );
+    let mut t = Table::new([("runs", true), ("median [s]", true), ("each [s]", false)]);
+    let each: Vec<String> = p.wall_s.iter().map(|w| format!("{w:.3}")).collect();
+    t.row([
+        p.wall_s.len().to_string(),
+        format!("{:.3}", p.median_s),
+        each.join(", "),
+    ]);
+    t.render(s);
+}
+
+/// The targets, met or missed, with their heading.
+fn targets_table(s: &mut String, rows: &[TargetRow]) {
+    let _ = writeln!(s, "### Targets\n");
+    let mut t = Table::new([("target", false), ("measured", false), ("", false)]);
+    for x in rows {
+        t.row([
+            x.target.clone(),
+            x.measured.clone(),
+            if x.met { "met" } else { "missed" }.into(),
+        ]);
+    }
+    t.render(s);
 }
 
 #[cfg(test)]
