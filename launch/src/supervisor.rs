@@ -1,4 +1,11 @@
 //! Runs one plant/controller pair, as two child processes or in one process.
+//!
+//! (About 1,150 lines of code and 70 of tests in one file: starting the two processes,
+//! watching and signalling them (`Watched`, `Pair`), the registry of the launcher's children
+//! and the clean-up of what a run leaves behind (`left_behind`, `end_leftovers`, the orphan
+//! reaper) follow one set of rules about process groups and who reaps whom, which must agree
+//! for nothing to outlive a run. The clean-up, about 280 lines from `Registry` to
+//! `end_leftovers`, is the part that could become a module of its own.)
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::io::{Read, Write};
@@ -849,8 +856,88 @@ fn run_processes(
     transport: TransportKind,
     cfg: &RunConfig,
 ) -> anyhow::Result<Summary> {
-    // Refuse a model or controller parameters the controller would refuse, with the
-    // configuration's own message, before anything is created or started.
+    let successors = check_controllers(spec, cfg)?;
+    // Refuse outputs that cannot be written before any process starts (the plant claims the
+    // directory itself, again before its link opens).
+    cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;
+    let exe = std::env::current_exe().context("cannot locate the cosim executable")?;
+    // The claims are held until both processes have exited.
+    let (placement, _claims) = placement(spec)?;
+    let (plant_link, controller_link) = local_pair(transport)?;
+    let plant_args = plant_args(spec, &placement, &plant_link)?;
+    let controller_command = |choice: &ControllerChoice| {
+        controller_process(
+            choice,
+            &exe,
+            &spec.run_id,
+            &spec.config,
+            spec.no_torque_limits,
+            placement.wait,
+            &controller_link,
+        )
+        .map(|(program, args)| (program, args, choice.describe()))
+    };
+    let (ctrl_exe, ctrl_args, ctrl_what) = controller_command(&spec.controller)?;
+    // The controllers that take over, in order; each starts when the one before has left
+    // (the run's command service admits one publisher).
+    let mut next: VecDeque<ControllerCommand> = successors
+        .iter()
+        .map(&controller_command)
+        .collect::<anyhow::Result<_>>()?;
+    let _active = ActiveRun::start();
+    let start_controller = |program: &Path, args: &[String], what: String| {
+        spawn_watched(|| controller_child(program, args, &exe), |(c, _)| c.id()).map(|(c, tail)| {
+            pin(&c, placement.controller_cpu, "controller");
+            Watched::controller(c, what, tail)
+        })
+    };
+    let plant = spawn_watched(|| child(&exe, &plant_args, &exe), Child::id)?;
+    pin(&plant, placement.plant_cpu, "plant");
+    let mut plant = Watched::plant(plant);
+    let controller = match start_controller(&ctrl_exe, &ctrl_args, ctrl_what) {
+        Ok(c) => c,
+        Err(e) => {
+            // No plant may be left waiting for a controller that never started.
+            plant.abandon();
+            end_leftovers(&[]);
+            return Err(e);
+        }
+    };
+    let mut pair = Pair {
+        groups: controller.group.iter().map(|g| g.as_raw()).collect(),
+        plant,
+        controller,
+        interrupted: None,
+    };
+    let grace = Duration::from_secs_f64(cfg.transport.step_timeout) + Duration::from_secs(2);
+    // An error while watching (a failed wait, a successor that cannot start) must not leave a
+    // child running, nor the CPU claims released while it runs.
+    let watched = pair.watch(spec.mode, grace, &mut next, &start_controller);
+    if watched.is_err() {
+        pair.plant.abandon();
+        pair.controller.abandon();
+    }
+    let ended = end_leftovers(&pair.groups);
+    warn_left_behind(&spec.run_id, &ended);
+    watched?;
+    pair.outcome(spec)?;
+    let path = spec.out.join("summary.json");
+    let text = cosim_common::formats::read_back_text(&path, 16 << 20)
+        .with_context(|| format!("run {}: cannot read {}", spec.run_id, path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("run {}: unreadable {}", spec.run_id, path.display()))
+}
+
+/// A controller process to start: its program, its arguments and what errors call it.
+type ControllerCommand = (PathBuf, Vec<String>, String);
+
+/// Starts a controller process (program, arguments, what errors call it), pinned and watched.
+type StartController<'a> = dyn Fn(&Path, &[String], String) -> anyhow::Result<Watched> + 'a;
+
+/// Refuses a model or controller parameters the controller would refuse, with the
+/// configuration's own message, before anything is created or started; returns the
+/// controllers that take over, in order.
+fn check_controllers(spec: &RunSpec, cfg: &RunConfig) -> anyhow::Result<Vec<ControllerChoice>> {
     let model = cfg.model()?;
     if let ControllerChoice::Builtin(kind) = spec.controller {
         kind.build(cfg, &model)
@@ -863,19 +950,21 @@ fn run_processes(
                 .with_context(|| format!("controller {}", kind.name()))?;
         }
     }
-    // Refuse outputs that cannot be written before any process starts (the plant claims the
-    // directory itself, again before its link opens).
-    cosim_plant::out_dir::check(&spec.out, &cosim_plant::out_dir::RUN_FILES, spec.force)?;
-    let exe = std::env::current_exe().context("cannot locate the cosim executable")?;
-    let config = spec.config.display().to_string();
-    // The claims are held until both processes have exited.
-    let (placement, _claims) = placement(spec)?;
+    Ok(successors)
+}
+
+/// The arguments of `cosim plant` for the run.
+fn plant_args(
+    spec: &RunSpec,
+    placement: &Placement,
+    plant_link: &TransportArgs,
+) -> anyhow::Result<Vec<String>> {
     let mut plant_args = vec![
         "plant".to_string(),
         "--run".into(),
         spec.run_id.clone(),
         "--config".into(),
-        config.clone(),
+        spec.config.display().to_string(),
         "--out".into(),
         spec.out.display().to_string(),
         "--label".into(),
@@ -895,104 +984,86 @@ fn run_processes(
     }
     plant_args.extend(["--exit-with-parent".into(), std::process::id().to_string()]);
     plant_args.extend(["--wait".into(), placement.wait.as_str().into()]);
-    let (plant_link, controller_link) = local_pair(transport)?;
     plant_args.extend(plant_link.to_args());
     plant_args.extend([
         "--placement".into(),
-        serde_json::to_string(&placement).context("the placement as JSON")?,
+        serde_json::to_string(placement).context("the placement as JSON")?,
     ]);
-    let controller_command = |choice: &ControllerChoice| {
-        controller_process(
-            choice,
-            &exe,
-            &spec.run_id,
-            &spec.config,
-            spec.no_torque_limits,
-            placement.wait,
-            &controller_link,
-        )
-        .map(|(program, args)| (program, args, choice.describe()))
-    };
-    let (ctrl_exe, ctrl_args, ctrl_what) = controller_command(&spec.controller)?;
-    // The controllers that take over, in order; each starts when the one before has left
-    // (the run's command service admits one publisher).
-    let mut next: VecDeque<(PathBuf, Vec<String>, String)> = successors
+    Ok(plant_args)
+}
+
+/// The warning about processes the run's processes left behind, if any.
+fn warn_left_behind(run_id: &str, ended: &Ended) {
+    if ended.found.is_empty() {
+        return;
+    }
+    let list: Vec<String> = ended
+        .found
         .iter()
-        .map(&controller_command)
-        .collect::<anyhow::Result<_>>()?;
-    let _active = ActiveRun::start();
-    let start_controller = |program: &Path, args: &[String], what: String| {
-        spawn_watched(|| controller_child(program, args, &exe), |(c, _)| c.id()).map(|(c, tail)| {
-            pin(&c, placement.controller_cpu, "controller");
-            Watched::controller(c, what, tail)
-        })
-    };
-    let plant = spawn_watched(|| child(&exe, &plant_args, &exe), Child::id)?;
-    pin(&plant, placement.plant_cpu, "plant");
-    let mut plant = Watched::plant(plant);
-    let mut controller = match start_controller(&ctrl_exe, &ctrl_args, ctrl_what) {
-        Ok(c) => c,
-        Err(e) => {
-            // No plant may be left waiting for a controller that never started.
-            plant.abandon();
-            end_leftovers(&[]);
-            return Err(e);
+        .map(|(pid, name)| format!("{pid} ({name})"))
+        .collect();
+    eprintln!(
+        "cosim: warning: run {}: ended {} process(es) left behind by the run's processes: \
+         {}{}{}",
+        run_id,
+        ended.found.len(),
+        list.join(", "),
+        if ended.killed > 0 {
+            format!("; {} of them with SIGKILL", ended.killed)
+        } else {
+            String::new()
+        },
+        if ended.left.is_empty() {
+            String::new()
+        } else {
+            format!("; still there: {:?}", ended.left)
         }
-    };
-    // Every controller's process group, for the clean-up at the end.
-    let mut groups: Vec<i32> = controller.group.iter().map(|g| g.as_raw()).collect();
-    let grace = Duration::from_secs_f64(cfg.transport.step_timeout) + Duration::from_secs(2);
-    let mut interrupted: Option<Instant> = None;
-    // An error while watching (a failed wait, a successor that cannot start) must not leave a
-    // child running, nor the CPU claims released while it runs.
-    let watched = (|| -> anyhow::Result<()> {
+    );
+}
+
+/// The run's plant and its controller of the moment, as the launcher watches them.
+struct Pair {
+    plant: Watched,
+    controller: Watched,
+    /// Every controller's process group, for the clean-up at the end.
+    groups: Vec<i32>,
+    /// When Ctrl-C or SIGTERM asked the run to stop.
+    interrupted: Option<Instant>,
+}
+
+impl Pair {
+    /// Watches both processes until both have exited: starts the controller that takes over
+    /// when one hands over, plans and sends the signals that are due, reaps orphans.
+    fn watch(
+        &mut self,
+        mode: Mode,
+        grace: Duration,
+        next: &mut VecDeque<ControllerCommand>,
+        start_controller: &StartController,
+    ) -> anyhow::Result<()> {
         let mut reaped_at = Instant::now();
         loop {
             // The controller first: of two seen ended at once, a plant that noticed a dead
             // controller only followed it.
-            controller.poll()?;
-            plant.poll()?;
+            self.controller.poll()?;
+            self.plant.poll()?;
             // A controller handed over from ends successfully while the plant goes on: start the
             // one that takes over (what the one before left running is told to stop).
-            if plant.running() && controller.status.is_some_and(|s| s.success()) {
+            if self.plant.running() && self.controller.status.is_some_and(|s| s.success()) {
                 if let Some((program, args, what)) = next.pop_front() {
-                    controller.signal(Signal::SIGTERM);
-                    controller = start_controller(&program, &args, what)?;
-                    groups.extend(controller.group.map(|g| g.as_raw()));
+                    self.controller.signal(Signal::SIGTERM);
+                    self.controller = start_controller(&program, &args, what)?;
+                    self.groups
+                        .extend(self.controller.group.map(|g| g.as_raw()));
                 }
             }
-            if !plant.running() && !controller.running() {
+            if !self.plant.running() && !self.controller.running() {
                 break;
             }
             let now = Instant::now();
-            if cosim_plant::STOP.load(Ordering::Relaxed) && interrupted.is_none() {
-                // Ctrl-C or SIGTERM: ask the plant to stop (it flushes its outputs and tells the
-                // controller, which then exits by itself: a controller stopped first would
-                // turn the stop into a fault); kill whatever is left after the grace period.
-                interrupted = Some(now);
-                plant.stop_at(Some(now), now + INTERRUPT_GRACE);
-                controller.stop_at(None, now + INTERRUPT_GRACE);
-            }
-            if plant.running() {
-                if let Some(t) = controller.failed_at() {
-                    match spec.mode {
-                        // Without its controller a lockstep plant cannot go on.
-                        Mode::Lockstep => plant.stop_at(Some(t + PLANT_NOTICE), t + grace),
-                        // A real-time plant rides out a lost controller (docs/realtime.md).
-                        Mode::Realtime => {
-                            plant.stop_at(Some(t + grace), t + grace + INTERRUPT_GRACE)
-                        }
-                    }
-                }
-            }
-            if controller.running() {
-                if let Some(t) = plant.ended_at {
-                    let term = t + CONTROLLER_NOTICE;
-                    controller.stop_at(Some(term), term + STOP_GRACE);
-                }
-            }
-            plant.enforce(now)?;
-            controller.enforce(now)?;
+            self.plan_stops(mode, grace, now);
+            self.plant.enforce(now)?;
+            self.controller.enforce(now)?;
             if reaped_at.elapsed() >= Duration::from_millis(500) {
                 reap_orphans();
                 reaped_at = Instant::now();
@@ -1000,87 +1071,89 @@ fn run_processes(
             std::thread::sleep(Duration::from_millis(2));
         }
         Ok(())
-    })();
-    if watched.is_err() {
-        plant.abandon();
-        controller.abandon();
     }
-    let ended = end_leftovers(&groups);
-    if !ended.found.is_empty() {
-        let list: Vec<String> = ended
-            .found
-            .iter()
-            .map(|(pid, name)| format!("{pid} ({name})"))
-            .collect();
-        eprintln!(
-            "cosim: warning: run {}: ended {} process(es) left behind by the run's processes: \
-             {}{}{}",
-            spec.run_id,
-            ended.found.len(),
-            list.join(", "),
-            if ended.killed > 0 {
-                format!("; {} of them with SIGKILL", ended.killed)
-            } else {
-                String::new()
-            },
-            if ended.left.is_empty() {
-                String::new()
-            } else {
-                format!("; still there: {:?}", ended.left)
-            }
-        );
-    }
-    watched?;
-    if interrupted.is_some() {
-        bail!("interrupted; outputs so far are in {}", spec.out.display());
-    }
-    // The ones that failed by themselves, first first; the one the launcher had to stop
-    // afterwards only followed.
-    let mut failed: Vec<&Watched> = [&plant, &controller]
-        .into_iter()
-        .filter(|w| w.failed_at().is_some())
-        .collect();
-    failed.sort_by_key(|w| w.failed_at());
-    if !failed.is_empty() {
-        let mut parts: Vec<String> = failed.iter().map(|w| w.failure()).collect();
-        for w in [&plant, &controller] {
-            if w.stopped() && !w.status.is_some_and(|s| s.success()) {
-                parts.push(format!("the {} was stopped by the launcher", w.name));
+
+    /// When each process is to be signalled, as of `now`: after a stop request, a failed
+    /// controller or an ended plant.
+    fn plan_stops(&mut self, mode: Mode, grace: Duration, now: Instant) {
+        let (plant, controller) = (&mut self.plant, &mut self.controller);
+        if cosim_plant::STOP.load(Ordering::Relaxed) && self.interrupted.is_none() {
+            // Ctrl-C or SIGTERM: ask the plant to stop (it flushes its outputs and tells the
+            // controller, which then exits by itself: a controller stopped first would
+            // turn the stop into a fault); kill whatever is left after the grace period.
+            self.interrupted = Some(now);
+            plant.stop_at(Some(now), now + INTERRUPT_GRACE);
+            controller.stop_at(None, now + INTERRUPT_GRACE);
+        }
+        if plant.running() {
+            if let Some(t) = controller.failed_at() {
+                match mode {
+                    // Without its controller a lockstep plant cannot go on.
+                    Mode::Lockstep => plant.stop_at(Some(t + PLANT_NOTICE), t + grace),
+                    // A real-time plant rides out a lost controller (docs/realtime.md).
+                    Mode::Realtime => plant.stop_at(Some(t + grace), t + grace + INTERRUPT_GRACE),
+                }
             }
         }
-        bail!(
-            "run {}: {}; outputs so far are in {}",
-            spec.run_id,
-            parts.join("; "),
-            spec.out.display()
-        );
-    }
-    if controller.stopped() {
-        eprintln!(
-            "cosim: warning: run {}: the controller was still running {} s after the plant had \
-             ended: its process group was sent SIGTERM{}",
-            spec.run_id,
-            CONTROLLER_NOTICE.as_secs_f64(),
-            if controller.killed {
-                format!(", and SIGKILL {} s later", STOP_GRACE.as_secs_f64())
-            } else {
-                String::new()
+        if controller.running() {
+            if let Some(t) = plant.ended_at {
+                let term = t + CONTROLLER_NOTICE;
+                controller.stop_at(Some(term), term + STOP_GRACE);
             }
-        );
+        }
     }
-    if plant.stopped() {
-        bail!(
-            "run {}: the plant was stopped by the launcher ({}); outputs so far are in {}",
-            spec.run_id,
-            plant.status.map_or("unknown".into(), |s| s.to_string()),
-            spec.out.display()
-        );
+
+    /// The run's error once both have exited: interrupted, a process that failed by itself,
+    /// or a plant the launcher had to stop; a warning for a controller it had to stop.
+    fn outcome(&self, spec: &RunSpec) -> anyhow::Result<()> {
+        let (plant, controller) = (&self.plant, &self.controller);
+        if self.interrupted.is_some() {
+            bail!("interrupted; outputs so far are in {}", spec.out.display());
+        }
+        // The ones that failed by themselves, first first; the one the launcher had to stop
+        // afterwards only followed.
+        let mut failed: Vec<&Watched> = [plant, controller]
+            .into_iter()
+            .filter(|w| w.failed_at().is_some())
+            .collect();
+        failed.sort_by_key(|w| w.failed_at());
+        if !failed.is_empty() {
+            let mut parts: Vec<String> = failed.iter().map(|w| w.failure()).collect();
+            for w in [plant, controller] {
+                if w.stopped() && !w.status.is_some_and(|s| s.success()) {
+                    parts.push(format!("the {} was stopped by the launcher", w.name));
+                }
+            }
+            bail!(
+                "run {}: {}; outputs so far are in {}",
+                spec.run_id,
+                parts.join("; "),
+                spec.out.display()
+            );
+        }
+        if controller.stopped() {
+            eprintln!(
+                "cosim: warning: run {}: the controller was still running {} s after the plant \
+                 had ended: its process group was sent SIGTERM{}",
+                spec.run_id,
+                CONTROLLER_NOTICE.as_secs_f64(),
+                if controller.killed {
+                    format!(", and SIGKILL {} s later", STOP_GRACE.as_secs_f64())
+                } else {
+                    String::new()
+                }
+            );
+        }
+        if plant.stopped() {
+            bail!(
+                "run {}: the plant was stopped by the launcher ({}); outputs so far are in {}",
+                spec.run_id,
+                plant.status.map_or("unknown".into(), |s| s.to_string()),
+                spec.out.display()
+            );
+        }
+        Ok(())
     }
-    let path = spec.out.join("summary.json");
-    let text = cosim_common::formats::read_back_text(&path, 16 << 20)
-        .with_context(|| format!("run {}: cannot read {}", spec.run_id, path.display()))?;
-    serde_json::from_str(&text)
-        .with_context(|| format!("run {}: unreadable {}", spec.run_id, path.display()))
 }
 
 #[cfg(test)]
