@@ -29,6 +29,10 @@
 //!
 //! A waiting strategy or CPUs given on the command line override the choice ([`place`]).
 //! The outcome is a [`Placement`], which the plant writes into `summary.json`.
+//!
+//! (About 560 lines of code and 240 of tests in one file: the claim files, [`decide`] and
+//! [`place`] are one rule, who holds which CPU, and the tests, most of them on claim
+//! directories of their own, cover the rule and the claim files' refusals together.)
 
 use std::fs::{File, OpenOptions, TryLockError};
 use std::path::PathBuf;

@@ -1,5 +1,11 @@
 //! The plant side of a run in lockstep: handshake, the step loop, command validation and the
 //! fallback policies, and the end of the run.
+//!
+//! (About 770 lines of code and 200 of tests in one file on purpose: `Session` is what the
+//! lockstep loop here, the real-time loop (`realtime`) and `replay` share, and its handshake,
+//! hand-over, classification of commands and fallbacks work on one set of private fields; the
+//! tests of those rules sit beside them. The lockstep loop with its `[effects]` queue, about
+//! 120 lines, is the part only this mode uses.)
 
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};

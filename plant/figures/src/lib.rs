@@ -16,8 +16,11 @@
 //! varied parameters, [`plot_traces`] quantities of several runs over time. The crate takes plain data ([`FigureData`], [`HistogramSeries`],
 //! [`SweepFigure`]) and knows nothing of how a run produced it.
 //!
-//! (About 1,000 lines of drawing and 250 of tests in one file on purpose: the panels, legends,
-//! ranges and the font share private types, and the crate is only this.)
+//! (About 1,260 lines of drawing and 340 of tests in one file on purpose: the run and
+//! comparison figures, the replay figure, the latency histograms and the arm animation share
+//! the private panel, legend, range, tick and font code. The figures that need only the font
+//! and the colours are modules of their own: `sweep` ([`plot_sweep`]) and `traces`
+//! ([`plot_traces`]).)
 #![warn(missing_docs)]
 
 use std::error::Error;

@@ -1,6 +1,12 @@
 //! `log.mcap` (`[output] mcap = true`): the run in MCAP, the log format Foxglove and
 //! PlotJuggler open and ROS 2 bags use, written by [`McapLog`] beside `log.csv`.
 //!
+//! (About 1,250 lines in one file, its tests in `launch/tests/mcap.rs` and
+//! `plant/tests/disk_full.rs`: the message types, their JSON Schemas, the room reserved on the
+//! disk and the writing thread are one format's writer, and the byte budgets the room is
+//! reserved by (`MESSAGE_RECORD`, `CHUNK_INDEX`, the start's estimate in `Writer::start`) are
+//! worked out from the records those schemas and topics produce, next to them.)
+//!
 //! Every message is JSON (`message_encoding` "json") with a JSON Schema (`jsonschema`), which
 //! both viewers decode without plugins. Message times are simulated time, step k × dt in
 //! nanoseconds. One message per topic for every row `log.csv` has (`output.log_every`):

@@ -1,6 +1,11 @@
 //! `summary.json`: the figures of a whole run (errors, torques, limits, rejected and stale
 //! commands, fallbacks, real-time counts), accumulated by [`SummaryRecorder`] step by step and
 //! event by event.
+//!
+//! (About 630 lines of code and 190 of tests in one file: the types here are the format of
+//! `summary.json`, which sweeps and compares read back, and [`SummaryRecorder`]
+//! is the one thing that fills them; its tests check the figures against values worked out by
+//! hand.)
 
 use std::collections::BTreeMap;
 use std::io::Write;
