@@ -29,21 +29,19 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// The paper configuration holding the tip at (0.5, 0) for `seconds`.
+/// The paper configuration holding the tip at (0.5, 0) for `seconds`, without the rules for
+/// mostly late commands (these runs judge a host that fails, not the machine's load).
 fn hold_config(dir: &Path, seconds: f64) -> PathBuf {
-    config_with(
-        dir,
-        &[
-            (
-                "duration = 2.0      # s, a",
-                &format!("duration = {seconds:?}      # s, a"),
-            ),
-            (
-                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
-                "type = \"hold\"\npoint = [0.5, 0.0]",
-            ),
-        ],
-    )
+    let duration = format!("duration = {seconds:?}      # s, a");
+    let mut edits = vec![
+        ("duration = 2.0      # s, a", duration.as_str()),
+        (
+            "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
+            "type = \"hold\"\npoint = [0.5, 0.0]",
+        ),
+    ];
+    edits.extend(LOAD_RULES_OFF);
+    config_with(dir, &edits)
 }
 
 /// `--transport zenoh` and one endpoint flag (`--listen` or `--connect`).
@@ -136,11 +134,11 @@ impl TwoHosts {
     /// `None` (and a note on stderr) where namespaces cannot be made: not root, no `ip`.
     fn new(tag: &str) -> Option<Self> {
         if !is_root() {
-            eprintln!("skipped: network namespaces need root");
+            skip("root", "network namespaces need root");
             return None;
         }
         if Command::new("ip").arg("-V").output().is_err() {
-            eprintln!("skipped: no `ip` command (iproute2)");
+            skip("ip", "no `ip` command (iproute2)");
             return None;
         }
         let n = std::process::id() % 200 + 20;
@@ -209,15 +207,18 @@ impl TwoHosts {
         match o {
             Ok(o) if o.status.success() => true,
             Ok(o) => {
-                eprintln!(
-                    "skipped: tc netem {}: {}",
-                    spec.join(" "),
-                    String::from_utf8_lossy(&o.stderr).trim()
+                skip(
+                    "netem",
+                    &format!(
+                        "tc netem {}: {}",
+                        spec.join(" "),
+                        String::from_utf8_lossy(&o.stderr).trim()
+                    ),
                 );
                 false
             }
             Err(e) => {
-                eprintln!("skipped: no tc: {e}");
+                skip("netem", &format!("no tc: {e}"));
                 false
             }
         }

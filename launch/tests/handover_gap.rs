@@ -41,11 +41,8 @@ fn handed_over(dir: &Path, lost_after: u64, edits: &[(&str, &str)], successor: &
     );
     assert!(text.contains(&format!("lost_after = {lost_after} ")));
     // These runs judge the hand-over's gap, not how a loaded machine's late commands are
-    // judged (launch/tests/faults.rs does): a busy machine's lateness must not end them.
-    for (from, to) in [
-        ("min_on_time = 0.5 ", "min_on_time = 0.0 "),
-        ("max_rejoins = 3 ", "max_rejoins = 1000 "),
-    ] {
+    // judged: a busy machine's lateness must not end them.
+    for (from, to) in LOAD_RULES_OFF {
         assert!(text.contains(from), "{from:?}");
         text = text.replacen(from, to, 1);
     }

@@ -448,12 +448,25 @@ fn a_killed_realtime_controller_can_rejoin_with_no_spare_slot() {
 /// Another user's process cannot join a run: iceoryx2's files are owner-only, and the refusal
 /// says whose they are and what to do. Needs root (to run a process as `nobody`); skipped
 /// with a message otherwise.
+/// A skipped check passes outside CI; under CI only when its key is declared.
+#[test]
+fn a_skipped_check_fails_under_ci_unless_its_skip_is_declared() {
+    let fails = |ci: bool, declared: &'static str, what: &'static str| {
+        std::panic::catch_unwind(|| skip_under(ci, declared, what, "a test")).is_err()
+    };
+    assert!(!fails(false, "", "root"));
+    assert!(fails(true, "", "root"));
+    assert!(fails(true, "netem", "root"));
+    assert!(!fails(true, "netem, root", "root"));
+    assert!(!fails(true, "netem", "netem"));
+}
+
 #[test]
 fn another_users_process_cannot_join_a_run() {
     use std::os::unix::fs::{MetadataExt, PermissionsExt};
     use std::os::unix::process::CommandExt;
     if std::fs::metadata("/proc/self").map(|m| m.uid()).ok() != Some(0) {
-        eprintln!("skipped: needs root to start a process as another user");
+        skip("root", "needs root to start a process as another user");
         return;
     }
     let (dir, id) = scratch("otheruser");

@@ -37,7 +37,10 @@ fn on_a_terminal(args: &[&str]) -> String {
 #[test]
 fn a_long_run_shows_its_progress_on_a_terminal_and_not_through_a_pipe_or_when_quiet() {
     if !has_script() {
-        eprintln!("skipped: util-linux `script` (a pseudo-terminal) is not installed");
+        skip(
+            "script",
+            "util-linux `script` (a pseudo-terminal) is not installed",
+        );
         return;
     }
     let (dir, id) = scratch("progress");
@@ -185,7 +188,10 @@ fn a_controller_without_a_plant_says_what_it_waits_for() {
 fn a_sweep_shows_a_bar_of_runs_on_a_terminal_a_line_per_run_through_a_pipe_and_nothing_when_quiet()
 {
     if !has_script() {
-        eprintln!("skipped: util-linux `script` (a pseudo-terminal) is not installed");
+        skip(
+            "script",
+            "util-linux `script` (a pseudo-terminal) is not installed",
+        );
         return;
     }
     let (dir, _) = scratch("progress-sweep");

@@ -34,15 +34,15 @@ impl SmallDisk {
         match out {
             Ok(o) if o.status.success() => Some(Self { dir }),
             Ok(o) => {
-                eprintln!(
-                    "skipped: `mount -t tmpfs` is not permitted here: {}",
+                skip(&format!(
+                    "`mount -t tmpfs` is not permitted here: {}",
                     String::from_utf8_lossy(&o.stderr).trim()
-                );
+                ));
                 let _ = std::fs::remove_dir(&dir);
                 None
             }
             Err(e) => {
-                eprintln!("skipped: cannot run mount: {e}");
+                skip(&format!("cannot run mount: {e}"));
                 let _ = std::fs::remove_dir(&dir);
                 None
             }
@@ -260,4 +260,14 @@ fn log_mcap_on_a_disk_that_fills_is_finished_with_every_row_it_holds_and_its_sum
         allocated(&path),
         bytes.len()
     );
+}
+
+/// A check this machine cannot make: noted outside CI; with `CI` set a failure unless `tmpfs`
+/// is declared in `COSIM_DECLARED_SKIPS` (as launch/tests/common/mod.rs's `skip` does).
+fn skip(why: &str) {
+    let declared = std::env::var("COSIM_DECLARED_SKIPS").unwrap_or_default();
+    if std::env::var_os("CI").is_some() && !declared.split(',').any(|d| d.trim() == "tmpfs") {
+        panic!("a check was skipped under CI (tmpfs: {why}); declare it in COSIM_DECLARED_SKIPS");
+    }
+    eprintln!("skipped (tmpfs): {why}");
 }

@@ -163,3 +163,36 @@ pub fn wall_clock_alone() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
 }
+
+/// A check this machine cannot make (`what`: a short key, `why`: the reason). Outside CI the
+/// skip is noted on stderr and the test passes; with `CI` set it fails unless `what` is one of
+/// the comma-separated keys of `COSIM_DECLARED_SKIPS` (.ci/run declares those its machines are
+/// known to lack), so that CI never passes a check it did not make without saying so.
+pub fn skip(what: &str, why: &str) {
+    skip_under(
+        std::env::var_os("CI").is_some(),
+        &std::env::var("COSIM_DECLARED_SKIPS").unwrap_or_default(),
+        what,
+        why,
+    );
+}
+
+/// [`skip`] with the environment given: `ci` whether `CI` is set, `declared` the keys.
+pub fn skip_under(ci: bool, declared: &str, what: &str, why: &str) {
+    if ci && !declared.split(',').any(|d| d.trim() == what) {
+        panic!(
+            "a check was skipped under CI ({what}: {why}); make it possible on this machine, or \
+             declare the skip in COSIM_DECLARED_SKIPS"
+        );
+    }
+    eprintln!("skipped ({what}): {why}");
+}
+
+/// Edits of configs/paper.toml that switch off the real-time rules for a controller whose
+/// commands are mostly late (`min_on_time`, `max_rejoins`; docs/realtime.md, "Under load"),
+/// for the tests that judge something else (a hand-over's gap, a host falling silent): a busy
+/// machine's lateness must not end those runs. launch/tests/faults.rs tests the rules.
+pub const LOAD_RULES_OFF: [(&str, &str); 2] = [
+    ("min_on_time = 0.5 ", "min_on_time = 0.0 "),
+    ("max_rejoins = 3 ", "max_rejoins = 1000 "),
+];
