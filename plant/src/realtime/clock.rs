@@ -74,6 +74,11 @@ impl Stalls {
         Ok(())
     }
 
+    /// Whether the step just observed is part of a stall.
+    pub fn is_open(&self) -> bool {
+        self.open.is_some()
+    }
+
     /// The run ended at step `to`: a stall still open is recorded as lasting until then.
     pub fn close(&mut self, to: u64, rec: &mut dyn Recorder) {
         if let Some((from, max_late)) = self.open.take() {

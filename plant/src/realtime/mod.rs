@@ -271,20 +271,31 @@ impl<'a, 'o> Loop<'a, 'o> {
                 Received::Link(e) => Miss::gone(e),
             },
         };
-        self.missed(k, state, miss)?;
+        // A step of a stall of the plant (its overdue steps run back to back): the miss is
+        // the plant's.
+        let plants = self.stalls.is_open();
+        self.missed(k, state, miss, plants)?;
         Ok(f64::NAN)
     }
 
-    /// A driving step without a command: counted; when it makes the controller lost, the
-    /// loss is declared and `on_lost` applies from this step on, else `on_miss` does.
-    fn missed(&mut self, k: u64, state: &PlantState, miss: Miss) -> Result<(), PlantError> {
-        let counted = self.punctuality.missed();
+    /// A driving step without a command (`plants`: a step of a stall of the plant,
+    /// [`punctuality`]): counted; when it makes the controller lost, the loss is declared and
+    /// `on_lost` applies from this step on, else `on_miss` does.
+    fn missed(
+        &mut self,
+        k: u64,
+        state: &PlantState,
+        miss: Miss,
+        plants: bool,
+    ) -> Result<(), PlantError> {
+        let counted = self.punctuality.missed(plants);
         let loss = match miss.certain {
             Some(_) => Some(miss.reason.to_string()),
             None => counted.map(|l| l.to_string()),
         };
         let policy = if let Some(detail) = loss {
-            self.declare_lost(k, detail)?;
+            // A controller that is gone or aborted is lost whoever was late.
+            self.declare_lost(k, detail, plants && miss.certain.is_none())?;
             self.phase = Phase::Inviting {
                 since: k,
                 handover: None,
@@ -306,9 +317,10 @@ impl<'a, 'o> Loop<'a, 'o> {
             .apply_fallback(state, policy, &miss.reason, &mut *self.rec)
     }
 
-    /// Records the loss at step `k`; ends the run when `on_lost` is `stop` or when the
-    /// controller has taken the run back as often as `max_rejoins` allows.
-    fn declare_lost(&mut self, k: u64, detail: String) -> Result<(), PlantError> {
+    /// Records the loss at step `k` (`plants`: on a step of a stall of the plant); ends
+    /// the run when `on_lost` is `stop` or when the controller has taken the run back as often
+    /// as `max_rejoins` allows.
+    fn declare_lost(&mut self, k: u64, detail: String, plants: bool) -> Result<(), PlantError> {
         self.rec.event(&Event::ControllerLost {
             step: k,
             detail: &detail,
@@ -316,17 +328,17 @@ impl<'a, 'o> Loop<'a, 'o> {
         if self.rt.on_lost == MissPolicy::Stop {
             return Err(PlantError::ControllerLost { step: k, detail });
         }
-        if !self.punctuality.may_rejoin() {
-            let n = self.punctuality.rejoins();
-            let detail = if n == 0 {
+        if !self.punctuality.lost(plants) {
+            let m = self.rt.max_rejoins;
+            let detail = if m == 0 {
                 format!("{detail}; realtime.max_rejoins = 0: a lost controller does not take the run back")
             } else {
                 format!(
-                    "{detail}; lost for the {} time after taking the run back {n} times, as \
-                     many as realtime.max_rejoins allows: commands that keep coming late mean \
-                     a machine too loaded for real time at dt = {} s or a controller too slow \
-                     for it (docs/realtime.md, \"Under load\")",
-                    ordinal(n + 1),
+                    "{detail}; lost for the {} time (losses while the plant itself ran late \
+                     not counted), one more than realtime.max_rejoins = {m} allows: commands \
+                     that keep coming late mean a machine too loaded for real time at dt = {} s \
+                     or a controller too slow for it (docs/realtime.md, \"Under load\")",
+                    ordinal(self.punctuality.counted_losses()),
                     self.spec.cfg.sim.dt
                 )
             };
@@ -349,11 +361,7 @@ impl<'a, 'o> Loop<'a, 'o> {
         let _ = self.link.send_state(&self.invitation);
         let bound = self.take_back(k, until)?;
         if bound {
-            if lost {
-                self.punctuality.rejoined();
-            } else {
-                self.punctuality.bound();
-            }
+            self.punctuality.bound();
             // This step had no command from the new controller: it counts toward its first
             // `lost_after`, not toward a loss of its own.
             self.punctuality.gap_step();
@@ -367,7 +375,7 @@ impl<'a, 'o> Loop<'a, 'o> {
                      after the hand-over at step {at}",
                     self.punctuality.consecutive()
                 );
-                self.declare_lost(k, detail)?;
+                self.declare_lost(k, detail, false)?;
             }
         }
         let policy = if lost {

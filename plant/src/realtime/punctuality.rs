@@ -8,6 +8,10 @@
 //! a row, yet drives the arm with stale torques nine steps in ten. A lost controller may take
 //! the run back `realtime.max_rejoins` times; the loss after that ends the run.
 //!
+//! A step of a stall of the plant (one that started more than `STALL_AFTER` late, and the
+//! overdue steps after it, run back to back) is the plant's miss, not the controller's: it counts toward `lost_after` (the arm gets the safe torque all the same) but
+//! not toward the share, and a loss on such a step does not count toward `max_rejoins`.
+//!
 //! Pure bookkeeping: no clock, no I/O, no allocation after [`Punctuality::new`].
 
 use cosim_common::formats::config::RealtimeConfig;
@@ -62,7 +66,8 @@ pub struct Punctuality {
     /// Consecutive steps without a valid command since the last one applied, whichever
     /// controller sent it: a hand-over does not restart the count.
     consecutive: u32,
-    rejoins: u32,
+    /// Losses that count toward `max_rejoins` (not those on the plant's own late steps).
+    counted_losses: u32,
     max_rejoins: u32,
 }
 
@@ -79,7 +84,7 @@ impl Punctuality {
             at: 0,
             missed_in_window: 0,
             consecutive: 0,
-            rejoins: 0,
+            counted_losses: 0,
             max_rejoins: rt.max_rejoins,
         }
     }
@@ -90,14 +95,16 @@ impl Punctuality {
         self.push(false);
     }
 
-    /// A step of the driving controller had no valid command in time: whether it now counts
-    /// as lost.
-    pub fn missed(&mut self) -> Option<Loss> {
+    /// A step of the driving controller had no valid command in time (`plants`: a step of a
+    /// stall of the plant, see the module's doc): whether it now counts as lost.
+    pub fn missed(&mut self, plants: bool) -> Option<Loss> {
         self.consecutive = self.consecutive.saturating_add(1);
-        self.push(true);
+        if !plants {
+            self.push(true);
+        }
         if self.consecutive >= self.lost_after {
             Some(Loss::Consecutive(self.consecutive))
-        } else if self.missed_in_window > self.allowed {
+        } else if !plants && self.missed_in_window > self.allowed {
             Some(Loss::Rate {
                 missed: self.missed_in_window,
                 window: self.window.len() as u32,
@@ -115,9 +122,18 @@ impl Punctuality {
         self.consecutive >= self.lost_after
     }
 
-    /// Whether a controller lost now may still take the run back (`realtime.max_rejoins`).
-    pub fn may_rejoin(&self) -> bool {
-        self.rejoins < self.max_rejoins
+    /// The controller was declared lost (`plants`: on a step of a stall of the plant):
+    /// whether it may still take the run back (`realtime.max_rejoins`).
+    pub fn lost(&mut self, plants: bool) -> bool {
+        if !plants {
+            self.counted_losses += 1;
+        }
+        self.counted_losses <= self.max_rejoins
+    }
+
+    /// Losses counted toward `max_rejoins` so far.
+    pub fn counted_losses(&self) -> u32 {
+        self.counted_losses
     }
 
     /// Consecutive steps without a valid command so far.
@@ -125,19 +141,8 @@ impl Punctuality {
         self.consecutive
     }
 
-    /// Times a lost controller has taken the run back.
-    pub fn rejoins(&self) -> u32 {
-        self.rejoins
-    }
-
-    /// The run was taken back after a loss: the controller starts with a clean record.
-    pub fn rejoined(&mut self) {
-        self.rejoins += 1;
-        self.bound();
-    }
-
-    /// A controller bound (at a hand-over, or after a loss through [`Self::rejoined`]): its
-    /// record starts clean.
+    /// A controller bound (at a hand-over, or after a loss): its record starts clean; the
+    /// misses before are forgotten.
     pub fn bound(&mut self) {
         self.consecutive = 0;
         self.window.fill(false);
@@ -175,7 +180,7 @@ mod tests {
     ) -> Option<(usize, Loss)> {
         for (k, missed) in pattern.enumerate() {
             if missed {
-                if let Some(l) = p.missed() {
+                if let Some(l) = p.missed(false) {
                     return Some((k, l));
                 }
             } else {
@@ -257,23 +262,51 @@ mod tests {
         let mut p = counting(20, 100, 0.5, 2);
         let lossy = || (0..).map(|k| k % 10 != 0);
         assert!(first_loss(&mut p, lossy()).is_some());
-        assert!(p.may_rejoin());
-        p.rejoined();
+        assert!(p.lost(false), "the first loss may be taken back");
+        p.bound();
         // The misses before the rejoin are forgotten: the same pattern takes as long again.
         assert_eq!(first_loss(&mut p, lossy()).map(|(k, _)| k), Some(56));
-        assert!(p.may_rejoin());
-        p.rejoined();
+        assert!(p.lost(false));
+        p.bound();
         assert!(first_loss(&mut p, lossy()).is_some());
-        assert!(!p.may_rejoin(), "two rejoins were allowed, and used");
-        assert_eq!(p.rejoins(), 2);
+        assert!(!p.lost(false), "two rejoins were allowed, and used");
+        assert_eq!(p.counted_losses(), 3);
+    }
+
+    #[test]
+    fn the_plants_own_late_steps_count_toward_lost_after_only_and_their_losses_are_free() {
+        let mut p = counting(20, 100, 0.5, 1);
+        // 19 of the plant's misses in a row, then the controller's: no share is exceeded.
+        for _ in 0..19 {
+            assert_eq!(p.missed(true), None);
+        }
+        assert_eq!(p.missed(true), Some(Loss::Consecutive(20)));
+        // Losses on the plant's own late steps do not use up the rejoins.
+        for _ in 0..5 {
+            assert!(p.lost(true));
+        }
+        p.bound();
+        // 60 of the plant's misses among answered steps: the window holds none of them.
+        for k in 0..200 {
+            if k % 5 == 0 {
+                p.answered();
+            } else {
+                assert_eq!(p.missed(k % 5 != 4), None, "step {k}");
+            }
+        }
+        assert!(p.lost(false), "the first counted loss may be taken back");
+        assert!(
+            !p.lost(false),
+            "the second is one more than max_rejoins = 1"
+        );
     }
 
     #[test]
     fn a_hand_over_gap_continues_the_consecutive_count_of_the_controller_before_it() {
         let mut p = counting(5, 100, 0.5, 3);
         p.answered();
-        assert_eq!(p.missed(), None);
-        assert_eq!(p.missed(), None);
+        assert_eq!(p.missed(false), None);
+        assert_eq!(p.missed(false), None);
         // Two misses before the hand-over, then the gap: the fifth step overall is the loss.
         assert!(!p.gap_step());
         assert!(!p.gap_step());
