@@ -549,8 +549,6 @@ impl Plant {
     }
 }
 
-#[doc(hidden)]
-pub use session::run_lockstep as run;
 pub use session::{classify, run_lockstep, PlantSpec, Rejection, RunStats, Verdict, STOP};
 
 #[cfg(test)]

@@ -19,7 +19,7 @@ use cosim_controller::runtime::{
 };
 use cosim_controller::ControllerKind;
 use cosim_plant::output::StepRecord;
-use cosim_plant::{run as plant_run, PlantSpec};
+use cosim_plant::{run_lockstep, PlantSpec};
 use cosim_tests::paper_config as config;
 use iceoryx2::prelude::{ipc, local, Service};
 
@@ -117,7 +117,7 @@ fn zenoh(cfg: &RunConfig, run: &str) -> Pair {
 
 fn lockstep(pair: &mut Pair, cfg: &RunConfig, run: &str) -> Vec<StepRecord> {
     let mut records = Vec::new();
-    let stats = plant_run(
+    let stats = run_lockstep(
         &PlantSpec::new(run, cfg.clone()),
         &mut pair.link,
         &mut records,
