@@ -19,7 +19,7 @@
 //! passed without a command the run counts as having lost its controller and
 //! `realtime.on_lost` applies until the next one binds. Every step is logged with its timing.
 //!
-//! The loop is a small state machine ([`Phase`]): *driving* (a controller is bound and answers
+//! The loop is a small state machine (`Phase`): *driving* (a controller is bound and answers
 //! the states) or *inviting* (none is: after a loss, or in a hand-over's gap), with one method
 //! per phase. Who a message is from is decided by [`crate::session::sender`] alone.
 //!
