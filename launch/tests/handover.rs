@@ -75,16 +75,9 @@ fn handover_in_real_time(transport: &str) {
     // about the hand-over, and a stall of this shared machine (several ms, seen in CI) must
     // not turn into a loss and a third controller span (nor, with the rules for mostly late
     // commands off, a share of late steps).
-    let mut text = std::fs::read_to_string(paper_toml()).unwrap().replacen(
-        "lost_after = 20 ",
-        "lost_after = 500 ",
-        1,
-    );
-    assert!(text.contains("lost_after = 500 "));
-    for (from, to) in LOAD_RULES_OFF {
-        assert!(text.contains(from), "{from:?}");
-        text = text.replacen(from, to, 1);
-    }
+    let mut edits = vec![("lost_after = 20 ", "lost_after = 500 ")];
+    edits.extend(LOAD_RULES_OFF);
+    let text = paper_text_with(&edits);
     let cfg = dir.join("handed.toml");
     std::fs::write(
         &cfg,

@@ -34,22 +34,13 @@ fn event_steps(dir: &Path, what: &str) -> Vec<u64> {
 /// keeps the first controller from being lost before the hand-over, and the next one after
 /// it bound.
 fn handed_over(dir: &Path, lost_after: u64, edits: &[(&str, &str)], successor: &str) -> PathBuf {
-    let mut text = std::fs::read_to_string(paper_toml()).unwrap().replacen(
-        "lost_after = 20 ",
-        &format!("lost_after = {lost_after} "),
-        1,
-    );
-    assert!(text.contains(&format!("lost_after = {lost_after} ")));
+    let lost = format!("lost_after = {lost_after} ");
     // These runs judge the hand-over's gap, not how a loaded machine's late commands are
     // judged: a busy machine's lateness must not end them.
-    for (from, to) in LOAD_RULES_OFF {
-        assert!(text.contains(from), "{from:?}");
-        text = text.replacen(from, to, 1);
-    }
-    for (from, to) in edits {
-        assert!(text.contains(from), "{from:?}");
-        text = text.replacen(from, to, 1);
-    }
+    let mut all = vec![("lost_after = 20 ", lost.as_str())];
+    all.extend(LOAD_RULES_OFF);
+    all.extend_from_slice(edits);
+    let text = paper_text_with(&all);
     let cfg = dir.join("handed.toml");
     std::fs::write(
         &cfg,

@@ -92,13 +92,19 @@ pub fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&read(&dir.join("summary.json"))).unwrap()
 }
 
-/// A copy of the paper config with some text replaced, written into `dir`.
-pub fn config_with(dir: &Path, edits: &[(&str, &str)]) -> PathBuf {
+/// The text of the paper config with each `from` replaced by its `to` once (each must be there).
+pub fn paper_text_with(edits: &[(&str, &str)]) -> String {
     let mut text = std::fs::read_to_string(paper_toml()).unwrap();
     for (from, to) in edits {
         assert!(text.contains(from), "{from:?} not in paper.toml");
         text = text.replacen(from, to, 1);
     }
+    text
+}
+
+/// A copy of the paper config with some text replaced, written into `dir`.
+pub fn config_with(dir: &Path, edits: &[(&str, &str)]) -> PathBuf {
+    let text = paper_text_with(edits);
     let p = dir.join("config.toml");
     std::fs::write(&p, text).unwrap();
     p

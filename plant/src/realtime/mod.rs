@@ -273,12 +273,12 @@ impl<'a, 'o> Loop<'a, 'o> {
         };
         // A step of a stall of the plant (its overdue steps run back to back): the miss is
         // the plant's.
-        let plants = self.stalls.is_open();
-        self.missed(k, state, miss, plants)?;
+        let plant_late = self.stalls.is_open();
+        self.missed(k, state, miss, plant_late)?;
         Ok(f64::NAN)
     }
 
-    /// A driving step without a command (`plants`: a step of a stall of the plant,
+    /// A driving step without a command (`plant_late`: a step of a stall of the plant,
     /// [`punctuality`]): counted; when it makes the controller lost, the loss is declared and
     /// `on_lost` applies from this step on, else `on_miss` does.
     fn missed(
@@ -286,16 +286,16 @@ impl<'a, 'o> Loop<'a, 'o> {
         k: u64,
         state: &PlantState,
         miss: Miss,
-        plants: bool,
+        plant_late: bool,
     ) -> Result<(), PlantError> {
-        let counted = self.punctuality.missed(plants);
+        let counted = self.punctuality.missed(plant_late);
         let loss = match miss.certain {
             Some(_) => Some(miss.reason.to_string()),
             None => counted.map(|l| l.to_string()),
         };
         let policy = if let Some(detail) = loss {
             // A controller that is gone or aborted is lost whoever was late.
-            self.declare_lost(k, detail, plants && miss.certain.is_none())?;
+            self.declare_lost(k, detail, plant_late && miss.certain.is_none())?;
             self.phase = Phase::Inviting {
                 since: k,
                 handover: None,
@@ -317,10 +317,10 @@ impl<'a, 'o> Loop<'a, 'o> {
             .apply_fallback(state, policy, &miss.reason, &mut *self.rec)
     }
 
-    /// Records the loss at step `k` (`plants`: on a step of a stall of the plant); ends
+    /// Records the loss at step `k` (`plant_late`: on a step of a stall of the plant); ends
     /// the run when `on_lost` is `stop` or when the controller has taken the run back as often
     /// as `max_rejoins` allows.
-    fn declare_lost(&mut self, k: u64, detail: String, plants: bool) -> Result<(), PlantError> {
+    fn declare_lost(&mut self, k: u64, detail: String, plant_late: bool) -> Result<(), PlantError> {
         self.rec.event(&Event::ControllerLost {
             step: k,
             detail: &detail,
@@ -328,7 +328,7 @@ impl<'a, 'o> Loop<'a, 'o> {
         if self.rt.on_lost == MissPolicy::Stop {
             return Err(PlantError::ControllerLost { step: k, detail });
         }
-        if !self.punctuality.lost(plants) {
+        if !self.punctuality.lost(plant_late) {
             let m = self.rt.max_rejoins;
             let detail = if m == 0 {
                 format!("{detail}; realtime.max_rejoins = 0: a lost controller does not take the run back")

@@ -95,16 +95,16 @@ impl Punctuality {
         self.push(false);
     }
 
-    /// A step of the driving controller had no valid command in time (`plants`: a step of a
+    /// A step of the driving controller had no valid command in time (`plant_late`: a step of a
     /// stall of the plant, see the module's doc): whether it now counts as lost.
-    pub fn missed(&mut self, plants: bool) -> Option<Loss> {
+    pub fn missed(&mut self, plant_late: bool) -> Option<Loss> {
         self.consecutive = self.consecutive.saturating_add(1);
-        if !plants {
+        if !plant_late {
             self.push(true);
         }
         if self.consecutive >= self.lost_after {
             Some(Loss::Consecutive(self.consecutive))
-        } else if !plants && self.missed_in_window > self.allowed {
+        } else if !plant_late && self.missed_in_window > self.allowed {
             Some(Loss::Rate {
                 missed: self.missed_in_window,
                 window: self.window.len() as u32,
@@ -122,10 +122,10 @@ impl Punctuality {
         self.consecutive >= self.lost_after
     }
 
-    /// The controller was declared lost (`plants`: on a step of a stall of the plant):
+    /// The controller was declared lost (`plant_late`: on a step of a stall of the plant):
     /// whether it may still take the run back (`realtime.max_rejoins`).
-    pub fn lost(&mut self, plants: bool) -> bool {
-        if !plants {
+    pub fn lost(&mut self, plant_late: bool) -> bool {
+        if !plant_late {
             self.counted_losses += 1;
         }
         self.counted_losses <= self.max_rejoins
