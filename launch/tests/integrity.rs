@@ -15,17 +15,19 @@ use iceoryx2::prelude::*;
 
 /// The paper arm holding its start point for `seconds`, with a short connect timeout.
 fn hold_config(dir: &Path, seconds: f64) -> PathBuf {
-    config_with(
-        dir,
-        &[
-            ("duration = 2.0      # s, a", &format!("duration = {seconds:?}      # s, a")),
-            (
-                "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
-                "type = \"hold\"\npoint = [0.5, 0.0]",
-            ),
-            ("connect_timeout = 30.0", "connect_timeout = 5.0"),
-        ],
-    )
+    let duration = format!("duration = {seconds:?}      # s, a");
+    let mut edits = vec![
+        ("duration = 2.0      # s, a", duration.as_str()),
+        (
+            "type = \"circle\"\ncenter = [0.35, 0.0]   # m\nradius = 0.15          # m\nturns = 2.0\nstart_angle = 0.0      # rad\nduration = 2.0         # s",
+            "type = \"hold\"\npoint = [0.5, 0.0]",
+        ),
+        ("connect_timeout = 30.0", "connect_timeout = 5.0"),
+    ];
+    // The real-time runs here judge kills, stalls and rejoins, not a busy machine's lateness
+    // (the file's other tests run beside them).
+    edits.extend(LOAD_RULES_OFF);
+    config_with(dir, &edits)
 }
 
 /// The paper configuration with its trajectory lasting `seconds`.

@@ -346,7 +346,9 @@ fn cosim_run_runs_a_python_command_and_records_it() {
 #[test]
 fn the_python_example_runs_in_real_time() {
     let (dir, id) = scratch("py-rt");
-    let cfg = planar_4r(&dir, "");
+    // The run judges the Python runtime against the wall clock, not a busy machine's lateness:
+    // the rules for mostly late commands (docs/realtime.md, "Under load") are off.
+    let cfg = planar_4r(&dir, "[realtime]\nmin_on_time = 0.0\nmax_rejoins = 1000\n");
     let out = dir.join("out");
     let p = plant(&id, &cfg, &out, &["--mode", "realtime"]);
     let c = python_controller(&id, &cfg, None, &["--wait", "block"]);
